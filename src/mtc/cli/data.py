@@ -1,0 +1,90 @@
+"""``mtc-data``: prepare, check and look at SUN RGB-D (or synthetic) data.
+
+    mtc-data cache ROOT [--cache-dir DIR] [--workers N]
+    mtc-data check ROOT [--label-version v2|v1] [--workers N]
+    mtc-data preview ROOT ID --out FILE.png
+    mtc-data synth OUT --train N --val M --seed S [--height H --width W]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from ..data.errors import DataError
+
+
+def _add_root(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("root", type=Path, help="the sunrgbd_trainval folder")
+    parser.add_argument("--label-version", default="v2", choices=["v2", "v1"])
+    parser.add_argument("--cache-dir", type=Path, default=None,
+                        help="point-cloud cache folder (default ROOT/mtc_cache)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mtc-data", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    cache = commands.add_parser("cache", help="convert every scene's depth .mat to a fast .npy cache")
+    _add_root(cache)
+    cache.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    cache.add_argument("--force", action="store_true", help="rewrite files that are already cached")
+
+    check = commands.add_parser("check", help="validate every scene and print a summary")
+    _add_root(check)
+    check.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    check.add_argument("--no-cache", action="store_true", help="read the .mat files even if cached")
+
+    preview = commands.add_parser("preview", help="image | 2D GT mask | projected 3D GT boxes as one PNG")
+    _add_root(preview)
+    preview.add_argument("scene_id", help="scene number, e.g. 1 or 000001")
+    preview.add_argument("--out", type=Path, required=True, help="PNG file to write")
+
+    synth = commands.add_parser("synth", help="write a procedural synthetic dataset in the same layout")
+    synth.add_argument("out", type=Path, help="folder to create (its sunrgbd_trainval layout)")
+    synth.add_argument("--train", type=int, required=True, help="number of training scenes")
+    synth.add_argument("--val", type=int, required=True, help="number of validation scenes")
+    synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--height", type=int, default=240)
+    synth.add_argument("--width", type=int, default=320)
+    synth.add_argument("--workers", type=int, default=1)
+    synth.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "cache":
+            from ..data.tools import cache_dataset
+
+            return cache_dataset(args.root, args.cache_dir, args.label_version, args.workers, args.force)
+        if args.command == "check":
+            from ..data.tools import check_dataset
+
+            return check_dataset(args.root, args.cache_dir, args.label_version, args.workers,
+                                 use_cache=not args.no_cache)
+        if args.command == "preview":
+            from ..data.tools import preview_scene
+
+            return preview_scene(args.root, args.scene_id, args.out, args.cache_dir, args.label_version)
+        if args.command == "synth":
+            from ..data.synth import generate_dataset
+
+            summary = generate_dataset(args.out, args.train, args.val, args.seed, height=args.height,
+                                       width=args.width, num_workers=args.workers, overwrite=args.overwrite)
+            print(f"wrote {args.train} train + {args.val} val synthetic scenes to {args.out}")
+            if isinstance(summary, dict):
+                for key, value in summary.items():
+                    print(f"  {key}: {value}")
+            return 0
+    except (DataError, FileExistsError, ValueError) as error:
+        print(f"mtc-data {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    raise AssertionError(f"unhandled command {args.command}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,21 @@
+"""The one error type of the data pipeline: it always names the scene and the file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class DataError(ValueError):
+    """A scene that cannot be used as it is. ``str()`` reads ``scene 000123: path/to/file: what is wrong``."""
+
+    def __init__(self, message: str, scene_id: str | None = None, path: str | Path | None = None):
+        self.scene_id = scene_id
+        self.path = Path(path) if path is not None else None
+        self.reason = message
+        parts = []
+        if scene_id is not None:
+            parts.append(f"scene {scene_id}")
+        if path is not None:
+            parts.append(str(path))
+        parts.append(message)
+        super().__init__(": ".join(parts))

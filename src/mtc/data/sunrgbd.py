@@ -1,0 +1,282 @@
+"""Reader for the ``sunrgbd_trainval`` layout (the MATLAB extraction VoteNet and MMDetection3D read).
+
+Layout under ``ROOT``::
+
+    image/000001.jpg          RGB image
+    depth/000001.mat          key ``instance``: N x 6 float32, upright depth xyz + RGB in [0, 1]
+    calib/000001.txt          Rtilt and K, column-major (see mtc.geometry.calibration)
+    label/000001.txt          v2 labels, one object a line (label_v1/ for v1)
+    train_data_idx.txt        scene ids of each split, one integer a line
+    val_data_idx.txt
+
+Label lines read ``classname xmin ymin w2d h2d cx cy cz c1 c2 c3 ox oy``. They become boxes of the
+project's convention ``[x, y, z, dx, dy, dz, yaw]`` as MMDetection3D converts them:
+
+* ``x, y, z = cx, cy, cz``;
+* ``c1 c2 c3`` are *half* sizes with ``c2`` along the heading: ``dx = 2 c2``, ``dy = 2 c1``, ``dz = 2 c3``;
+* ``(ox, oy)`` is the heading direction: ``yaw = atan2(oy, ox)``.
+
+(VoteNet stores the same box as ``[c2, c1, c3]`` half sizes with ``heading = -atan2(oy, ox)`` and
+rotates by ``-heading``: the same corners.) Names outside the 10 classes are skipped; boxes with
+a non-positive size are dropped and counted in ``Scene.dropped_zero_size``.
+
+Point clouds load from the ``.npy`` cache written by ``mtc-data cache`` when it is there (see
+:mod:`mtc.data.cache`), from the ``.mat`` otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..geometry import Calibration, CalibrationError
+from .cache import PointCache
+from .classes import CLASS_TO_INDEX
+from .errors import DataError
+
+LABEL_FIELDS = 13
+SPLITS = ("train", "val")
+LABEL_DIRS = {"v2": "label", "v1": "label_v1"}
+# How far (pixels) a projected depth point may fall outside the image before the image and the
+# calibration are declared inconsistent: a correct point lands within 0.01 px of a pixel centre.
+PROJECTION_TOLERANCE_PX = 0.5
+
+
+@dataclass
+class Scene:
+    """One scene as read from disk, before sampling or augmentation.
+
+    ``pixels`` are the integer (u, v) pixels the depth points were measured at and ``depth`` their
+    camera depth; both come from projecting ``points`` with ``calib``.
+    """
+
+    scene_id: str
+    image: np.ndarray            # (H, W, 3) uint8 RGB
+    points: np.ndarray           # (N, 6) float32: upright depth xyz + RGB in [0, 1]
+    calib: Calibration
+    boxes: np.ndarray            # (M, 7) float32, the project's box convention
+    labels: np.ndarray           # (M,) int64 indices into CLASS_NAMES
+    boxes_2d: np.ndarray         # (M, 4) float32 [xmin, ymin, xmax, ymax], 0-based pixels
+    pixels: np.ndarray           # (N, 2) int32 (u, v)
+    depth: np.ndarray            # (N,) float32 camera depth (metres)
+    dropped_zero_size: int = 0
+    skipped_names: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def height(self) -> int:
+        return int(self.image.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.image.shape[1])
+
+
+@dataclass
+class Labels:
+    boxes: np.ndarray
+    labels: np.ndarray
+    boxes_2d: np.ndarray
+    dropped_zero_size: int
+    skipped_names: dict[str, int]
+
+
+def scene_file_name(scene_id: str | int) -> str:
+    return f"{int(scene_id):06d}"
+
+
+def parse_label_lines(text: str, scene_id: str, path: Path) -> Labels:
+    boxes, labels, boxes_2d = [], [], []
+    dropped, skipped = 0, {}
+    for line_number, line in enumerate(text.splitlines(), 1):
+        fields = line.split()
+        if not fields:
+            continue
+        if len(fields) != LABEL_FIELDS:
+            raise DataError(f"line {line_number} has {len(fields)} fields, expected {LABEL_FIELDS} "
+                            "(classname xmin ymin w2d h2d cx cy cz c1 c2 c3 ox oy)", scene_id, path)
+        name = fields[0]
+        try:
+            values = np.array([float(v) for v in fields[1:]], dtype=np.float64)
+        except ValueError as error:
+            raise DataError(f"line {line_number} is not numeric ({error})", scene_id, path) from error
+        if not np.isfinite(values).all():
+            raise DataError(f"line {line_number} has a non-finite value", scene_id, path)
+        if name not in CLASS_TO_INDEX:
+            skipped[name] = skipped.get(name, 0) + 1
+            continue
+        xmin, ymin, w2d, h2d, cx, cy, cz, c1, c2, c3, ox, oy = values
+        if min(c1, c2, c3) <= 0:
+            dropped += 1
+            continue
+        boxes.append([cx, cy, cz, 2 * c2, 2 * c1, 2 * c3, math.atan2(oy, ox)])
+        labels.append(CLASS_TO_INDEX[name])
+        # 2D boxes in the files are MATLAB 1-based.
+        boxes_2d.append([xmin - 1, ymin - 1, xmin - 1 + w2d, ymin - 1 + h2d])
+    return Labels(
+        boxes=np.asarray(boxes, dtype=np.float32).reshape(-1, 7),
+        labels=np.asarray(labels, dtype=np.int64),
+        boxes_2d=np.asarray(boxes_2d, dtype=np.float32).reshape(-1, 4),
+        dropped_zero_size=dropped,
+        skipped_names=skipped,
+    )
+
+
+def load_mat_points(path: Path, scene_id: str) -> np.ndarray:
+    """The ``instance`` array of a depth .mat, validated: (N, 6) float32, finite."""
+    import scipy.io
+
+    try:
+        content = scipy.io.loadmat(str(path), variable_names=["instance"])
+    except FileNotFoundError as error:
+        raise DataError("depth file is missing", scene_id, path) from error
+    except NotImplementedError as error:  # MATLAB v7.3 (HDF5) files
+        raise DataError("MATLAB v7.3 files are not supported; re-save with -v7 or run "
+                        "`mtc-data cache` from an environment with h5py", scene_id, path) from error
+    except Exception as error:  # scipy raises several types for corrupt files
+        raise DataError(f"cannot read depth .mat ({type(error).__name__}: {error})", scene_id, path) from error
+    if "instance" not in content:
+        raise DataError("depth .mat has no 'instance' array", scene_id, path)
+    return validate_points(content["instance"], scene_id, path)
+
+
+def validate_points(points: np.ndarray, scene_id: str, path: Path) -> np.ndarray:
+    points = np.asarray(points)
+    if points.ndim != 2 or points.shape[1] != 6:
+        raise DataError(f"points must be N x 6 (xyz + rgb), got shape {points.shape}", scene_id, path)
+    if not np.issubdtype(points.dtype, np.floating):
+        raise DataError(f"points must be floating point, got {points.dtype}", scene_id, path)
+    if len(points) == 0:
+        raise DataError("point cloud is empty", scene_id, path)
+    finite = np.isfinite(points).all(1)
+    if not finite.all():
+        raise DataError(f"{int((~finite).sum())} of {len(points)} points are NaN or infinite",
+                        scene_id, path)
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+class SUNRGBDReader:
+    """Reads scenes of one ``sunrgbd_trainval`` root.
+
+    Args:
+        root: the ``sunrgbd_trainval`` folder.
+        label_version: ``"v2"`` (``label/``, the standard) or ``"v1"`` (``label_v1/``).
+        cache_dir: where ``mtc-data cache`` wrote the point clouds; default ``ROOT/mtc_cache``.
+            Used only when a scene's cached file is present; ``use_cache=False`` ignores it.
+    """
+
+    def __init__(self, root: str | Path, label_version: str = "v2", cache_dir: str | Path | None = None,
+                 use_cache: bool = True):
+        self.root = Path(root)
+        if label_version not in LABEL_DIRS:
+            raise ValueError(f"label_version must be one of {sorted(LABEL_DIRS)}, got {label_version!r}")
+        if not self.root.is_dir():
+            raise DataError("SUN RGB-D root folder does not exist", path=self.root)
+        self.label_version = label_version
+        self.cache = PointCache(cache_dir if cache_dir is not None else self.root / "mtc_cache")
+        self.use_cache = use_cache
+
+    # -- paths -------------------------------------------------------------------------------
+    def image_path(self, scene_id: str) -> Path:
+        return self.root / "image" / f"{scene_file_name(scene_id)}.jpg"
+
+    def depth_path(self, scene_id: str) -> Path:
+        return self.root / "depth" / f"{scene_file_name(scene_id)}.mat"
+
+    def calib_path(self, scene_id: str) -> Path:
+        return self.root / "calib" / f"{scene_file_name(scene_id)}.txt"
+
+    def label_path(self, scene_id: str) -> Path:
+        return self.root / LABEL_DIRS[self.label_version] / f"{scene_file_name(scene_id)}.txt"
+
+    def split_path(self, split: str) -> Path:
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+        return self.root / f"{split}_data_idx.txt"
+
+    # -- pieces ------------------------------------------------------------------------------
+    def scene_ids(self, split: str) -> list[str]:
+        path = self.split_path(split)
+        try:
+            lines = path.read_text().split()
+        except OSError as error:
+            raise DataError(f"cannot read split file ({error.strerror or error})", path=path) from error
+        ids = []
+        for number, token in enumerate(lines, 1):
+            if not token.isdigit():
+                raise DataError(f"entry {number} ({token!r}) is not a scene number", path=path)
+            ids.append(scene_file_name(token))
+        return ids
+
+    def read_image(self, scene_id: str) -> np.ndarray:
+        path = self.image_path(scene_id)
+        if not path.is_file():
+            raise DataError("image file is missing", scene_id, path)
+        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if image is None:
+            raise DataError("image cannot be decoded (corrupt or not an image)", scene_id, path)
+        return np.ascontiguousarray(image[:, :, ::-1])
+
+    def read_points(self, scene_id: str) -> np.ndarray:
+        if self.use_cache:
+            cached = self.cache.load(scene_id)
+            if cached is not None:
+                return validate_points(cached, scene_id, self.cache.path(scene_id))
+        return load_mat_points(self.depth_path(scene_id), scene_id)
+
+    def read_calib(self, scene_id: str) -> Calibration:
+        path = self.calib_path(scene_id)
+        if not path.is_file():
+            raise DataError("calibration file is missing", scene_id, path)
+        try:
+            return Calibration.from_file(path)
+        except CalibrationError as error:
+            raise DataError(str(error).removeprefix(f"{path}: "), scene_id, path) from error
+
+    def read_labels(self, scene_id: str) -> Labels:
+        path = self.label_path(scene_id)
+        try:
+            text = path.read_text()
+        except FileNotFoundError as error:
+            raise DataError("label file is missing", scene_id, path) from error
+        except (OSError, UnicodeDecodeError) as error:
+            raise DataError(f"cannot read label file ({error})", scene_id, path) from error
+        return parse_label_lines(text, scene_id, path)
+
+    def read_scene(self, scene_id: str) -> Scene:
+        scene_id = scene_file_name(scene_id)
+        image = self.read_image(scene_id)
+        points = self.read_points(scene_id)
+        calib = self.read_calib(scene_id)
+        labels = self.read_labels(scene_id)
+        pixels, depth = project_to_image(points, calib, image.shape[0], image.shape[1], scene_id,
+                                         self.image_path(scene_id))
+        return Scene(scene_id=scene_id, image=image, points=points, calib=calib, boxes=labels.boxes,
+                     labels=labels.labels, boxes_2d=labels.boxes_2d, pixels=pixels, depth=depth,
+                     dropped_zero_size=labels.dropped_zero_size, skipped_names=labels.skipped_names)
+
+
+def project_to_image(points: np.ndarray, calib: Calibration, height: int, width: int,
+                     scene_id: str | None = None, image_path: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Integer pixels and camera depth of depth points, checking that they agree with the image size.
+
+    A point behind the camera or outside the image by more than PROJECTION_TOLERANCE_PX means the
+    image, the calibration and the depth file do not belong together.
+    """
+    uv, depth = calib.depth_to_pixel(points[:, :3])
+    if (depth <= 0).any():
+        raise DataError(f"{int((depth <= 0).sum())} depth points lie behind the camera: calibration "
+                        "and depth file disagree", scene_id, image_path)
+    low, high = uv.min(0), uv.max(0)
+    tol = PROJECTION_TOLERANCE_PX
+    if low[0] < -tol or low[1] < -tol or high[0] > width - 1 + tol or high[1] > height - 1 + tol:
+        raise DataError(
+            f"image is {width}x{height} (WxH) but the depth points project to u in [{low[0]:.1f}, {high[0]:.1f}], "
+            f"v in [{low[1]:.1f}, {high[1]:.1f}]: image size disagrees with the calibration", scene_id, image_path)
+    pixels = np.rint(uv).astype(np.int32)
+    np.clip(pixels[:, 0], 0, width - 1, out=pixels[:, 0])
+    np.clip(pixels[:, 1], 0, height - 1, out=pixels[:, 1])
+    return pixels, depth.astype(np.float32)

@@ -1,0 +1,43 @@
+"""The one geometry module of mtc: boxes, calibration/projection and (rotated) IoU.
+
+Data loading, 3D-to-2D fusion, refinement and evaluation all import from here, so a convention
+is defined exactly once. See :mod:`mtc.geometry.boxes` for the box convention and
+:mod:`mtc.geometry.calibration` for the coordinate frames.
+"""
+
+from .boxes import (
+    BOX_DIM,
+    BOX_EDGES,
+    GEOMETRIC_FEATURE_DIM,
+    accepts_numpy,
+    box_corners,
+    boxes_to_axis_aligned,
+    enlarge_boxes,
+    flip_boxes_x,
+    from_box_frame,
+    geometric_features,
+    limit_period,
+    points_in_boxes,
+    rotate_boxes_z,
+    rotation_z,
+    scale_boxes,
+    to_box_frame,
+)
+from .calibration import (
+    Calibration,
+    CalibrationError,
+    camera_to_depth,
+    camera_to_pixel,
+    depth_to_camera,
+    depth_to_pixel,
+    pixel_to_camera,
+    pixel_to_depth,
+)
+
+__all__ = [
+    "BOX_DIM", "BOX_EDGES", "GEOMETRIC_FEATURE_DIM", "accepts_numpy", "box_corners",
+    "boxes_to_axis_aligned", "enlarge_boxes", "flip_boxes_x", "from_box_frame", "geometric_features",
+    "limit_period", "points_in_boxes", "rotate_boxes_z", "rotation_z", "scale_boxes", "to_box_frame",
+    "Calibration", "CalibrationError", "camera_to_depth", "camera_to_pixel", "depth_to_camera",
+    "depth_to_pixel", "pixel_to_camera", "pixel_to_depth",
+]

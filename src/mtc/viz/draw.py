@@ -1,0 +1,138 @@
+"""Drawing primitives shared by ``mtc-data preview`` and the qualitative figures.
+
+Images are RGB uint8 (H, W, 3). Segmentation maps use the labels of :mod:`mtc.data.classes`
+(0 background in black, 255 ignore in white, as the paper's supplement figure shows them).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..data.classes import NUM_SEG_CLASSES, SEG_CLASS_NAMES, SEG_IGNORE
+from ..io import atomic_write_bytes
+from ..geometry import BOX_EDGES, box_corners, depth_to_camera
+
+# Background black; the classes in well-separated colours (tab10); ignore white.
+SEG_PALETTE = np.array([
+    [0, 0, 0],
+    [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+    [140, 86, 75], [227, 119, 194], [188, 189, 34], [23, 190, 207], [127, 127, 127],
+], dtype=np.uint8)
+IGNORE_COLOUR = np.array([255, 255, 255], dtype=np.uint8)
+# Camera-space depth (metres) at which box edges are cut when they pass behind the camera.
+NEAR_PLANE = 0.05
+
+
+def colorize_segmentation(labels: np.ndarray) -> np.ndarray:
+    """(H, W) integer labels -> (H, W, 3) uint8 colours."""
+    labels = np.asarray(labels)
+    out = np.empty(labels.shape + (3,), dtype=np.uint8)
+    known = labels < NUM_SEG_CLASSES
+    out[known] = SEG_PALETTE[labels[known].astype(np.int64)]
+    out[~known] = IGNORE_COLOUR
+    return out
+
+
+def class_colour(label: int) -> tuple[int, int, int]:
+    """Colour of detection class ``label`` (0..9), the same as its segmentation colour."""
+    return tuple(int(c) for c in SEG_PALETTE[label + 1])
+
+
+def _clip_to_near_plane(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Cut the camera-space segment a-b where it passes behind the near plane; None if all behind."""
+    if a[2] < NEAR_PLANE and b[2] < NEAR_PLANE:
+        return None
+    if a[2] < NEAR_PLANE or b[2] < NEAR_PLANE:
+        t = (NEAR_PLANE - a[2]) / (b[2] - a[2])
+        cut = a + t * (b - a)
+        return (cut, b) if a[2] < NEAR_PLANE else (a, cut)
+    return a, b
+
+
+def draw_boxes_3d(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, Rtilt: np.ndarray, K: np.ndarray,
+                  thickness: int = 2, scores: np.ndarray | None = None) -> np.ndarray:
+    """Project (M, 7) boxes as wireframes onto a copy of ``image``; the heading face is marked with an X."""
+    out = np.ascontiguousarray(image.copy())
+    if len(boxes) == 0:
+        return out
+    corners = box_corners(np.asarray(boxes, dtype=np.float64))  # (M, 8, 3)
+    camera = depth_to_camera(corners.reshape(-1, 3), np.asarray(Rtilt, dtype=np.float64)).reshape(-1, 8, 3)
+    K = np.asarray(K, dtype=np.float64)
+    # The front face (+x of the box frame) is corners 1, 2, 6, 5: its diagonals show the heading.
+    edges = list(BOX_EDGES) + [(1, 6), (2, 5)]
+    for index, (box_camera, label) in enumerate(zip(camera, labels)):
+        colour = class_colour(int(label))
+        for i, j in edges:
+            segment = _clip_to_near_plane(box_camera[i], box_camera[j])
+            if segment is None:
+                continue
+            ends = []
+            for point in segment:
+                h = K @ point
+                ends.append((h[:2] / h[2]) - 1.0)  # K gives MATLAB 1-based pixels
+            p, q = (np.round(e * 16).astype(np.int64) for e in ends)  # 4 bits of sub-pixel precision
+            cv2.line(out, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), colour, thickness, cv2.LINE_AA, 4)
+        if scores is not None:
+            top = box_camera[box_camera[:, 2] >= NEAR_PLANE]
+            if len(top):
+                h = (K @ top.T).T
+                uv = h[:, :2] / h[:, 2:3] - 1.0
+                anchor = uv[np.argmin(uv[:, 1])]
+                cv2.putText(out, f"{scores[index]:.2f}", (int(anchor[0]), int(anchor[1]) - 3),
+                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+    return out
+
+
+def draw_legend(height: int, labels: list[int] | None = None, width: int = 150) -> np.ndarray:
+    """A white column naming the colours of the segmentation labels (all, or the given ones)."""
+    panel = np.full((height, width, 3), 255, dtype=np.uint8)
+    entries = list(range(NUM_SEG_CLASSES)) if labels is None else labels
+    for row, label in enumerate(entries):
+        y = 14 + row * 20
+        if y > height - 4:
+            break
+        colour = tuple(int(c) for c in SEG_PALETTE[label])
+        cv2.rectangle(panel, (6, y - 10), (20, y + 2), colour, -1)
+        cv2.rectangle(panel, (6, y - 10), (20, y + 2), (0, 0, 0), 1)
+        cv2.putText(panel, SEG_CLASS_NAMES[label], (26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    y = 14 + len(entries) * 20
+    if y < height - 4:
+        cv2.rectangle(panel, (6, y - 10), (20, y + 2), (0, 0, 0), 1)
+        cv2.putText(panel, "ignore", (26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    return panel
+
+
+def hstack_panels(panels: list[np.ndarray], titles: list[str] | None = None, gap: int = 4) -> np.ndarray:
+    """Panels side by side (resized to a common height) with an optional title bar above each."""
+    height = max(p.shape[0] for p in panels)
+    resized = []
+    for panel in panels:
+        if panel.shape[0] != height:
+            scale = height / panel.shape[0]
+            panel = cv2.resize(panel, (max(1, round(panel.shape[1] * scale)), height), interpolation=cv2.INTER_NEAREST)
+        resized.append(panel)
+    if titles is not None:
+        titled = []
+        for panel, title in zip(resized, titles):
+            bar = np.full((24, panel.shape[1], 3), 255, dtype=np.uint8)
+            cv2.putText(bar, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+            titled.append(np.concatenate([bar, panel], 0))
+        resized = titled
+    spacer = np.full((resized[0].shape[0], gap, 3), 255, dtype=np.uint8)
+    row = []
+    for index, panel in enumerate(resized):
+        if index:
+            row.append(spacer)
+        row.append(panel)
+    return np.concatenate(row, 1)
+
+
+def save_png(path: str | Path, image: np.ndarray) -> Path:
+    """Write an RGB image as PNG atomically (temporary file, then rename)."""
+    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
+    if not ok:
+        raise OSError(f"{path}: PNG encoding failed")
+    return atomic_write_bytes(path, encoded.tobytes())

@@ -1,0 +1,161 @@
+import math
+
+import numpy as np
+import pytest
+import scipy.io
+
+from mtc.data.classes import CLASS_TO_INDEX
+from mtc.data.errors import DataError
+from mtc.data.sunrgbd import SUNRGBDReader, parse_label_lines
+from mtc.data.tools import cache_dataset, check_dataset
+
+
+def test_reads_the_real_scenes(sunrgbd_mini):
+    reader = SUNRGBDReader(sunrgbd_mini)
+    assert reader.scene_ids("train") == ["000001", "000002"]
+    assert reader.scene_ids("val") == ["000003", "000004"]
+    scene = reader.read_scene("1")
+    assert scene.image.shape == (530, 730, 3) and scene.image.dtype == np.uint8
+    assert scene.points.shape == (280961, 6) and scene.points.dtype == np.float32
+    # bed, night_stand and dresser are kept; ottoman, dresser_mirror and lamp are skipped.
+    assert scene.labels.tolist() == [CLASS_TO_INDEX[n] for n in ("bed", "night_stand", "dresser")]
+    assert scene.skipped_names == {"ottoman": 1, "dresser_mirror": 1, "lamp": 1}
+    assert scene.pixels.shape == (280961, 2)
+
+
+def test_label_line_converts_to_the_box_convention(tmp_path):
+    line = "bed 328 152 346 320 1.047307 4.168696 -0.246859 0.943792 1.151035 0.984807 -0.124529 -0.992216"
+    labels = parse_label_lines(line, "000001", tmp_path / "x.txt")
+    box = labels.boxes[0]
+    np.testing.assert_allclose(box[:3], [1.047307, 4.168696, -0.246859], rtol=1e-6)
+    # c2 is the half size along the heading, c1 across it, c3 vertical.
+    np.testing.assert_allclose(box[3:6], [2 * 1.151035, 2 * 0.943792, 2 * 0.984807], rtol=1e-6)
+    assert box[6] == pytest.approx(math.atan2(-0.992216, -0.124529), abs=1e-6)
+    np.testing.assert_allclose(labels.boxes_2d[0], [327, 151, 327 + 346, 151 + 320])
+
+
+def test_boxes_hold_their_objects_points(sunrgbd_mini):
+    """Convention check on real data: the annotated boxes contain dense point clusters, which
+    turning them by 90 degrees (swapping dx and dy's meaning) would not."""
+    from mtc.geometry import points_in_boxes
+
+    reader = SUNRGBDReader(sunrgbd_mini)
+    scene = reader.read_scene("3")
+    boxes = scene.boxes.copy()
+    right = points_in_boxes(scene.points[:, :3], boxes).sum(0)
+    turned = boxes.copy()
+    turned[:, 6] += np.pi / 2
+    wrong = points_in_boxes(scene.points[:, :3], turned).sum(0)
+    assert (right > 1000).all()
+    assert right.sum() > 1.2 * wrong.sum()
+
+
+def test_cache_is_used_and_equal(writable_mini):
+    reader = SUNRGBDReader(writable_mini)
+    from_mat = reader.read_points("000002")
+    assert cache_dataset(writable_mini, workers=1) == 0
+    assert reader.cache.path("000002").is_file()
+    np.testing.assert_array_equal(reader.read_points("000002"), from_mat)
+    # The reader really reads the cache: with the .mat gone it still loads.
+    (writable_mini / "depth" / "000002.mat").unlink()
+    np.testing.assert_array_equal(reader.read_points("000002"), from_mat)
+    assert not list(reader.cache.root.rglob("*.tmp"))
+
+
+def test_zero_size_boxes_are_dropped_and_counted(tmp_path):
+    text = ("chair 1 1 10 10 0 2 0 0.3 0.3 0.4 1 0\n"
+            "chair 1 1 10 10 0 2 0 0.0 0.3 0.4 1 0\n"
+            "table 1 1 10 10 1 2 0 0.5 -0.2 0.4 1 0\n"
+            "ottoman 1 1 10 10 1 2 0 0.5 0.2 0.4 1 0\n")
+    labels = parse_label_lines(text, "000009", tmp_path / "l.txt")
+    assert len(labels.boxes) == 1 and labels.dropped_zero_size == 2 and labels.skipped_names == {"ottoman": 1}
+
+
+# -- bad input: every error names the scene and the file -------------------------------------------
+def _expect(reader, scene_id, file_part, message):
+    with pytest.raises(DataError, match=message) as info:
+        reader.read_scene(scene_id)
+    assert f"scene {scene_id}" in str(info.value)
+    assert file_part in str(info.value)
+
+
+def test_missing_files(writable_mini):
+    (writable_mini / "image" / "000001.jpg").unlink()
+    (writable_mini / "depth" / "000002.mat").unlink()
+    (writable_mini / "label" / "000003.txt").unlink()
+    (writable_mini / "calib" / "000004.txt").unlink()
+    reader = SUNRGBDReader(writable_mini)
+    _expect(reader, "000001", "image/000001.jpg", "image file is missing")
+    _expect(reader, "000002", "depth/000002.mat", "depth file is missing")
+    _expect(reader, "000003", "label/000003.txt", "label file is missing")
+    _expect(reader, "000004", "calib/000004.txt", "calibration file is missing")
+
+
+def test_corrupt_files(writable_mini):
+    (writable_mini / "image" / "000001.jpg").write_bytes(b"not a jpeg at all")
+    (writable_mini / "depth" / "000002.mat").write_bytes(b"\x00garbage" * 100)
+    reader = SUNRGBDReader(writable_mini)
+    _expect(reader, "000001", "image/000001.jpg", "cannot be decoded")
+    _expect(reader, "000002", "depth/000002.mat", "cannot read depth .mat")
+
+
+def test_label_with_wrong_field_count(writable_mini):
+    path = writable_mini / "label" / "000001.txt"
+    path.write_text(path.read_text() + "chair 1 2 3\n")
+    _expect(SUNRGBDReader(writable_mini), "000001", "label/000001.txt", "line 7 has 4 fields, expected 13")
+
+
+def test_calibration_with_wrong_value_count(writable_mini):
+    (writable_mini / "calib" / "000003.txt").write_text("1 0 0 0 1 0 0 0 1 0\n529 0 0 0 529 0 365 265 1\n")
+    _expect(SUNRGBDReader(writable_mini), "000003", "calib/000003.txt", "Rtilt line has 10 values, expected 9")
+
+
+def test_nan_points(writable_mini):
+    path = writable_mini / "depth" / "000004.mat"
+    points = scipy.io.loadmat(path)["instance"]
+    points[10:13, 1] = np.nan
+    scipy.io.savemat(path, {"instance": points})
+    _expect(SUNRGBDReader(writable_mini), "000004", "depth/000004.mat", "3 of .* points are NaN")
+
+
+def test_wrong_point_shape(writable_mini):
+    scipy.io.savemat(writable_mini / "depth" / "000004.mat", {"instance": np.zeros((10, 3), np.float32)})
+    _expect(SUNRGBDReader(writable_mini), "000004", "depth/000004.mat", r"N x 6 .* got shape \(10, 3\)")
+
+
+def test_image_size_disagreeing_with_calibration(writable_mini):
+    import cv2
+
+    path = writable_mini / "image" / "000002.jpg"
+    image = cv2.imread(str(path))
+    cv2.imwrite(str(path), cv2.resize(image, (365, 265)))
+    _expect(SUNRGBDReader(writable_mini), "000002", "image/000002.jpg", "image size disagrees with the calibration")
+
+
+def test_corrupt_cache_file(writable_mini):
+    reader = SUNRGBDReader(writable_mini)
+    reader.cache.path("000001").parent.mkdir(parents=True)
+    reader.cache.path("000001").write_bytes(b"\x93NUMPY broken")
+    _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
+
+
+def test_bad_split_file(writable_mini):
+    (writable_mini / "val_data_idx.txt").write_text("3\nfour\n")
+    with pytest.raises(DataError, match=r"val_data_idx.txt: entry 2 \('four'\) is not a scene number"):
+        SUNRGBDReader(writable_mini).scene_ids("val")
+
+
+def test_check_reports_every_bad_file(writable_mini, capsys):
+    from rich.console import Console
+
+    console = Console(width=200)
+    assert check_dataset(writable_mini, workers=1, console=console) == 0
+    out = capsys.readouterr().out
+    assert "2 train, 2 val, 4 good, 0 bad" in out and "bed 4" in out
+    (writable_mini / "image" / "000001.jpg").write_bytes(b"broken")
+    (writable_mini / "calib" / "000004.txt").write_text("1 2 3\n")
+    assert check_dataset(writable_mini, workers=1, console=console) == 1
+    out = capsys.readouterr().out
+    assert "2 good, 2 bad" in out
+    assert "scene 000001" in out and "image/000001.jpg" in out
+    assert "scene 000004" in out and "calib/000004.txt" in out
