@@ -143,3 +143,10 @@ def test_wrong_shapes_are_named():
         box_corners(np.zeros((3, 6)))
     with pytest.raises(ValueError, match="points must have at least 3 channels"):
         points_in_boxes(np.zeros((3, 2)), np.zeros((1, 7)))
+
+
+def test_numpy_scalars_keep_their_shape():
+    from mtc.geometry import rotation_z
+
+    assert rotation_z(np.array(0.3)).shape == (3, 3)
+    assert isinstance(rotation_z(np.array([0.3, 0.1])), np.ndarray)

@@ -69,7 +69,8 @@ def accepts_numpy(fn: F) -> F:
             nonlocal used_numpy
             if isinstance(value, np.ndarray):
                 used_numpy = True
-                return torch.from_numpy(np.ascontiguousarray(value))
+                # Not np.ascontiguousarray: it turns 0-d arrays into 1-d ones.
+                return torch.from_numpy(value if value.flags.c_contiguous else value.copy())
             return value
 
         args = tuple(to_tensor(a) for a in args)
