@@ -151,10 +151,9 @@ def validate_points(points: np.ndarray, scene_id: str, path: Path) -> np.ndarray
         raise DataError(f"points must be floating point, got {points.dtype}", scene_id, path)
     if len(points) == 0:
         raise DataError("point cloud is empty", scene_id, path)
-    finite = np.isfinite(points).all(1)
-    if not finite.all():
-        raise DataError(f"{int((~finite).sum())} of {len(points)} points are NaN or infinite",
-                        scene_id, path)
+    if not np.isfinite(points).all():  # the cheap test first; count rows only to report
+        bad = int((~np.isfinite(points).all(1)).sum())
+        raise DataError(f"{bad} of {len(points)} points are NaN or infinite", scene_id, path)
     return np.ascontiguousarray(points, dtype=np.float32)
 
 
@@ -270,7 +269,9 @@ def project_to_image(points: np.ndarray, calib: Calibration, height: int, width:
     if (depth <= 0).any():
         raise DataError(f"{int((depth <= 0).sum())} depth points lie behind the camera: calibration "
                         "and depth file disagree", scene_id, image_path)
-    low, high = uv.min(0), uv.max(0)
+    # Column by column: numpy's axis-0 reduction of an (N, 2) array is ~10x slower.
+    low = np.array([uv[:, 0].min(), uv[:, 1].min()])
+    high = np.array([uv[:, 0].max(), uv[:, 1].max()])
     tol = PROJECTION_TOLERANCE_PX
     if low[0] < -tol or low[1] < -tol or high[0] > width - 1 + tol or high[1] > height - 1 + tol:
         raise DataError(

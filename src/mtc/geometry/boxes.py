@@ -211,7 +211,8 @@ def points_in_boxes_torch(points: torch.Tensor, boxes: torch.Tensor, eps: float 
                           chunk_elements: int = 1 << 24) -> torch.Tensor:
     """The device-agnostic path of :func:`points_in_boxes` (GPU, batched inputs)."""
     n, m = points.shape[-2], boxes.shape[-2]
-    lead = torch.broadcast_shapes(points.shape[:-2], boxes.shape[:-2])
+    # numpy's broadcast_shapes: torch's imports sympy on first use (~1 s).
+    lead = np.broadcast_shapes(tuple(points.shape[:-2]), tuple(boxes.shape[:-2]))
     pairs_per_point = max(1, m * math.prod(lead))
     step = max(1, chunk_elements // pairs_per_point)
     if n <= step:

@@ -1,0 +1,140 @@
+"""``SUNRGBDDataModule``: SUN RGB-D train / val / test loaders for Lightning (Hydra instantiates it).
+
+SUN RGB-D has no labelled test split, so ``test`` is the ``val`` split, evaluated like ``val``
+(no augmentation, point sampling seeded by ``sampling_seed``). Training uses an
+:class:`~mtc.data.dataset.EpochSampler`, so each epoch draws fresh, reproducible randomness
+whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytorch_lightning as pl
+import torch
+from torch.utils.data import DataLoader
+
+from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
+from .dataset import EpochSampler, SUNRGBDDataset
+from .errors import DataError
+from .sunrgbd import SUNRGBDReader
+from .transforms import DEFAULT_MAX_DEPTH, AugmentationConfig
+
+_SEED_MODULUS = 2**31
+
+
+class SUNRGBDDataModule(pl.LightningDataModule):
+    """SUN RGB-D loaders yielding batches of :mod:`mtc.data.batch`.
+
+    Args:
+        root: the ``sunrgbd_trainval`` folder.
+        label_version: ``"v2"`` (standard) or ``"v1"``.
+        num_points: points sampled per scene (20,000 in the paper).
+        batch_size: training batch size; ``eval_batch_size`` for val / test (default: the same).
+        num_workers: DataLoader worker processes.
+        augmentation: :class:`~mtc.data.transforms.AugmentationConfig` or a mapping of its fields
+            (None: the paper's: flip, +-30 deg, x[0.85, 1.15], short side [480, 600], photometric).
+        eval_short_side: shorter image side for val / test (None: native resolution, no resize).
+        painter_cache_dir: painter cache to paint the points from (None: unpainted points).
+        painter_channels: channels the painter cache must have (None: accept its meta.json).
+        point_cache_dir: the point cache ``mtc-data cache`` wrote (default ``ROOT/mtc_cache``).
+        seed: training randomness; None takes ``torch.initial_seed()`` at setup, so
+            ``pl.seed_everything`` controls it.
+        sampling_seed: val / test point-sampling seed (the paper evaluates seeds 0..4).
+        max_depth: metres mapped to 1 in the depth channel (8 m: SUN RGB-D's depth clip).
+        pad_multiple: padded image sides are multiples of this (the 2D network's stride).
+        pin_memory: pin batches (only when CUDA is available).
+        persistent_workers: keep workers between epochs (only when num_workers > 0).
+        drop_last: drop the last, smaller training batch.
+    """
+
+    def __init__(self, root: str | Path, label_version: str = "v2", num_points: int = 20000, batch_size: int = 8,
+                 num_workers: int = 4, augmentation: AugmentationConfig | dict | None = None,
+                 eval_short_side: int | None = None, painter_cache_dir: str | Path | None = None,
+                 painter_channels: int | None = None, point_cache_dir: str | Path | None = None,
+                 seed: int | None = None, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
+                 pad_multiple: int = DEFAULT_PAD_MULTIPLE, pin_memory: bool = True,
+                 persistent_workers: bool = False, drop_last: bool = False, eval_batch_size: int | None = None):
+        super().__init__()
+        if batch_size < 1 or (eval_batch_size is not None and eval_batch_size < 1):
+            raise ValueError(f"batch sizes must be >= 1, got {batch_size} and {eval_batch_size}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        self.root = Path(root)
+        self.label_version = label_version
+        self.num_points = num_points
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = num_workers
+        self.augmentation = AugmentationConfig.from_value(augmentation)
+        self.eval_short_side = eval_short_side
+        self.painter_cache_dir = painter_cache_dir
+        self.painter_channels = painter_channels
+        self.point_cache_dir = point_cache_dir
+        self.seed = seed
+        self.sampling_seed = sampling_seed
+        self.max_depth = max_depth
+        self.collate = SceneCollator(pad_multiple)
+        self.pin_memory = pin_memory
+        self.persistent_workers = persistent_workers
+        self.drop_last = drop_last
+        self.datasets: dict[str, SUNRGBDDataset] = {}
+
+    def _check_files(self) -> None:
+        if not self.root.is_dir():
+            raise DataError("SUN RGB-D root folder does not exist (set data.root)", path=self.root)
+        reader = SUNRGBDReader(self.root, self.label_version)
+        for split in ("train", "val"):
+            if not reader.split_path(split).is_file():
+                raise DataError(f"the {split} split file is missing", path=reader.split_path(split))
+
+    def _dataset(self, split: str, train: bool) -> SUNRGBDDataset:
+        seed = self.seed if self.seed is not None else torch.initial_seed() % _SEED_MODULUS
+        return SUNRGBDDataset(
+            self.root, split, label_version=self.label_version, num_points=self.num_points, train=train,
+            augmentation=self.augmentation, eval_short_side=self.eval_short_side,
+            painter_cache_dir=self.painter_cache_dir, painter_channels=self.painter_channels, seed=seed,
+            sampling_seed=self.sampling_seed, max_depth=self.max_depth, point_cache_dir=self.point_cache_dir)
+
+    def setup(self, stage: str | None = None) -> None:
+        """Check the files and build the datasets of ``stage`` (fit / validate / test / predict / None)."""
+        self._check_files()
+        if stage in ("fit", None) and "train" not in self.datasets:
+            self.datasets["train"] = self._dataset("train", train=True)
+        if stage in ("fit", "validate", "test", "predict", None) and "val" not in self.datasets:
+            self.datasets["val"] = self._dataset("val", train=False)
+
+    def set_sampling_seed(self, seed: int) -> None:
+        """Point-sampling seed of val / test (the paper evaluates seeds 0..4); it holds for every
+        val / test dataloader made afterwards (each makes its own workers)."""
+        if seed < 0:
+            raise ValueError(f"sampling_seed must be >= 0, got {seed}")
+        self.sampling_seed = int(seed)
+        if "val" in self.datasets:
+            self.datasets["val"].sampling_seed = self.sampling_seed
+
+    def _require(self, split: str) -> SUNRGBDDataset:
+        if split not in self.datasets:
+            raise RuntimeError(f"call setup() before asking for the {split} dataloader")
+        return self.datasets[split]
+
+    def _loader(self, dataset: SUNRGBDDataset, batch_size: int, **kwargs) -> DataLoader:
+        workers = self.num_workers
+        # No worker_init_fn: every random draw is seeded per sample, and OpenCV must not be
+        # reconfigured in a forked worker (cv2.setNumThreads there deadlocked once the parent had
+        # used OpenCV's thread pool: observed with 2 workers).
+        return DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=self.collate,
+                          pin_memory=self.pin_memory and torch.cuda.is_available(),
+                          persistent_workers=self.persistent_workers and workers > 0, **kwargs)
+
+    def train_dataloader(self) -> DataLoader:
+        dataset = self._require("train")
+        sampler = EpochSampler(len(dataset), shuffle=True, seed=dataset.seed)
+        return self._loader(dataset, self.batch_size, sampler=sampler, drop_last=self.drop_last)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self._require("val"), self.eval_batch_size, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader:
+        """The val split (SUN RGB-D has no labelled test split), evaluated like val."""
+        return self.val_dataloader()

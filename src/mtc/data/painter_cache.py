@@ -1,0 +1,306 @@
+"""The painter cache: per-scene class-probability maps of a 2D network, for painting points.
+
+The Painter stage writes, for every scene, the (C, H, W) class probabilities its 2D network
+predicts at the native image resolution; the dataset then gives every sampled point the C values
+at its native pixel (bilinear). Full-resolution float32 maps would take
+C x H x W x 4 B = 11 x 530 x 730 x 4 B = 17 MB a scene, 176 GB for SUN RGB-D's 10,335 scenes, so
+the cache stores them compactly:
+
+* **downsampled** by ``downsample`` (default 4) with area averaging (``cv2.INTER_AREA``, which
+  keeps probabilities summing to 1). The 2D network predicts at stride 8 and upsamples, so
+  factor 4 loses nothing it resolved;
+* **quantised** to ``uint8`` (``round(p * 255)``, error <= 1/510; the default) or stored as
+  ``float16``.
+
+An 11-channel 730x530 scene then takes 11 x 133 x 183 B = 268 kB (uint8, factor 4): 2.8 GB for
+all of SUN RGB-D before compression, 0.7 GB at factor 8.
+
+Layout::
+
+    CACHE/meta.json           {"format": "mtc-painter-cache", "version": 1, "num_channels": C,
+                               "channel_names": [...], "dtype": "uint8" | "float16",
+                               "downsample": 4, "compressed": false, "source": "..."}
+    CACHE/probs/000001.npz    "probs": (C, h, w) of the stored dtype, h = ceil(H / downsample),
+                              likewise w; "image_hw": (2,) int64 native (H, W)
+
+Scene ids are unique across SUN RGB-D's splits, so one folder holds both. A map cell ``(i, j)``
+covers the native pixels around ``((j + 0.5) W / w - 0.5, (i + 0.5) H / h - 0.5)``, the same
+pixel-centre convention as :class:`mtc.data.transforms.ImageResize`; the reader samples it
+bilinearly (edge cells extend to the image border). Files are written atomically (temporary file
+then rename). The dequantised values are not renormalised: they sum to 1 within C/510 (uint8).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..io import atomic_write
+from .errors import DataError
+from .sunrgbd import scene_file_name
+
+FORMAT_NAME = "mtc-painter-cache"
+FORMAT_VERSION = 1
+STORED_DTYPES = ("uint8", "float16")
+META_FILE = "meta.json"
+MAPS_DIR = "probs"
+UINT8_SCALE = 255.0
+# Probabilities a writer accepts: in [-tol, 1 + tol], summing to 1 within tol (float16 softmax
+# outputs of 11 classes sum to 1 within ~3e-3).
+PROBABILITY_TOLERANCE = 1e-2
+# How far (pixels) outside the native image a sampled pixel may lie (the reader allows 0.5 px).
+PIXEL_TOLERANCE = 1.0
+# cv2.resize handles at most 4 channels at a time.
+_CV2_MAX_CHANNELS = 4
+
+
+def _atomic_write(path: Path, write) -> None:
+    with atomic_write(path, "wb") as stream:
+        write(stream)
+
+
+def stored_shape(image_hw: tuple[int, int], downsample: int) -> tuple[int, int]:
+    """(h, w) of the stored map of a native (H, W) image: ``ceil(H / downsample)``, likewise w."""
+    return -(-int(image_hw[0]) // downsample), -(-int(image_hw[1]) // downsample)
+
+
+def downsample_probabilities(probs: np.ndarray, target_hw: tuple[int, int]) -> np.ndarray:
+    """(C, H, W) float -> (C, h, w) float32 by area averaging."""
+    probs = np.asarray(probs, dtype=np.float32)
+    if probs.shape[1:] == tuple(target_hw):
+        return probs.copy()
+    channels_last = np.ascontiguousarray(probs.transpose(1, 2, 0))
+    parts = []
+    for start in range(0, probs.shape[0], _CV2_MAX_CHANNELS):
+        part = cv2.resize(channels_last[:, :, start:start + _CV2_MAX_CHANNELS], (target_hw[1], target_hw[0]),
+                          interpolation=cv2.INTER_AREA)
+        parts.append(part.reshape(target_hw[0], target_hw[1], -1))
+    return np.ascontiguousarray(np.concatenate(parts, axis=2).transpose(2, 0, 1))
+
+
+def _validated_meta(meta: dict, path: Path) -> dict:
+    def fail(message: str):
+        raise DataError(f"painter cache meta.json {message}", path=path)
+
+    if meta.get("format") != FORMAT_NAME:
+        fail(f"has format {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        fail(f"has version {meta.get('version')!r}; this code reads version {FORMAT_VERSION}")
+    channels = meta.get("num_channels")
+    if not isinstance(channels, int) or channels <= 0:
+        fail(f"num_channels must be a positive integer, got {channels!r}")
+    names = meta.get("channel_names")
+    if not isinstance(names, list) or len(names) != channels:
+        fail(f"channel_names must list {channels} names, got {names!r}")
+    if meta.get("dtype") not in STORED_DTYPES:
+        fail(f"dtype must be one of {STORED_DTYPES}, got {meta.get('dtype')!r}")
+    factor = meta.get("downsample")
+    if not isinstance(factor, int) or factor < 1:
+        fail(f"downsample must be an integer >= 1, got {factor!r}")
+    return meta
+
+
+def read_meta(root: str | Path) -> dict:
+    """The validated meta.json of a painter cache; DataError if it is missing or malformed."""
+    path = Path(root) / META_FILE
+    try:
+        meta = json.loads(path.read_text())
+    except FileNotFoundError as error:
+        raise DataError("painter cache has no meta.json (not a painter cache, or never written)",
+                        path=path) from error
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise DataError(f"painter cache meta.json cannot be read ({error})", path=path) from error
+    if not isinstance(meta, dict):
+        raise DataError("painter cache meta.json is not a JSON object", path=path)
+    return _validated_meta(meta, path)
+
+
+class PainterCacheWriter:
+    """Writes a painter cache (see the module docstring for the format).
+
+    Args:
+        root: the cache folder (created).
+        num_channels: C, the number of class-probability channels.
+        channel_names: C names (default ``channel_0`` ...), e.g. ``mtc.data.classes.SEG_CLASS_NAMES``.
+        dtype: ``"uint8"`` (quantised) or ``"float16"``.
+        downsample: integer factor of the stored maps (1 = native resolution).
+        source: free text saying which network / checkpoint produced the maps.
+        compressed: zip-deflate the files: an 11-channel uint8 map of smooth probabilities shrinks
+            from 265 kB to ~105 kB but takes ~1.5 ms longer to read (2-core CPU), so it is off by
+            default; the reader handles both.
+
+    A cache whose meta.json exists must have the same num_channels, channel_names, dtype and
+    downsample, or the constructor raises DataError: one folder never mixes formats.
+    """
+
+    def __init__(self, root: str | Path, num_channels: int, channel_names: list[str] | tuple[str, ...] | None = None,
+                 dtype: str = "uint8", downsample: int = 4, source: str = "", compressed: bool = False):
+        self.root = Path(root)
+        names = list(channel_names) if channel_names is not None else [f"channel_{i}" for i in range(num_channels)]
+        meta = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "num_channels": num_channels,
+                "channel_names": names, "dtype": dtype, "downsample": downsample,
+                "compressed": bool(compressed), "source": source}
+        try:
+            self.meta = _validated_meta(meta, self.root / META_FILE)
+        except DataError as error:
+            raise ValueError(f"invalid painter cache settings: {error.reason}") from error
+        meta_path = self.root / META_FILE
+        if meta_path.exists():
+            existing = read_meta(self.root)
+            keys = ("num_channels", "channel_names", "dtype", "downsample")
+            different = [k for k in keys if existing.get(k) != meta[k]]
+            if different:
+                raise DataError(f"the existing cache was written with other settings "
+                                f"({', '.join(f'{k}: {existing.get(k)!r} vs {meta[k]!r}' for k in different)})",
+                                path=meta_path)
+        else:
+            text = json.dumps(meta, indent=2).encode()
+            _atomic_write(meta_path, lambda stream: stream.write(text))
+
+    def path(self, scene_id: str) -> Path:
+        return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
+
+    def write(self, scene_id: str, probs: np.ndarray) -> Path:
+        """Store a (C, H, W) float probability map at native image resolution; returns the file."""
+        scene_id = scene_file_name(scene_id)
+        probs = np.asarray(probs)
+        channels = self.meta["num_channels"]
+        if probs.ndim != 3 or probs.shape[0] != channels or min(probs.shape) == 0:
+            raise ValueError(f"scene {scene_id}: probs must be (C={channels}, H, W), got shape {probs.shape}")
+        if not np.issubdtype(probs.dtype, np.floating):
+            raise ValueError(f"scene {scene_id}: probs must be floating point, got {probs.dtype}")
+        if not np.isfinite(probs).all():
+            raise ValueError(f"scene {scene_id}: probs has {int((~np.isfinite(probs)).sum())} NaN/infinite values")
+        tol = PROBABILITY_TOLERANCE
+        if probs.min() < -tol or probs.max() > 1 + tol:
+            raise ValueError(f"scene {scene_id}: probabilities must lie in [0, 1], "
+                             f"got [{probs.min()}, {probs.max()}]")
+        sums = probs.sum(0, dtype=np.float64)
+        if np.abs(sums - 1).max() > tol:
+            raise ValueError(f"scene {scene_id}: probabilities must sum to 1 over the {channels} channels "
+                             f"(softmax output), got sums in [{sums.min():.4f}, {sums.max():.4f}]")
+        image_hw = probs.shape[1:]
+        small = np.clip(downsample_probabilities(probs, stored_shape(image_hw, self.meta["downsample"])), 0, 1)
+        if self.meta["dtype"] == "uint8":
+            stored = np.rint(small * UINT8_SCALE).astype(np.uint8)
+        else:
+            stored = small.astype(np.float16)
+        arrays = {"probs": stored, "image_hw": np.asarray(image_hw, dtype=np.int64)}
+        save = np.savez_compressed if self.meta["compressed"] else np.savez
+        path = self.path(scene_id)
+        _atomic_write(path, lambda stream: save(stream, **arrays))
+        return path
+
+
+class PainterCache:
+    """Reads a painter cache and samples it at points' native pixels.
+
+    Args:
+        root: the cache folder.
+        num_channels: the channel count the configuration expects; a cache with another count
+            raises DataError (None accepts the cache's).
+    """
+
+    def __init__(self, root: str | Path, num_channels: int | None = None):
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise DataError("painter cache folder does not exist", path=self.root)
+        self.meta = read_meta(self.root)
+        if num_channels is not None and num_channels != self.meta["num_channels"]:
+            raise DataError(f"painter cache has {self.meta['num_channels']} channels but the configuration "
+                            f"expects {num_channels}", path=self.root / META_FILE)
+
+    @property
+    def num_channels(self) -> int:
+        return int(self.meta["num_channels"])
+
+    @property
+    def channel_names(self) -> list[str]:
+        return list(self.meta["channel_names"])
+
+    def path(self, scene_id: str) -> Path:
+        return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
+
+    def read_map(self, scene_id: str, image_hw: tuple[int, int]) -> np.ndarray:
+        """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size."""
+        scene_id = scene_file_name(scene_id)
+        path = self.path(scene_id)
+        if not path.is_file():
+            raise DataError("painter cache has no map for this scene (run the Painter stage for it)", scene_id, path)
+        corrupt = (ValueError, OSError, EOFError, zipfile.BadZipFile)
+        advice = "delete it and rerun the Painter stage"
+        try:
+            content = np.load(path, allow_pickle=False)
+        except corrupt as error:
+            raise DataError(f"painter cache file is corrupt ({type(error).__name__}: {error}); {advice}",
+                            scene_id, path) from error
+        if not isinstance(content, np.lib.npyio.NpzFile):
+            raise DataError(f"painter cache file is not an .npz archive; {advice}", scene_id, path)
+        with content:
+            missing = sorted({"probs", "image_hw"} - set(content.files))
+            if missing:
+                raise DataError(f"painter cache file lacks the array(s) {missing}; {advice}", scene_id, path)
+            try:
+                probs, stored_hw = content["probs"], content["image_hw"]
+            except corrupt as error:
+                raise DataError(f"painter cache file is corrupt ({type(error).__name__}: {error}); {advice}",
+                                scene_id, path) from error
+        channels, dtype = self.num_channels, self.meta["dtype"]
+        if probs.ndim != 3 or probs.shape[0] != channels:
+            raise DataError(f"map has shape {probs.shape}, expected ({channels}, h, w) as meta.json says",
+                            scene_id, path)
+        if probs.dtype != np.dtype(dtype):
+            raise DataError(f"map is {probs.dtype}, meta.json says {dtype}", scene_id, path)
+        if stored_hw.shape != (2,) or tuple(int(v) for v in stored_hw) != tuple(image_hw):
+            raise DataError(f"map was written for a {tuple(stored_hw.tolist())} (H, W) image but the scene's "
+                            f"image is {tuple(image_hw)}", scene_id, path)
+        if probs.shape[1:] != stored_shape(image_hw, self.meta["downsample"]):
+            raise DataError(f"map is {probs.shape[1:]} but a {tuple(image_hw)} image at downsample "
+                            f"{self.meta['downsample']} gives {stored_shape(image_hw, self.meta['downsample'])}",
+                            scene_id, path)
+        return probs
+
+    def sample(self, scene_id: str, pixels: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+        """(N, 2) 0-based native pixels (u, v) of a scene with a native (H, W) image -> (N, C) float32.
+
+        Bilinear in the stored map, dequantised to probabilities.
+        """
+        scene_id = scene_file_name(scene_id)
+        pixels = np.asarray(pixels, dtype=np.float64)
+        if pixels.ndim != 2 or pixels.shape[1] != 2:
+            raise ValueError(f"scene {scene_id}: pixels must be (N, 2) (u, v), got shape {pixels.shape}")
+        if not np.isfinite(pixels).all():
+            raise ValueError(f"scene {scene_id}: pixels contain NaN or infinite values")
+        height, width = (int(v) for v in image_hw)
+        # Column by column: numpy's axis-0 reduction of an (N, 2) array is ten times slower.
+        u, v = pixels[:, 0], pixels[:, 1]
+        if len(pixels) and (u.min() < -PIXEL_TOLERANCE or v.min() < -PIXEL_TOLERANCE
+                            or u.max() > width - 1 + PIXEL_TOLERANCE or v.max() > height - 1 + PIXEL_TOLERANCE):
+            raise ValueError(f"scene {scene_id}: pixels lie outside the {width}x{height} (WxH) image "
+                             f"(u in [{u.min():.1f}, {u.max():.1f}], v in [{v.min():.1f}, {v.max():.1f}])")
+        probs = self.read_map(scene_id, (height, width))
+        values = bilinear_sample(probs, pixels, (height, width))
+        if self.meta["dtype"] == "uint8":
+            values *= np.float32(1.0 / UINT8_SCALE)
+        return values
+
+
+def bilinear_sample(maps: np.ndarray, pixels: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    """Sample (C, h, w) maps covering an (H, W) image at (N, 2) native pixels -> (N, C) float32.
+
+    Map coordinates follow the pixel-centre convention ``x = (u + 0.5) w / W - 0.5``; beyond the
+    outermost cell centres the edge value holds (cv2's BORDER_REPLICATE). This is exactly
+    ``grid_sample(align_corners=False, padding_mode="border")`` at the normalised coordinate
+    ``2 (u + 0.5) / W - 1`` (3x faster than gathering the four corners in numpy).
+    """
+    height, width = image_hw
+    grid = (np.asarray(pixels, dtype=np.float64) + 0.5) * np.array([2.0 / width, 2.0 / height]) - 1.0
+    values = torch.nn.functional.grid_sample(
+        torch.from_numpy(maps).float()[None], torch.from_numpy(grid.astype(np.float32)).view(1, 1, -1, 2),
+        mode="bilinear", padding_mode="border", align_corners=False)  # (1, C, 1, N)
+    return values[0, :, 0].T.contiguous().numpy()
