@@ -32,6 +32,7 @@ from .calibration import (
     depth_to_pixel,
     pixel_to_camera,
     pixel_to_depth,
+    projection_matrix,
 )
 
 __all__ = [
@@ -39,5 +40,18 @@ __all__ = [
     "boxes_to_axis_aligned", "enlarge_boxes", "flip_boxes_x", "from_box_frame", "geometric_features",
     "limit_period", "points_in_boxes", "rotate_boxes_z", "rotation_z", "scale_boxes", "to_box_frame",
     "Calibration", "CalibrationError", "camera_to_depth", "camera_to_pixel", "depth_to_camera",
-    "depth_to_pixel", "pixel_to_camera", "pixel_to_depth",
+    "depth_to_pixel", "pixel_to_camera", "pixel_to_depth", "projection_matrix",
+]
+from .iou import (
+    axis_aligned_iou,
+    axis_aligned_iou_aligned,
+    bev_intersection_area,
+    box3d_iou,
+    box3d_iou_aligned,
+)
+from .nms import NMS_IOU_THRESHOLD, batched_nms_3d, nms_3d, per_class_proposals
+
+__all__ += [
+    "axis_aligned_iou", "axis_aligned_iou_aligned", "bev_intersection_area", "box3d_iou",
+    "box3d_iou_aligned", "NMS_IOU_THRESHOLD", "batched_nms_3d", "nms_3d", "per_class_proposals",
 ]

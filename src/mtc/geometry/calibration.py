@@ -65,10 +65,27 @@ def pixel_to_camera(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor) -> t
     return rays * depth[..., None]
 
 
+# camera = DEPTH_TO_CAMERA_AXES @ tilted: (x, y, z) -> (x, -z, y).
+_DEPTH_TO_CAMERA_AXES = ((1.0, 0.0, 0.0), (0.0, 0.0, -1.0), (0.0, 1.0, 0.0))
+
+
+@accepts_numpy
+def projection_matrix(Rtilt: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """(..., 3, 3) matrix P with ``[u w, v w, w] = P @ upright point`` (1-based u, v; w = camera depth)."""
+    axes = torch.tensor(_DEPTH_TO_CAMERA_AXES, dtype=Rtilt.dtype, device=Rtilt.device)
+    return K @ axes @ torch.linalg.inv(Rtilt)
+
+
 @accepts_numpy
 def depth_to_pixel(points: torch.Tensor, Rtilt: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(..., N, 3+) upright depth points -> (0-based pixels (..., N, 2), depth (..., N))."""
-    return camera_to_pixel(depth_to_camera(points, Rtilt), K)
+    """(..., N, 3+) upright depth points -> (0-based pixels (..., N, 2), depth (..., N)).
+
+    One 3x3 product per point (:func:`projection_matrix`), the same as
+    ``camera_to_pixel(depth_to_camera(points))`` but an order of magnitude faster on a 250k cloud.
+    """
+    homogeneous = points[..., :3] @ projection_matrix(Rtilt, K).transpose(-1, -2)
+    depth = homogeneous[..., 2]
+    return homogeneous[..., :2] / depth[..., None] - MATLAB_PIXEL_OFFSET, depth
 
 
 @accepts_numpy
@@ -127,6 +144,7 @@ class Calibration:
         return f"{fmt(self.Rtilt)}\n{fmt(self.K)}\n"
 
     def depth_to_pixel(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """float64 numpy; float32 points are projected in float64 too (sub-pixel exactness)."""
         return depth_to_pixel(np.asarray(points, dtype=np.float64), self.Rtilt, self.K)
 
     def pixel_to_depth(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
