@@ -1,4 +1,4 @@
-"""The one geometry module of mtc: boxes, calibration/projection and (rotated) IoU.
+"""The one geometry module of mtc: boxes, calibration/projection, (rotated) IoU and NMS.
 
 Data loading, 3D-to-2D fusion, refinement and evaluation all import from here, so a convention
 is defined exactly once. See :mod:`mtc.geometry.boxes` for the box convention and
@@ -34,6 +34,8 @@ from .calibration import (
     pixel_to_depth,
     projection_matrix,
 )
+from .iou import axis_aligned_iou, axis_aligned_iou_aligned, bev_intersection_area, box3d_iou, box3d_iou_aligned
+from .nms import NMS_IOU_THRESHOLD, batched_nms_3d, nms_3d, per_class_proposals
 
 __all__ = [
     "BOX_DIM", "BOX_EDGES", "GEOMETRIC_FEATURE_DIM", "accepts_numpy", "box_corners",
@@ -41,17 +43,6 @@ __all__ = [
     "limit_period", "points_in_boxes", "rotate_boxes_z", "rotation_z", "scale_boxes", "to_box_frame",
     "Calibration", "CalibrationError", "camera_to_depth", "camera_to_pixel", "depth_to_camera",
     "depth_to_pixel", "pixel_to_camera", "pixel_to_depth", "projection_matrix",
-]
-from .iou import (
-    axis_aligned_iou,
-    axis_aligned_iou_aligned,
-    bev_intersection_area,
-    box3d_iou,
-    box3d_iou_aligned,
-)
-from .nms import NMS_IOU_THRESHOLD, batched_nms_3d, nms_3d, per_class_proposals
-
-__all__ += [
-    "axis_aligned_iou", "axis_aligned_iou_aligned", "bev_intersection_area", "box3d_iou",
-    "box3d_iou_aligned", "NMS_IOU_THRESHOLD", "batched_nms_3d", "nms_3d", "per_class_proposals",
+    "axis_aligned_iou", "axis_aligned_iou_aligned", "bev_intersection_area", "box3d_iou", "box3d_iou_aligned",
+    "NMS_IOU_THRESHOLD", "batched_nms_3d", "nms_3d", "per_class_proposals",
 ]
