@@ -1,0 +1,1 @@
+# No logger (tests, quick checks).

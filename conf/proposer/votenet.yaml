@@ -1,0 +1,34 @@
+# VoteNet in its SUN RGB-D configuration (paper §3.2): the Proposer stage.
+_target_: mtc.models.proposer.Proposer
+network:
+  _target_: mtc.models.votenet.VoteNet
+  backbone:
+    _target_: mtc.models.pointnet2.PointNet2Backbone
+    input_feature_dim: 1          # height; the cascade adds the painted channels
+    num_points: [2048, 1024, 512, 256]
+    radii: [0.2, 0.4, 0.8, 1.2]
+    num_neighbours: [64, 32, 16, 16]
+    sa_mlps: [[64, 64, 128], [128, 128, 256], [128, 128, 256], [128, 128, 256]]
+    fp_mlps: [[256, 256], [256, 256]]
+  voting:
+    _target_: mtc.models.votenet.VotingModule
+    seed_feature_dim: 256
+    vote_factor: 1
+  proposal_head:
+    _target_: mtc.models.votenet.ProposalHead
+    num_proposals: 256
+    radius: 0.3
+    num_neighbours: 16
+    seed_feature_dim: 256
+loss:
+  _target_: mtc.models.votenet_loss.VoteNetLoss
+  near_threshold: 0.3
+  far_threshold: 0.6
+postprocess:
+  _target_: mtc.models.postprocess.ProposalPostprocess
+  nms_iou: 0.25
+  nms_mode: axis_aligned
+  per_class_nms: true
+  per_class_proposal: true
+  score_threshold: 0.05
+  min_points_in_box: 5

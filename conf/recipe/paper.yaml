@@ -1,0 +1,24 @@
+# @package _global_
+# The paper's training recipe (supplement): AdamW(0.9, 0.999), lr 5e-4, weight decay 0.01 for 3D and
+# 1e-4 for 2D parameters, x0.1 at epochs 160 and 210 of 240, batch 8, gradient-norm clipping at 10.
+recipe:
+  name: paper
+  optimizer:
+    _target_: torch.optim.AdamW
+    _partial_: true
+    lr: 5.0e-4
+    betas: [0.9, 0.999]
+  weight_decay:
+    3d: 0.01
+    2d: 1.0e-4
+  scheduler:
+    _target_: torch.optim.lr_scheduler.MultiStepLR
+    _partial_: true
+    milestones: [160, 210]
+    gamma: 0.1
+trainer:
+  max_epochs: 240
+  gradient_clip_val: 10
+  gradient_clip_algorithm: norm
+data:
+  batch_size: 8

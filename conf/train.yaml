@@ -1,0 +1,27 @@
+# mtc-train: compose one run from one choice per concern. Every group is a folder of conf/.
+#   mtc-train cascade=3d proposer=votenet_small trainer.max_steps=5
+#   mtc-train experiment=sunrgbd_paper_3d data.root=/data/sunrgbd_trainval
+# recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch).
+defaults:
+  - train_schema
+  - data: synthetic
+  - cascade: 3d
+  - proposer: votenet_small
+  - trainer: default
+  - logger: csv
+  - callbacks: default
+  - paths: default
+  - hydra: default
+  - recipe: synthetic_small
+  - experiment: null
+  - _self_
+
+task_name: train
+seed: 0
+# Resume: a checkpoint path, or "last" for the newest last.ckpt of this run's folder.
+ckpt_path: null
+# Evaluate the final model with the paper's protocol (K point-sampling seeds) after training.
+evaluate: true
+eval:
+  seeds: [0]
+  iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)

@@ -1,0 +1,17 @@
+"""``mtc-train``: compose the configuration (conf/train.yaml) and run :func:`mtc.engine.train.train`."""
+
+from __future__ import annotations
+
+import hydra
+from omegaconf import DictConfig
+
+
+@hydra.main(version_base="1.3", config_path="pkg://mtc.conf", config_name="train")
+def main(cfg: DictConfig) -> float | None:
+    from ..engine.train import train
+
+    return train(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+"""The DataModule of the synthetic data: generates the dataset on first use, then reads it like SUN RGB-D."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+from .datamodule import SUNRGBDDataModule
+
+SYNTHESIS_KEYS = {"train", "val", "seed", "height", "width", "workers"}
+
+
+class SyntheticDataModule(SUNRGBDDataModule):
+    """``SUNRGBDDataModule`` plus ``synthesize``: the ``mtc-data synth`` settings used when ``root``
+    holds no dataset yet (``train``, ``val``, ``seed``, ``height``, ``width``, ``workers``).
+
+    Generation happens in ``prepare_data`` -- once per machine, before any worker starts -- and is
+    atomic, so an interrupted first run leaves nothing half-written at ``root``.
+    """
+
+    def __init__(self, root: str | Path, synthesize: Mapping | None = None, **kwargs):
+        super().__init__(root, **kwargs)
+        settings = dict(synthesize or {})
+        unknown = set(settings) - SYNTHESIS_KEYS
+        if unknown:
+            raise ValueError(f"data.synthesize has unknown keys {sorted(unknown)} (known: {sorted(SYNTHESIS_KEYS)})")
+        self.synthesize = settings
+
+    def dataset_exists(self) -> bool:
+        return (Path(self.root) / "train_data_idx.txt").is_file()
+
+    def prepare_data(self) -> None:
+        if self.dataset_exists() or not self.synthesize:
+            return
+        from .synth import generate_dataset
+
+        s = self.synthesize
+        print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
+        generate_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
+                         height=s.get("height", 240), width=s.get("width", 320), num_workers=s.get("workers", 1))

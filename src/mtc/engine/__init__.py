@@ -1,0 +1,1 @@
+"""Assembling runs from configuration: build the model, train, evaluate, load checkpoints."""

@@ -1,0 +1,65 @@
+"""Loading checkpoints safely: ``torch.load(weights_only=True)`` and the configuration stored inside.
+
+A checkpoint from elsewhere cannot run code on load: only tensors and plain containers are read.
+The model is rebuilt from ``checkpoint["mtc_config"]`` -- the configuration it was trained with --
+never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+
+from .build import ConfigError, build_model
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file."""
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file does not exist")
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # pickle refuses unsafe content, zip/EOF errors for truncated files
+        raise CheckpointError(f"{path}: cannot read the checkpoint safely ({type(error).__name__}: {error})") from error
+    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
+        raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
+    if "mtc_config" not in checkpoint:
+        raise CheckpointError(f"{path}: has no stored mtc configuration; it was not written by mtc-train")
+    return checkpoint
+
+
+def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None) -> DictConfig:
+    cfg = OmegaConf.create(checkpoint["mtc_config"])
+    if overrides:
+        OmegaConf.set_struct(cfg, True)
+        for override in overrides:
+            if "=" not in override:
+                raise ConfigError(f"override {override!r} is not of the form key=value")
+            key = override.split("=", 1)[0].lstrip("+")
+            try:
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override.lstrip("+")]))
+            except (ConfigKeyError, OmegaConfBaseException) as error:
+                raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration "
+                                  f"has no key {key!r} or the value does not fit ({error.msg if hasattr(error, 'msg') else error})") from error
+        OmegaConf.set_struct(cfg, False)
+    return cfg
+
+
+def load_model(path: str | Path, overrides: list[str] | None = None):
+    """(model in eval mode with the checkpoint's weights, its configuration)."""
+    checkpoint = read_checkpoint(path)
+    cfg = config_from_checkpoint(checkpoint, overrides)
+    model = build_model(cfg)
+    missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit the configured model "
+                              f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
+    model.eval()
+    return model, cfg

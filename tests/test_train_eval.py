@@ -1,0 +1,160 @@
+"""The training and evaluation commands on the real configs, with tiny sizes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+
+TINY = [
+    "cascade=3d",
+    "proposer=votenet_small",
+    "logger=none",
+    "data.num_points=1024",
+    "data.batch_size=2",
+    "data.num_workers=0",
+    "data.synthesize.train=4",
+    "data.synthesize.val=2",
+    "data.synthesize.height=96",
+    "data.synthesize.width=128",
+    "data.augmentation.short_side_range=[88,104]",
+    "proposer.network.backbone.num_points=[128,64,32,16]",
+    "proposer.network.backbone.num_neighbours=[8,8,8,8]",
+    "proposer.network.proposal_head.num_proposals=16",
+    "trainer.max_epochs=2",
+    "trainer.accelerator=cpu",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+    "eval.seeds=[0,1]",
+]
+
+
+def compose_train(tmp_path: Path, overrides: list[str]):
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(tmp_path)
+        cfg.paths.output_dir = str(tmp_path / "run")
+        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
+        cfg.hydra.job.num = 0
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def test_every_experiment_and_group_composes(tmp_path):
+    conf = Path(__file__).resolve().parents[1] / "conf"
+    for experiment in sorted((conf / "experiment").glob("*.yaml")):
+        cfg = compose_train(tmp_path, [f"experiment={experiment.stem}"])
+        assert cfg.cascade.stages
+    for data in sorted((conf / "data").glob("*.yaml")):
+        assert compose_train(tmp_path, [f"data={data.stem}"]).data.num_points > 0
+    paper = compose_train(tmp_path, ["recipe=paper"])
+    assert paper.trainer.max_epochs == 240 and paper.trainer.gradient_clip_val == 10
+    assert paper.recipe.optimizer.lr == 5e-4 and list(paper.recipe.scheduler.milestones) == [160, 210]
+    assert paper.recipe.weight_decay["3d"] == 0.01 and paper.recipe.weight_decay["2d"] == 1e-4
+    assert paper.data.batch_size == 8
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    from mtc.engine.train import train
+
+    tmp_path = tmp_path_factory.mktemp("train")
+    cfg = compose_train(tmp_path, TINY)
+    mean_map = train(cfg)
+    return tmp_path, cfg, mean_map
+
+
+def test_train_synthesises_data_trains_and_reports(trained_run):
+    tmp_path, cfg, mean_map = trained_run
+    run = tmp_path / "run"
+    assert (tmp_path / "data" / "synthetic" / "sunrgbd_trainval" / "train_data_idx.txt").is_file()
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    metrics = json.loads((run / "evaluation" / "metrics.json").read_text())
+    assert metrics["seeds"] == [0, 1] and len(metrics["runs"]) == 2
+    assert metrics["mean"]["mAP"] == pytest.approx(mean_map)
+    assert 0.0 <= mean_map <= 1.0
+    assert "Bathtub" in (run / "evaluation" / "table.md").read_text()
+
+
+def test_checkpoint_is_weights_only_safe_and_stores_the_config(trained_run):
+    tmp_path, cfg, _ = trained_run
+    checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)
+    assert checkpoint["mtc_config"]["cascade"]["name"] == "3d"
+    assert checkpoint["mtc_config"]["proposer"]["network"]["proposal_head"]["num_proposals"] == 16
+    assert "hyper_parameters" not in checkpoint  # no pickled objects
+
+
+def test_mtc_eval_reproduces_the_training_figures(trained_run):
+    from mtc.cli.eval import main
+
+    tmp_path, cfg, _ = trained_run
+    out = tmp_path / "eval"
+    assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
+                 "eval.device=cpu"]) == 0
+    again = json.loads((out / "metrics.json").read_text())
+    before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
+    assert again["runs"] == before["runs"]
+
+
+def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
+    from mtc.cli.eval import main
+
+    run, _, _ = trained_run
+    assert main([str(tmp_path / "missing.ckpt")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    broken = tmp_path / "broken.ckpt"
+    broken.write_bytes(b"not a checkpoint")
+    assert main([str(broken)]) == 2
+    assert "cannot read the checkpoint safely" in capsys.readouterr().err
+    assert main([str(run / "run" / "checkpoints" / "last.ckpt"), "proposer.no_such_key=1"]) == 2
+    assert "no_such_key" in capsys.readouterr().err
+
+
+def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, HYDRA_FULL_ERROR="0")
+    return subprocess.run([sys.executable, "-m", "mtc.cli.train", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_bad_overrides_fail_with_hydras_message(tmp_path):
+    unknown = _cli(["cascade=nope", "hydra.run.dir=" + str(tmp_path / "r")], tmp_path)
+    assert unknown.returncode != 0
+    assert "Could not find 'cascade/nope'" in unknown.stderr
+    wrong_type = _cli(["trainer.max_epochs=ten", "evaluate=false", "hydra.run.dir=" + str(tmp_path / "r")], tmp_path)
+    assert wrong_type.returncode != 0
+    assert "max_epochs" in wrong_type.stderr
+
+
+def test_configs_are_found_from_any_directory(tmp_path):
+    result = _cli(["--cfg", "job", "cascade=3d"], tmp_path)
+    assert result.returncode == 0, result.stderr
+    assert "stages:" in result.stdout and "proposer" in result.stdout
+
+
+def test_configs_ship_in_a_non_editable_install(tmp_path):
+    """Build the wheel, install it alone into a folder, and compose from there (not from the checkout)."""
+    repo = Path(__file__).resolve().parents[1]
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q",
+                            "-w", str(tmp_path / "wheel"), str(repo)], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stderr
+    wheel = next((tmp_path / "wheel").glob("mtc-*.whl"))
+    target = tmp_path / "site"
+    install = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target", str(target),
+                              str(wheel)], capture_output=True, text=True, timeout=300)
+    assert install.returncode == 0, install.stderr
+    env = dict(os.environ, PYTHONPATH=str(target))
+    result = subprocess.run([sys.executable, "-c", "import mtc, sys; print(mtc.__file__); "
+                             "from mtc.cli.train import main; sys.argv = ['mtc-train', '--cfg', 'job']; main()"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert str(target) in result.stdout.splitlines()[0]
+    assert "votenet" in result.stdout.lower() or "VoteNet" in result.stdout

@@ -1,0 +1,150 @@
+import math
+
+import pytest
+import torch
+
+from mtc.data.classes import MEAN_SIZES
+from mtc.models.box_coder import BoxCoder
+from mtc.models.pointnet2 import PointNet2Backbone
+from mtc.models.votenet import ProposalHead, VoteNet, VotingModule
+from mtc.models.votenet_loss import VoteNetLoss
+
+
+def tiny_votenet(input_feature_dim: int = 1) -> VoteNet:
+    backbone = PointNet2Backbone(input_feature_dim=input_feature_dim, num_points=(256, 128, 64, 32),
+                                 radii=(0.3, 0.6, 1.2, 1.8), num_neighbours=(16, 16, 8, 8),
+                                 sa_mlps=((16, 32), (32, 64), (32, 64), (32, 64)), fp_mlps=((64,), (64,)))
+    return VoteNet(backbone, VotingModule(64), ProposalHead(num_proposals=32, seed_feature_dim=64))
+
+
+def room_with_boxes(generator: torch.Generator, batch: int = 2, points: int = 1024):
+    """Points sampled on the surfaces of two boxes plus a floor, and those boxes as GT."""
+    gt = torch.tensor([[[0.0, 2.0, -0.5, 1.0, 0.6, 0.8, 0.4], [1.5, 3.0, -0.4, 0.5, 0.5, 1.0, -1.0]]]).repeat(batch, 1, 1)
+    labels = torch.tensor([[1, 3]]).repeat(batch, 1)
+    from mtc.geometry import from_box_frame
+
+    clouds = []
+    for b in range(batch):
+        parts = []
+        for box in gt[b]:
+            local = (torch.rand(points // 3, 3, generator=generator) - 0.5) * box[3:6]
+            parts.append(from_box_frame(local[None], box[None])[0])
+        floor = torch.rand(points - 2 * (points // 3), 3, generator=generator) * torch.tensor([5.0, 5.0, 0.0]) + \
+            torch.tensor([-2.5, 0.5, -0.9])
+        cloud = torch.cat(parts + [floor])
+        height = cloud[:, 2:3] - cloud[:, 2].quantile(0.01)
+        clouds.append(torch.cat([cloud, height], 1))
+    return torch.stack(clouds), gt, labels, labels >= 0
+
+
+@pytest.mark.parametrize("yaw", [-3.1, -1.0, 0.0, 0.2617, 1.5, 3.14])
+def test_heading_round_trip(yaw):
+    coder = BoxCoder()
+    value = torch.tensor([yaw], dtype=torch.float64)
+    bin_class, residual = coder.encode_heading(value)
+    assert 0 <= int(bin_class) < 12 and abs(float(residual)) <= math.pi / 12 + 1e-9
+    assert float(coder.decode_heading(bin_class, residual)) == pytest.approx(yaw, abs=1e-9)
+
+
+def test_size_round_trip():
+    coder = BoxCoder()
+    sizes = torch.tensor([[2.0, 1.5, 1.0], [0.5, 0.5, 0.8]])
+    classes = torch.tensor([0, 3])
+    residual = coder.encode_size(sizes, classes)
+    torch.testing.assert_close(residual[0], sizes[0] - torch.tensor(MEAN_SIZES[0], dtype=torch.float32))
+    torch.testing.assert_close(coder.decode_size(classes, residual), sizes)
+
+
+def test_forward_shapes_and_painted_channels():
+    torch.manual_seed(0)
+    net = tiny_votenet(input_feature_dim=1 + 11)
+    points = torch.randn(2, 512, 3 + 1 + 11)
+    out = net(points)
+    assert out["boxes"].shape == (2, 32, 7)
+    assert out["class_probs"].shape == (2, 32, 10)
+    torch.testing.assert_close(out["class_probs"].sum(-1), torch.ones(2, 32))
+    assert out["objectness"].shape == (2, 32) and ((out["objectness"] >= 0) & (out["objectness"] <= 1)).all()
+    assert (out["boxes"][..., 3:6] > 0).all()
+    assert out["seed_indices"].shape == (2, 128) and out["seed_indices"].max() < 512
+    # Seeds are input points: their indices give back their coordinates.
+    torch.testing.assert_close(torch.gather(points[..., :3], 1, out["seed_indices"][..., None].expand(-1, -1, 3)),
+                               out["seed_xyz"])
+    with pytest.raises(ValueError, match="expects 3 \\+ 12"):
+        net(torch.randn(2, 512, 4))
+
+
+def test_boxes_are_differentiable_in_the_network_parameters():
+    torch.manual_seed(1)
+    net = tiny_votenet()
+    out = net(torch.randn(1, 512, 4))
+    out["boxes"].sum().backward()
+    head_weight = net.proposal_head.layers[-1].weight
+    assert head_weight.grad is not None and head_weight.grad.abs().sum() > 0
+
+
+def test_loss_targets_on_a_perfect_prediction_are_zero():
+    """Votes exactly at the centres and proposals exactly on the GT give (near-)zero regression terms."""
+    loss = VoteNetLoss()
+    coder = loss.box_coder
+    gt = torch.tensor([[[0.0, 2.0, -0.5, 1.0, 0.6, 0.8, 0.4]]])
+    labels = torch.tensor([[1]])
+    valid = labels >= 0
+    seeds = torch.tensor([[[0.1, 2.0, -0.5], [5.0, 5.0, 5.0]]])
+    votes = torch.tensor([[[0.0, 2.0, -0.5], [5.0, 5.0, 5.0]]])
+    bin_class, residual = coder.encode_heading(gt[..., 6])
+    heading_logits = torch.full((1, 1, 12), -20.0)
+    heading_logits[0, 0, bin_class] = 20.0
+    heading_normalised = torch.zeros(1, 1, 12)
+    heading_normalised[0, 0, bin_class] = residual / (math.pi / 12)
+    size_logits = torch.full((1, 1, 10), -20.0)
+    size_logits[0, 0, 1] = 20.0
+    size_normalised = torch.zeros(1, 1, 10, 3)
+    size_normalised[0, 0, 1] = coder.encode_size(gt[0, 0, 3:6], torch.tensor(1)) / coder.mean_sizes[1]
+    class_logits = torch.full((1, 1, 10), -20.0)
+    class_logits[0, 0, 1] = 20.0
+    prediction = {
+        "seed_xyz": seeds, "vote_xyz": votes, "aggregated_xyz": gt[..., :3].clone(),
+        "objectness_logits": torch.tensor([[[-20.0, 20.0]]]), "centre": gt[..., :3].clone(),
+        "heading_logits": heading_logits, "heading_residuals_normalised": heading_normalised,
+        "size_logits": size_logits, "size_residuals_normalised": size_normalised, "class_logits": class_logits,
+    }
+    out = loss(prediction, gt, labels, valid)
+    for key in ("vote", "objectness", "centre", "heading_cls", "heading_res", "size_cls", "size_res", "semantic"):
+        assert float(out[key]) < 1e-5, key
+    # A wrong class is charged.
+    prediction["class_logits"] = -class_logits
+    assert float(loss(prediction, gt, labels, valid)["semantic"]) > 10
+
+
+def test_scenes_without_gt_and_padding_do_not_break_the_loss():
+    torch.manual_seed(2)
+    net = tiny_votenet()
+    generator = torch.Generator().manual_seed(0)
+    points, gt, labels, valid = room_with_boxes(generator, batch=2, points=512)
+    valid[1] = False
+    labels[1] = -1
+    out = VoteNetLoss()(net(points), gt, labels, valid)
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
+
+
+def test_training_steps_lower_the_loss():
+    """The vote loss is the term every seed contributes to, so it falls steadily from the first steps
+    (the box terms only count positive proposals and jump while there are few)."""
+    torch.manual_seed(3)
+    generator = torch.Generator().manual_seed(3)
+    net = tiny_votenet()
+    loss_fn = VoteNetLoss()
+    points, gt, labels, valid = room_with_boxes(generator, batch=4, points=1024)
+    optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    votes, objectness = [], []
+    for _ in range(20):
+        optimizer.zero_grad()
+        out = loss_fn(net(points), gt, labels, valid)
+        out["loss"].backward()
+        optimizer.step()
+        votes.append(float(out["vote"].detach()))
+        objectness.append(float(out["objectness"].detach()))
+    assert sum(votes[-3:]) / 3 < 0.75 * sum(votes[:3]) / 3, votes
+    assert sum(objectness[-3:]) / 3 < 0.75 * sum(objectness[:3]) / 3, objectness
