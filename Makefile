@@ -2,12 +2,13 @@
 PYTHON ?= python3
 STAMP := .make/install.stamp
 SYNTH_ROOT ?= data/synthetic/sunrgbd_trainval
-OUTPUT ?= outputs/make_train
+OUTPUT ?= outputs/data_preview
 
-.PHONY: install train test test-slow test-all bench data clean help
+.PHONY: install train data test test-slow test-all bench clean help
 
 help:
-	@echo "make train      the main job (synthetic data on first use, then the best pipeline that exists)"
+	@echo "make train      the main job: mtc-train on synthetic data (generated on first use), then the evaluation table"
+	@echo "make data       synthesise + cache + check the synthetic data, write previews"
 	@echo "make test       the test suite (under 10 minutes on a 2-core CPU)"
 	@echo "make test-slow  the slow tests only"
 	@echo "make bench      benchmarks that print figures"
@@ -33,16 +34,19 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m pip install -q -e ".[dev]"
 	@mkdir -p $(dir $@) && touch $@
 
-# Until the cascade lands, the main job is the data pipeline end to end: synthesise on first use,
-# cache, validate every scene, and write previews to look at.
-train: data
+# The main job: mtc-train with the default configuration (conf/train.yaml) -- synthetic data generated
+# on first use, VoteNet trained with the CPU-sized recipe, then the evaluation table. Extra Hydra
+# overrides go in ARGS, e.g. `make train ARGS="trainer.max_epochs=5"`.
+train: install
+	mtc-train $(ARGS)
+
+# Look at the data: synthesise (once), cache, validate every scene, write previews.
+data: install
+	@test -f $(SYNTH_ROOT)/train_data_idx.txt || mtc-data synth $(SYNTH_ROOT) --train 200 --val 50 --seed 0
 	mtc-data cache $(SYNTH_ROOT)
 	mtc-data check $(SYNTH_ROOT)
 	@for id in 1 2 3; do mtc-data preview $(SYNTH_ROOT) $$id --out $(OUTPUT)/preview_$$id.png || exit 1; done
 	@echo "previews in $(OUTPUT)/"
-
-data: install
-	@test -f $(SYNTH_ROOT)/train_data_idx.txt || mtc-data synth $(SYNTH_ROOT) --train 200 --val 50 --seed 0
 
 test: install
 	$(PYTHON) -m pytest -q

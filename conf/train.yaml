@@ -23,5 +23,5 @@ ckpt_path: null
 # Evaluate the final model with the paper's protocol (K point-sampling seeds) after training.
 evaluate: true
 eval:
-  seeds: [0]
+  seeds: [0, 1, 2]
   iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)

@@ -377,3 +377,27 @@ def test_lightning_sets_the_epoch_of_the_training_randomness(sunrgbd_mini: Path,
         by_scene.setdefault(scene_id, []).append(points)
     for scene_points in by_scene.values():
         assert not torch.equal(scene_points[0], scene_points[1])
+
+
+def test_samples_are_identical_with_and_without_the_scene_cache(tmp_path, sunrgbd_mini):
+    """The cache only saves time: a dataset over cached scenes yields bit-identical samples."""
+    import shutil
+
+    from mtc.data.dataset import SUNRGBDDataset
+    from mtc.data.tools import cache_dataset
+
+    root = tmp_path / "mini"
+    shutil.copytree(sunrgbd_mini, root)
+    for path in [root, *root.rglob("*")]:
+        path.chmod(0o755 if path.is_dir() else 0o644)
+    kwargs = dict(split="train", num_points=2048, train=True,
+                  augmentation={"short_side_range": [480, 600]}, seed=3)
+    before = SUNRGBDDataset(root, **kwargs)[0]
+    assert cache_dataset(root, workers=1) == 0
+    after = SUNRGBDDataset(root, **kwargs)[0]
+    assert before.keys() == after.keys()
+    for key, value in before.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, after[key]), key
+        else:
+            assert value == after[key], key

@@ -159,3 +159,43 @@ def test_check_reports_every_bad_file(writable_mini, capsys):
     assert "2 good, 2 bad" in out
     assert "scene 000001" in out and "image/000001.jpg" in out
     assert "scene 000004" in out and "calib/000004.txt" in out
+
+
+def test_cached_2d_maps_equal_computed_ones_and_follow_the_labels(writable_mini):
+    reader = SUNRGBDReader(writable_mini)
+    computed = reader.read_scene("000003", with_maps=True)
+    assert computed.pixels is not None  # nothing cached yet: the full projection ran
+    assert cache_dataset(writable_mini, workers=1) == 0
+    cached = reader.read_scene("000003", with_maps=True)
+    assert cached.pixels is None  # served from the cache, projection skipped
+    np.testing.assert_array_equal(cached.seg_gt, computed.seg_gt)
+    np.testing.assert_array_equal(cached.depth_image, computed.depth_image)
+    # Editing the labels invalidates the cached mask: the reader recomputes it.
+    label = writable_mini / "label" / "000003.txt"
+    label.write_text("\n".join(label.read_text().splitlines()[:1]) + "\n")
+    edited = reader.read_scene("000003", with_maps=True)
+    assert edited.pixels is not None
+    assert (edited.seg_gt != cached.seg_gt).any()
+    # A cache run brings it up to date again.
+    assert cache_dataset(writable_mini, workers=1) == 0
+    np.testing.assert_array_equal(reader.read_scene("000003", with_maps=True).seg_gt, edited.seg_gt)
+
+
+def test_corrupt_cached_maps_are_named(writable_mini):
+    assert cache_dataset(writable_mini, workers=1) == 0
+    reader = SUNRGBDReader(writable_mini)
+    reader.cache.maps_path("000002", "v2").write_bytes(b"PK broken zip")
+    _expect_maps = pytest.raises(DataError, match="cached 2D maps are corrupt")
+    with _expect_maps as info:
+        reader.read_scene("000002", with_maps=True)
+    assert "maps_v2/000002.npz" in str(info.value) and "scene 000002" in str(info.value)
+
+
+def test_image_size_is_checked_with_cached_maps_too(writable_mini):
+    import cv2
+
+    assert cache_dataset(writable_mini, workers=1) == 0
+    path = writable_mini / "image" / "000001.jpg"
+    cv2.imwrite(str(path), cv2.resize(cv2.imread(str(path)), (365, 265)))
+    with pytest.raises(DataError, match="rerun `mtc-data cache`|image size disagrees"):
+        SUNRGBDReader(writable_mini).read_scene("000001", with_maps=True)

@@ -55,7 +55,6 @@ from ..geometry import depth_to_pixel
 from . import batch as keys
 from .collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB
 from .painter_cache import PainterCache
-from .seg_gt import rasterize_depth, seg_gt_from_boxes
 from .sunrgbd import Scene, SUNRGBDReader, scene_file_name
 from .transforms import (
     DEFAULT_MAX_DEPTH,
@@ -211,13 +210,10 @@ class SUNRGBDDataset(Dataset):
             raise IndexError(f"index {index} out of range for {len(self.scene_ids)} scenes")
         watch = _Stopwatch(timings)
         scene_id = self.scene_ids[index]
-        with watch("read scene"):
-            scene = self.reader.read_scene(scene_id)
+        with watch("read scene + 2D maps"):
+            scene = self.reader.read_scene(scene_id, with_maps=True)
         height, width = scene.height, scene.width
-        with watch("GT mask"):
-            seg_gt = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels, height, width)
-        with watch("depth image"):
-            depth_image = rasterize_depth(scene.pixels, scene.depth, height, width)
+        seg_gt, depth_image = scene.seg_gt, scene.depth_image
 
         with watch("sampling"):
             indices = sample_point_indices(len(scene.points), self.num_points,

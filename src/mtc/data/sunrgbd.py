@@ -34,9 +34,10 @@ import cv2
 import numpy as np
 
 from ..geometry import Calibration, CalibrationError
-from .cache import PointCache
+from .cache import PointCache, label_digest
 from .classes import CLASS_TO_INDEX
 from .errors import DataError
+from .seg_gt import rasterize_depth, seg_gt_from_boxes
 
 LABEL_FIELDS = 13
 SPLITS = ("train", "val")
@@ -44,6 +45,8 @@ LABEL_DIRS = {"v2": "label", "v1": "label_v1"}
 # How far (pixels) a projected depth point may fall outside the image before the image and the
 # calibration are declared inconsistent: a correct point lands within 0.01 px of a pixel centre.
 PROJECTION_TOLERANCE_PX = 0.5
+# With cached 2D maps, every this-many-th point is projected to check the image against the calibration.
+CACHED_CHECK_STRIDE = 16
 
 
 @dataclass
@@ -51,7 +54,9 @@ class Scene:
     """One scene as read from disk, before sampling or augmentation.
 
     ``pixels`` are the integer (u, v) pixels the depth points were measured at and ``depth`` their
-    camera depth; both come from projecting ``points`` with ``calib``.
+    camera depth; both come from projecting ``points`` with ``calib``. ``seg_gt`` (the 2D GT of
+    :mod:`mtc.data.seg_gt`) and ``depth_image`` are filled when asked for (``with_maps=True``);
+    when they come from the cache the full projection is skipped and ``pixels``/``depth`` are None.
     """
 
     scene_id: str
@@ -61,10 +66,12 @@ class Scene:
     boxes: np.ndarray            # (M, 7) float32, the project's box convention
     labels: np.ndarray           # (M,) int64 indices into CLASS_NAMES
     boxes_2d: np.ndarray         # (M, 4) float32 [xmin, ymin, xmax, ymax], 0-based pixels
-    pixels: np.ndarray           # (N, 2) int32 (u, v)
-    depth: np.ndarray            # (N,) float32 camera depth (metres)
+    pixels: np.ndarray | None    # (N, 2) int32 (u, v)
+    depth: np.ndarray | None     # (N,) float32 camera depth (metres)
     dropped_zero_size: int = 0
     skipped_names: dict[str, int] = field(default_factory=dict)
+    seg_gt: np.ndarray | None = None       # (H, W) uint8
+    depth_image: np.ndarray | None = None  # (H, W) float32 metres, 0 where no depth
 
     @property
     def height(self) -> int:
@@ -82,6 +89,7 @@ class Labels:
     boxes_2d: np.ndarray
     dropped_zero_size: int
     skipped_names: dict[str, int]
+    digest: str = ""  # SHA-1 of the label file: the key of the cached 2D maps
 
 
 def scene_file_name(scene_id: str | int) -> str:
@@ -238,24 +246,46 @@ class SUNRGBDReader:
     def read_labels(self, scene_id: str) -> Labels:
         path = self.label_path(scene_id)
         try:
-            text = path.read_text()
+            raw = path.read_bytes()
+            text = raw.decode()
         except FileNotFoundError as error:
             raise DataError("label file is missing", scene_id, path) from error
         except (OSError, UnicodeDecodeError) as error:
             raise DataError(f"cannot read label file ({error})", scene_id, path) from error
-        return parse_label_lines(text, scene_id, path)
+        labels = parse_label_lines(text, scene_id, path)
+        labels.digest = label_digest(raw)
+        return labels
 
-    def read_scene(self, scene_id: str) -> Scene:
+    def read_scene(self, scene_id: str, *, with_maps: bool = False) -> Scene:
+        """The scene; with ``with_maps`` also its 2D GT mask and depth image (cached ones when valid)."""
         scene_id = scene_file_name(scene_id)
         image = self.read_image(scene_id)
         points = self.read_points(scene_id)
         calib = self.read_calib(scene_id)
         labels = self.read_labels(scene_id)
-        pixels, depth = project_to_image(points, calib, image.shape[0], image.shape[1], scene_id,
-                                         self.image_path(scene_id))
+        height, width = image.shape[:2]
+        image_path = self.image_path(scene_id)
+        cached = (self.cache.load_maps(scene_id, self.label_version, labels.digest)
+                  if with_maps and self.use_cache else None)
+        seg_gt = depth_image = pixels = depth = None
+        if cached is not None:
+            seg_gt, depth_image = cached
+            if seg_gt.shape != (height, width):
+                raise DataError(f"cached 2D maps are {seg_gt.shape[1]}x{seg_gt.shape[0]} but the image is "
+                                f"{width}x{height}: rerun `mtc-data cache`", scene_id,
+                                self.cache.maps_path(scene_id, self.label_version))
+            # The cache saves the full projection; a strided subset still proves that image,
+            # calibration and points belong together.
+            project_to_image(points[::CACHED_CHECK_STRIDE], calib, height, width, scene_id, image_path)
+        else:
+            pixels, depth = project_to_image(points, calib, height, width, scene_id, image_path)
+            if with_maps:
+                seg_gt = seg_gt_from_boxes(points, pixels, labels.boxes, labels.labels, height, width)
+                depth_image = rasterize_depth(pixels, depth, height, width)
         return Scene(scene_id=scene_id, image=image, points=points, calib=calib, boxes=labels.boxes,
                      labels=labels.labels, boxes_2d=labels.boxes_2d, pixels=pixels, depth=depth,
-                     dropped_zero_size=labels.dropped_zero_size, skipped_names=labels.skipped_names)
+                     dropped_zero_size=labels.dropped_zero_size, skipped_names=labels.skipped_names,
+                     seg_gt=seg_gt, depth_image=depth_image)
 
 
 def project_to_image(points: np.ndarray, calib: Calibration, height: int, width: int,

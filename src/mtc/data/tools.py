@@ -44,20 +44,27 @@ class _CacheJob:
     force: bool
 
     def __call__(self, scene_id: str) -> tuple[str, str | None, bool]:
-        reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir)
-        if not self.force and reader.cache.path(scene_id).is_file():
-            return scene_id, None, False
+        """(scene, error or None, whether anything was written)."""
+        # --force recomputes from the source files, so the reader must not read the cache back.
+        reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=not self.force)
+        wrote = False
         try:
-            points = load_mat_points(reader.depth_path(scene_id), scene_id)
+            if self.force or not reader.cache.path(scene_id).is_file():
+                reader.cache.save(scene_id, load_mat_points(reader.depth_path(scene_id), scene_id))
+                wrote = True
+            digest = reader.read_labels(scene_id).digest
+            if self.force or reader.cache.load_maps(scene_id, self.label_version, digest) is None:
+                scene = reader.read_scene(scene_id, with_maps=True)  # computed: no valid maps cached
+                reader.cache.save_maps(scene_id, self.label_version, digest, scene.seg_gt, scene.depth_image)
+                wrote = True
         except DataError as error:
-            return scene_id, str(error), False
-        reader.cache.save(scene_id, points)
-        return scene_id, None, True
+            return scene_id, str(error), wrote
+        return scene_id, None, wrote
 
 
 def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str = "v2",
                   workers: int | None = None, force: bool = False) -> int:
-    """Write the .npy point cache of every scene of both splits; 1 if any scene failed."""
+    """Write the point cache and the 2D maps of every scene of both splits; 1 if any scene failed."""
     console = Console(stderr=False)
     reader = SUNRGBDReader(root, label_version, cache_dir)
     ids, _ = _all_scene_ids(reader)
@@ -65,7 +72,7 @@ def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     results = _map(job, ids, _workers(workers, len(ids)))
     written = sum(1 for _, error, wrote in results if wrote)
     failures = [error for _, error, _ in results if error]
-    console.print(f"point cache {reader.cache.root}: {written} written, "
+    console.print(f"scene cache {reader.cache.root} (labels {label_version}): {written} written, "
                   f"{len(ids) - written - len(failures)} already cached, {len(failures)} failed")
     for error in failures:
         console.print(f"[red]bad[/red] {error}", highlight=False)
