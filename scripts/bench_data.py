@@ -26,6 +26,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from mtc.data.cache import PointCache
+from mtc.data.tools import cache_dataset
 from mtc.data.classes import SEG_CLASS_NAMES
 from mtc.data.collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB, collate_scenes
 from mtc.data.dataset import EpochSampler, SUNRGBDDataset
@@ -221,11 +222,20 @@ def main() -> None:
                                  point_cache_dir=scratch / "points", painter_cache_dir=painter_dir)
         print(f"torch threads {torch.get_num_threads()}, cv2 threads {cv2.getNumThreads()}, "
               f"scene {dataset.scene_ids[0]}: {len(reader.read_points(dataset.scene_ids[0]))} points")
+        print("\n== points cached, 2D GT mask and depth image computed per sample (baseline)")
         bench_stages(dataset, reader, args.repeats)
+        # The full scene cache of `mtc-data cache`: points plus each scene's 2D GT mask and depth image.
+        full = scratch / "full"
+        cache_dataset(args.root, cache_dir=full, workers=1)
+        full_reader = SUNRGBDReader(args.root, cache_dir=full)
+        cached = SUNRGBDDataset(args.root, scene_ids=scene_ids, num_points=args.num_points, train=True,
+                                point_cache_dir=full, painter_cache_dir=painter_dir)
+        print("\n== the full scene cache (mtc-data cache): points + 2D maps")
+        bench_stages(cached, full_reader, args.repeats)
         bench_baselines(dataset, args.repeats)
         repeated = [scene_ids[i % len(scene_ids)] for i in range(args.loader_scenes)]
         loader_dataset = SUNRGBDDataset(args.root, scene_ids=repeated, num_points=args.num_points, train=True,
-                                        point_cache_dir=scratch / "points", painter_cache_dir=painter_dir)
+                                        point_cache_dir=full, painter_cache_dir=painter_dir)
         bench_loader(loader_dataset, batch_size=8)
 
 
