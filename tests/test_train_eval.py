@@ -153,6 +153,7 @@ def test_configs_ship_in_a_non_editable_install(tmp_path):
     assert install.returncode == 0, install.stderr
     env = dict(os.environ, PYTHONPATH=str(target))
     result = subprocess.run([sys.executable, "-c", "import mtc, sys; print(mtc.__file__); "
+                             "import mtc.models.proposer, mtc.ops, mtc.engine.train, mtc.data.synth; "
                              "from mtc.cli.train import main; sys.argv = ['mtc-train', '--cfg', 'job']; main()"],
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
