@@ -1,0 +1,297 @@
+"""3D-to-2D fusion (paper §3.3, Eq. 1): the proposals painted into an image-sized feature map.
+
+For every proposal, up to ``n`` scene points inside it are drawn; each drawn point carries
+``f_i = [s_i, g_i]`` -- the proposal's class distribution ``s_i`` (C) and the point's 9-d canonical
+geometric feature ``g_i`` (:func:`mtc.geometry.geometric_features`) -- to the pixel it was measured
+at. The result, ``(B, C + 9, H, W)``, is zero where no drawn point lands; concatenated with the
+RGB-D image it is the 2D network's ``C + 13``-channel input.
+
+The rules, in order (all deterministic given the sampling generator)
+--------------------------------------------------------------------
+1. **Usable points**: valid (``point_valid``; a valid point with a non-finite coordinate or pixel
+   is an error) and landing on the image once their exact pixel ``(u, v)`` (``point_pixels``,
+   0-based) is rounded to the nearest pixel -- ``torch.round``, half to even like the reader's
+   ``np.rint`` -- with ``0 <= u < W``, ``0 <= v < H``. Points off the image are dropped *before*
+   sampling so that they never use up a proposal's budget of ``n``.
+2. **Assign, then sample.** Each usable point is assigned to the highest-confidence proposal that
+   contains it (faces included, :func:`mtc.geometry.points_in_boxes`; equal confidences: the lower
+   proposal index wins). Only then are up to ``n`` points drawn per proposal, among the points
+   assigned to it. This order is what makes the paper's rule ("each point is assigned to the
+   highest confidence proposal it is in") hold for *every* point in the map: sampling first and
+   resolving overlaps afterwards would let a point that the higher-confidence proposal happened not
+   to draw appear with the features of a lower one, and would let a high-confidence proposal's
+   draws remove points from a lower one's ``n`` even when the lower one had unclaimed points left.
+3. **Sampling**: each scene draws one random permutation of its points from ``generator``
+   (:func:`sampling_priorities`); a proposal takes its ``n`` assigned points of lowest priority
+   value (all of them when it has fewer).
+4. **Pixel conflicts**: where drawn points share a pixel, the point of the higher-confidence
+   proposal wins, and within one proposal the point of lower priority value -- i.e. the first point
+   in the order (confidence rank, priority) that step 3 already sorts by.
+
+Gradients flow to ``proposal_class_probs`` (through ``s_i``) and ``proposal_boxes`` (through
+``g_i``); which points are drawn and where they land is a non-differentiable selection, computed
+without autograd by :func:`select_fusion_points`.
+
+All of it is vectorised torch over the batch (the containment test runs scene by scene to use
+:func:`points_in_boxes`' compiled CPU kernel) and runs on whichever device the inputs are on.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..geometry import BOX_DIM, GEOMETRIC_FEATURE_DIM, geometric_features, points_in_boxes
+
+FUSION_MODES = ("fuse", "zeros", "drop")
+DEFAULT_POINTS_PER_PROPOSAL = 512
+
+
+class FusionSelection(NamedTuple):
+    """The drawn points that write a pixel: one entry each, sorted by (scene, confidence rank, priority).
+
+    ``batch``, ``point``, ``proposal`` index the inputs; ``pixel`` is the flat pixel ``v * W + u``.
+    Pixels are unique within a scene.
+    """
+
+    batch: torch.Tensor
+    point: torch.Tensor
+    proposal: torch.Tensor
+    pixel: torch.Tensor
+
+
+def fusion_channels(num_classes: int) -> int:
+    """Channels of the fusion map: C class probabilities + the 9 geometric features."""
+    return num_classes + GEOMETRIC_FEATURE_DIM
+
+
+def sampling_priorities(batch_size: int, num_points: int, generator: torch.Generator | None = None,
+                        device: torch.device | str | None = None) -> torch.Tensor:
+    """(B, N) int64: one random permutation of 0..N-1 per scene, drawn in scene order from ``generator``.
+
+    Lower value = drawn first. Drawn on the generator's device and moved to ``device``, so a CPU
+    generator reproduces the same draws for inputs on any device.
+    """
+    source = generator.device if generator is not None else device
+    perms = [torch.randperm(num_points, generator=generator, device=source) for _ in range(batch_size)]
+    if not perms:
+        return torch.empty(0, num_points, dtype=torch.int64, device=device)
+    return torch.stack(perms).to(device)
+
+
+def first_containing_box(points: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(N, 3) points, (K, 7) boxes -> ((N,) bool: in some box, (N,) int64: the first box containing it).
+
+    "First" in the order of ``boxes`` (0 where a point is in none). Containment is
+    :func:`mtc.geometry.points_in_boxes`' (faces included).
+    """
+    inside = points_in_boxes(points, boxes)  # (N, K)
+    if inside.device.type == "cpu":
+        # numpy's argmax of a bool array stops at each row's first True; torch's reduces whole rows
+        # (5x slower for 20k points x 256 boxes). Both return the first maximal index.
+        first = torch.from_numpy(np.argmax(inside.numpy(), 1))
+        return inside.gather(1, first[:, None])[:, 0], first
+    return inside.max(-1)
+
+
+def _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
+                  proposal_confidence, image_hw, points_per_proposal) -> tuple[int, int]:
+    def fail(message: str):
+        raise ValueError(f"fusion_feature_map: {message}")
+
+    if points_xyz.dim() != 3 or points_xyz.shape[-1] < 3:
+        fail(f"points_xyz must be (B, N, 3+), got shape {tuple(points_xyz.shape)}")
+    batch, num_points = points_xyz.shape[:2]
+    if tuple(point_pixels.shape) != (batch, num_points, 2):
+        fail(f"point_pixels must be (B, N, 2) = ({batch}, {num_points}, 2), got shape {tuple(point_pixels.shape)}")
+    if point_valid is not None and (tuple(point_valid.shape) != (batch, num_points) or point_valid.dtype != torch.bool):
+        fail(f"point_valid must be a bool (B, N) = ({batch}, {num_points}) tensor or None, got "
+             f"{point_valid.dtype} of shape {tuple(point_valid.shape)}")
+    if proposal_boxes.dim() != 3 or proposal_boxes.shape[0] != batch or proposal_boxes.shape[-1] != BOX_DIM:
+        fail(f"proposal_boxes must be (B, K, 7) with B = {batch}, got shape {tuple(proposal_boxes.shape)}")
+    num_proposals = proposal_boxes.shape[1]
+    if (proposal_class_probs.dim() != 3 or tuple(proposal_class_probs.shape[:2]) != (batch, num_proposals)
+            or proposal_class_probs.shape[-1] < 1):
+        fail(f"proposal_class_probs must be (B, K, C) = ({batch}, {num_proposals}, C), got shape "
+             f"{tuple(proposal_class_probs.shape)}")
+    if tuple(proposal_confidence.shape) != (batch, num_proposals):
+        fail(f"proposal_confidence must be (B, K) = ({batch}, {num_proposals}), got shape "
+             f"{tuple(proposal_confidence.shape)}")
+    if (len(image_hw) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in image_hw)):
+        fail(f"image_hw must be two positive integers (H, W), got {image_hw!r}")
+    if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
+        fail(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
+    for name, tensor in (("proposal_boxes", proposal_boxes), ("proposal_class_probs", proposal_class_probs),
+                         ("proposal_confidence", proposal_confidence)):
+        if not torch.isfinite(tensor).all():
+            fail(f"{name} holds NaN or infinite values")
+    for name, tensor in (("points_xyz", points_xyz[..., :3]), ("point_pixels", point_pixels)):
+        finite = torch.isfinite(tensor).all(-1)
+        if point_valid is not None:
+            finite |= ~point_valid
+        if not finite.all():
+            fail(f"{name} holds NaN or infinite values for {int((~finite).sum())} valid points "
+                 "(mark padding points invalid with point_valid)")
+    return int(image_hw[0]), int(image_hw[1])
+
+
+@torch.no_grad()
+def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
+                         proposal_boxes: torch.Tensor, proposal_confidence: torch.Tensor, image_hw: Sequence[int],
+                         points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL,
+                         generator: torch.Generator | None = None) -> FusionSelection:
+    """Rules 1-4 of the module doc: which point writes which pixel, for which proposal (no autograd).
+
+    Shapes as :func:`fusion_feature_map`. Inputs are assumed checked by it.
+    """
+    height, width = image_hw
+    batch, num_points = points_xyz.shape[:2]
+    num_proposals = proposal_boxes.shape[1]
+    device = points_xyz.device
+    priority = sampling_priorities(batch, num_points, generator, device)
+    empty = torch.empty(0, dtype=torch.int64, device=device)
+    if num_proposals == 0 or num_points == 0:
+        return FusionSelection(empty, empty, empty, empty)
+
+    # Proposals of each scene in preference order (confidence descending, ties by index): column r
+    # of the containment matrix is the proposal of rank r, so the first True of a row is the
+    # highest-confidence proposal containing that point.
+    order = torch.sort(proposal_confidence, dim=1, descending=True, stable=True).indices  # (B, K)
+    ranked_boxes = torch.gather(proposal_boxes, 1, order[..., None].expand(-1, -1, BOX_DIM))
+    xyz = points_xyz[..., :3]
+    per_scene = [first_containing_box(xyz[b], ranked_boxes[b]) for b in range(batch)]
+    contained = torch.stack([in_any for in_any, _ in per_scene]).to(device)  # (B, N)
+    rank = torch.stack([first for _, first in per_scene]).to(device)  # (B, N): rank of the best box
+
+    pixel_uv = torch.round(point_pixels) if point_pixels.is_floating_point() else point_pixels
+    u, v = pixel_uv[..., 0], pixel_uv[..., 1]
+    usable = contained & (u >= 0) & (u < width) & (v >= 0) & (v < height)  # NaN compares False
+    if point_valid is not None:
+        usable &= point_valid
+    scene, point = usable.nonzero(as_tuple=True)
+    group = scene * num_proposals + rank[scene, point]  # (scene, proposal rank): the preference order
+    # Priorities are a permutation per scene, so the keys are unique and the order total.
+    key = group * num_points + priority[scene, point]
+    by_key = torch.argsort(key)
+    scene, point, group = scene[by_key], point[by_key], group[by_key]
+
+    # Rule 3: keep the first n of every (scene, proposal) group.
+    counts = torch.bincount(group, minlength=batch * num_proposals)
+    starts = torch.cumsum(counts, 0) - counts
+    within = torch.arange(len(group), device=device) - starts[group]
+    drawn = within < points_per_proposal
+    scene, point, group = scene[drawn], point[drawn], group[drawn]
+
+    # Rule 4: the first drawn point (in the preference order) on a pixel wins it.
+    pixel = (v[scene, point] * width + u[scene, point]).long()
+    global_pixel = scene * (height * width) + pixel
+    sorted_pixel, by_pixel = torch.sort(global_pixel, stable=True)
+    first = torch.ones_like(sorted_pixel, dtype=torch.bool)
+    first[1:] = sorted_pixel[1:] != sorted_pixel[:-1]
+    winners = torch.zeros_like(first)
+    winners[by_pixel[first]] = True  # a mask, so that the winners stay in the preference order
+    scene, point, group, pixel = scene[winners], point[winners], group[winners], pixel[winners]
+    proposal = order[scene, group - scene * num_proposals]
+    return FusionSelection(scene, point, proposal, pixel)
+
+
+def fusion_feature_map(points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
+                       proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor,
+                       proposal_confidence: torch.Tensor, image_hw: Sequence[int],
+                       points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL,
+                       generator: torch.Generator | None = None) -> torch.Tensor:
+    """The 3D-to-2D fusion map ``F^{3D-to-2D}`` of Eq. 1.
+
+    Args:
+        points_xyz: (B, N, 3+) upright-depth points (extra channels ignored).
+        point_pixels: (B, N, 2) each point's exact 0-based pixel (u, v) in the (padded) image.
+        point_valid: (B, N) bool, False for padding points (their values may be anything), or None.
+        proposal_boxes: (B, K, 7) proposals in the box convention of :mod:`mtc.geometry.boxes`.
+        proposal_class_probs: (B, K, C) class distributions ``s``.
+        proposal_confidence: (B, K) the confidence that resolves overlaps (e.g. objectness).
+        image_hw: (H, W) of the map.
+        points_per_proposal: ``n``, the most points drawn per proposal.
+        generator: the random source of the sampling (None: torch's global one).
+
+    Returns (B, C + 9, H, W) in the dtype of the probabilities / boxes: channels ``[s (C), g (9)]``
+    with ``g`` in :func:`mtc.geometry.geometric_features`' order, zero where no drawn point lands.
+    Differentiable with respect to ``proposal_class_probs`` and ``proposal_boxes``.
+    """
+    height, width = _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
+                                  proposal_confidence, image_hw, points_per_proposal)
+    selection = select_fusion_points(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_confidence,
+                                     (height, width), points_per_proposal, generator)
+    batch, num_classes = points_xyz.shape[0], proposal_class_probs.shape[-1]
+    dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
+    semantic = proposal_class_probs[selection.batch, selection.proposal].to(dtype)  # (S, C)
+    points = points_xyz[selection.batch, selection.point, :3].to(dtype)  # (S, 3)
+    boxes = proposal_boxes[selection.batch, selection.proposal].to(dtype)  # (S, 7)
+    geometric = geometric_features(points[:, None, :], boxes)[:, 0]  # (S, 9)
+    features = torch.cat([semantic, geometric], -1)
+
+    out = torch.zeros(batch, fusion_channels(num_classes), height * width, dtype=dtype, device=points_xyz.device)
+    # Pixels are unique per scene, so this write is deterministic (and so is its backward).
+    out[selection.batch, :, selection.pixel] = features
+    return out.view(batch, -1, height, width)
+
+
+class ProposalFusion(nn.Module):
+    """The 3D-to-2D fusion as a module, with the switch of the paper's Table 5 ablation.
+
+    Args:
+        points_per_proposal: ``n``, the most points drawn per proposal.
+        enabled: False switches the fusion off; the output is then ``"zeros"`` (or ``"drop"`` if
+            ``mode="drop"``). Shorthand for ``mode="zeros"``.
+        mode: ``"fuse"`` -- the map of :func:`fusion_feature_map`; ``"zeros"`` -- zeros of the same
+            shape (the 2D network keeps its C + 13 input channels, fed RGB-D only); ``"drop"`` -- a
+            (B, 0, H, W) tensor, so concatenating it leaves the 4 RGB-D channels.
+
+    :meth:`out_channels` says how many channels to add to the 2D network's input.
+    """
+
+    def __init__(self, points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL, enabled: bool = True,
+                 mode: str = "fuse"):
+        super().__init__()
+        if mode not in FUSION_MODES:
+            raise ValueError(f"fusion mode must be one of {FUSION_MODES}, got {mode!r}")
+        if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
+            raise ValueError(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
+        self.points_per_proposal = points_per_proposal
+        self.mode = mode if enabled or mode != "fuse" else "zeros"
+
+    def out_channels(self, num_classes: int) -> int:
+        return 0 if self.mode == "drop" else fusion_channels(num_classes)
+
+    def extra_repr(self) -> str:
+        return f"points_per_proposal={self.points_per_proposal}, mode={self.mode!r}"
+
+    def forward(self, points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
+                proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor, proposal_confidence: torch.Tensor,
+                image_hw: Sequence[int], generator: torch.Generator | None = None) -> torch.Tensor:
+        """Arguments and result as :func:`fusion_feature_map` (result per ``mode``)."""
+        if self.mode == "fuse":
+            return fusion_feature_map(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
+                                      proposal_confidence, image_hw, self.points_per_proposal, generator)
+        height, width = _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
+                                      proposal_confidence, image_hw, self.points_per_proposal)
+        dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
+        channels = self.out_channels(proposal_class_probs.shape[-1])
+        return torch.zeros(points_xyz.shape[0], channels, height, width, dtype=dtype, device=points_xyz.device)
+
+    def forward_batch(self, batch: dict, proposals: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """The map for a batch dict (:mod:`mtc.data.batch`) and the Proposer's outputs.
+
+        Uses ``points[..., :3]``, ``point_pixels``, the size of ``image``, and ``proposal_boxes``,
+        ``proposal_class_probs`` with ``proposal_objectness`` as the confidence.
+        """
+        from ..data import batch as keys
+        from .proposer import PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS
+
+        height, width = batch[keys.IMAGE].shape[-2:]
+        return self(batch[keys.POINTS][..., keys.POINT_XYZ], batch[keys.POINT_PIXELS], None,
+                    proposals[PROPOSAL_BOXES], proposals[PROPOSAL_CLASS_PROBS], proposals[PROPOSAL_OBJECTNESS],
+                    (int(height), int(width)), generator)
