@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[1]
 SUNRGBD_MINI = REPO.parent / "shared" / "data" / "sunrgbd_mini" / "sunrgbd_trainval"
@@ -28,3 +29,13 @@ def writable_mini(tmp_path: Path, sunrgbd_mini: Path) -> Path:
         path.chmod(0o755 if path.is_dir() else 0o644)
     target.chmod(0o755)
     return target
+
+
+@pytest.fixture(scope="module")
+def single_torch_thread():
+    """For modules of small tensors: threads gain nothing, and on a busy 2-core machine every parallel
+    op can wait a whole scheduler slice for its second thread (a DeepLab forward: 2 s vs 0.06 s)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)

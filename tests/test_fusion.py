@@ -24,14 +24,8 @@ from mtc.models.fusion import (
 C = 3  # classes in the small cases
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are small: threads gain nothing, and on a busy 2-core machine every parallel op
-    can wait a whole scheduler slice for its second thread (a forward of the network: 2 s vs 0.06 s)."""
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+# Small tensors: one torch thread (see the fixture in conftest.py).
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 # ------------------------------------------------------------------------------------------
