@@ -76,7 +76,9 @@ def trained_run(tmp_path_factory):
 def test_train_synthesises_data_trains_and_reports(trained_run):
     tmp_path, cfg, mean_map = trained_run
     run = tmp_path / "run"
-    assert (tmp_path / "data" / "synthetic" / "sunrgbd_trainval" / "train_data_idx.txt").is_file()
+    synthetic = tmp_path / "data" / "synthetic" / "sunrgbd_trainval"
+    assert (synthetic / "train_data_idx.txt").is_file()
+    assert len(list((synthetic / "mtc_cache" / "maps_v2").glob("*.npz"))) == 6  # cached on first use too
     assert (run / "checkpoints" / "last.ckpt").is_file()
     metrics = json.loads((run / "evaluation" / "metrics.json").read_text())
     assert metrics["seeds"] == [0, 1] and len(metrics["runs"]) == 2

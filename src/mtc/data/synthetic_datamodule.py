@@ -6,6 +6,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from .datamodule import SUNRGBDDataModule
+from .errors import DataError
 
 SYNTHESIS_KEYS = {"train", "val", "seed", "height", "width", "workers"}
 
@@ -15,7 +16,9 @@ class SyntheticDataModule(SUNRGBDDataModule):
     holds no dataset yet (``train``, ``val``, ``seed``, ``height``, ``width``, ``workers``).
 
     Generation happens in ``prepare_data`` -- once per machine, before any worker starts -- and is
-    atomic, so an interrupted first run leaves nothing half-written at ``root``.
+    atomic, so an interrupted first run leaves nothing half-written at ``root``. The scene cache
+    (``mtc-data cache``: points and 2D maps) is brought up to date there too; the synthetic sets are
+    small, and the cache makes every later epoch's loading several times cheaper.
     """
 
     def __init__(self, root: str | Path, synthesize: Mapping | None = None, **kwargs):
@@ -30,11 +33,17 @@ class SyntheticDataModule(SUNRGBDDataModule):
         return (Path(self.root) / "train_data_idx.txt").is_file()
 
     def prepare_data(self) -> None:
-        if self.dataset_exists() or not self.synthesize:
-            return
-        from .synth import generate_dataset
+        if not self.dataset_exists() and self.synthesize:
+            from .synth import generate_dataset
 
-        s = self.synthesize
-        print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
-        generate_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
-                         height=s.get("height", 240), width=s.get("width", 320), num_workers=s.get("workers", 1))
+            s = self.synthesize
+            print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
+            generate_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
+                             height=s.get("height", 240), width=s.get("width", 320),
+                             num_workers=s.get("workers", 1))
+        if self.dataset_exists():
+            from .tools import cache_dataset
+
+            if cache_dataset(self.root, self.point_cache_dir, self.label_version, workers=1) != 0:
+                raise DataError("some synthetic scenes cannot be read (listed above); regenerate the dataset",
+                                path=self.root)
