@@ -11,7 +11,7 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+from omegaconf.errors import OmegaConfBaseException
 
 from .build import ConfigError, build_model
 
@@ -36,19 +36,21 @@ def read_checkpoint(path: str | Path) -> dict:
 
 
 def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None) -> DictConfig:
+    """The stored configuration with ``key=value`` overrides applied. The stored configuration is
+    complete (every key the model was built from), so an override may only change existing keys."""
     cfg = OmegaConf.create(checkpoint["mtc_config"])
-    if overrides:
-        OmegaConf.set_struct(cfg, True)
-        for override in overrides:
-            if "=" not in override:
-                raise ConfigError(f"override {override!r} is not of the form key=value")
-            key = override.split("=", 1)[0].lstrip("+")
-            try:
-                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override.lstrip("+")]))
-            except (ConfigKeyError, OmegaConfBaseException) as error:
-                raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration "
-                                  f"has no key {key!r} or the value does not fit ({error.msg if hasattr(error, 'msg') else error})") from error
-        OmegaConf.set_struct(cfg, False)
+    OmegaConf.set_struct(cfg, True)
+    for override in overrides or []:
+        key, separator, _ = override.partition("=")
+        if not separator or not key:
+            raise ConfigError(f"override {override!r} is not of the form key=value")
+        try:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
+        except OmegaConfBaseException as error:
+            reason = getattr(error, "msg", str(error))
+            raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no key "
+                              f"{key!r}, or the value does not fit ({reason})") from error
+    OmegaConf.set_struct(cfg, False)
     return cfg
 
 
