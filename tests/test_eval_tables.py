@@ -90,7 +90,9 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
     def failing_replace(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(tables.os, "replace", failing_replace)
+    import mtc.io
+
+    monkeypatch.setattr(mtc.io.os, "replace", failing_replace)
     with pytest.raises(OSError, match="disk full"):
         tables.atomic_write_text(target, "new contents\n")
     assert target.read_text() == "old contents\n"

@@ -19,11 +19,11 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence, Union
 
+from ..io import atomic_write_text
 from .detection import PAPER_IOU_THRESHOLDS, DetectionResult, threshold_key
 from .repeated import RepeatedResult
 
@@ -122,25 +122,6 @@ class ResultTable:
 
     def write_json(self, path: str | os.PathLike) -> Path:
         return atomic_write_text(path, json.dumps(self.to_json_dict(), indent=2, allow_nan=False) + "\n")
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write ``text`` to ``path`` atomically: a temporary file in the same folder, flushed and
-    fsynced, then ``os.replace``d over the target. Creates missing parent folders."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-        raise
-    return path
 
 
 # ----------------------------------------------------------------------------------------------
