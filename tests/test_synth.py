@@ -467,3 +467,17 @@ def test_generate_dataset_refuses_a_file_as_output(tmp_path):
     target.write_text("x")
     with pytest.raises(FileExistsError, match="not a folder"):
         generate_dataset(target, 1, 0, seed=0, height=H, width=W, overwrite=True)
+
+
+def test_rays_parallel_to_room_faces_hit_the_room():
+    """Scene 220 of seed 0 has pixel rays with an exactly zero direction component; they used to get
+    depth -inf from the parallel faces (inf * 0 = NaN downstream)."""
+    import warnings
+
+    from mtc.data.synth import generate_scene, scene_rng
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        scene = generate_scene(scene_rng(0, 220), 240, 320)
+    assert np.isfinite(scene.points).all()
+    assert np.isfinite(scene.depth).all() and (scene.depth >= 0).all()

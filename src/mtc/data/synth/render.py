@@ -112,7 +112,10 @@ def cast_room(calib: Calibration, room_box: np.ndarray, height: int, width: int
         positive = d > 0
         with np.errstate(divide="ignore", invalid="ignore"):
             exit_ = np.where(positive, half[axis] - origin[axis], -half[axis] - origin[axis]) / d
-        nearer = exit_ < depth  # NaN and inf (rays parallel to the faces) never win
+        # A ray parallel to these faces (d == 0) never leaves through them: its quotient is -inf
+        # (negative numerator / 0), which must not win the minimum.
+        exit_ = np.where(d == 0, np.inf, exit_)
+        nearer = exit_ < depth
         depth = np.where(nearer, exit_, depth)
         face = np.where(nearer, np.where(positive, 2 * axis, 2 * axis + 1), face).astype(np.int8)
     local = np.stack([origin[k] + depth * direction[k] for k in range(3)], -1)
