@@ -14,7 +14,11 @@ help:
 	@echo "make bench      benchmarks that print figures"
 	@echo "make install    system library + editable install with the dev extras"
 
+# The stamp saves a reinstall on every call, but only while this checkout is the `mtc` that
+# $(PYTHON) imports: another clone's `pip install -e` re-points it, and then we install again.
 install: $(STAMP)
+	@$(PYTHON) -c "import mtc, pathlib, sys; sys.exit(pathlib.Path(mtc.__file__).resolve().parent != pathlib.Path('src/mtc').resolve())" 2>/dev/null \
+		|| { echo "mtc is not installed from this checkout: installing"; $(PYTHON) -m pip install -q -e ".[dev]"; }
 
 # open3d needs the system library libusb-1.0: install it with apt-get when we are root, else say what to do.
 $(STAMP): pyproject.toml
