@@ -1,12 +1,16 @@
 # mtc-train: compose one run from one choice per concern. Every group is a folder of conf/.
 #   mtc-train cascade=3d proposer=votenet_small trainer.max_steps=5
+#   mtc-train cascade=2d painter/backbone=resnet50
 #   mtc-train experiment=sunrgbd_paper_3d data.root=/data/sunrgbd_trainval
+# Every stage group is composed; the cascade builds the stages it lists (cascade.stages).
 # recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch).
 defaults:
   - train_schema
   - data: synthetic
   - cascade: 3d
+  - painter: deeplab
   - proposer: votenet_small
+  - seg3dto2d: deeplab
   - trainer: default
   - logger: csv
   - callbacks: default
@@ -25,3 +29,4 @@ evaluate: true
 eval:
   seeds: [0, 1, 2]
   iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)
+  pictures: 4            # validation scenes drawn with every 2D head next to the GT (evaluation/pictures/)

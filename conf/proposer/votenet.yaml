@@ -32,3 +32,4 @@ postprocess:
   per_class_proposal: true
   score_threshold: 0.05
   min_points_in_box: 5
+ckpt: null                      # start from the proposer of an mtc checkpoint (e.g. a trained `cascade=3d` run)

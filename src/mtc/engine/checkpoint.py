@@ -58,10 +58,24 @@ def load_model(path: str | Path, overrides: list[str] | None = None):
     """(model in eval mode with the checkpoint's weights, its configuration)."""
     checkpoint = read_checkpoint(path)
     cfg = config_from_checkpoint(checkpoint, overrides)
-    model = build_model(cfg)
+    model = build_model(cfg, load_init_weights=False)
     missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)
     if missing or unexpected:
         raise CheckpointError(f"{path}: weights do not fit the configured model "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
     model.eval()
     return model, cfg
+
+
+def load_stage_weights(stage, name: str, path: str | Path) -> None:
+    """Start ``stage`` from the weights of the stage called ``name`` in an mtc checkpoint (``<stage>.ckpt``)."""
+    checkpoint = read_checkpoint(path)
+    prefix = f"stages.{name}."
+    state = {key[len(prefix):]: value for key, value in checkpoint["state_dict"].items() if key.startswith(prefix)}
+    if not state:
+        stored = sorted({key.split(".")[1] for key in checkpoint["state_dict"] if key.startswith("stages.")})
+        raise CheckpointError(f"{path}: has no {name!r} stage to start from (its stages: {stored})")
+    try:
+        stage.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        raise CheckpointError(f"{path}: the {name!r} weights do not fit the configured {name} ({error})") from error

@@ -11,10 +11,11 @@ from rich.syntax import Syntax
 from rich.tree import Tree
 
 from ..evaluation import RepeatedResult, metrics_table
+from ..evaluation.tables import segmentation_table
 from ..io import atomic_write_text
 
 # The groups shown first in the printed config; the rest follow in their own order.
-CONFIG_ORDER = ("data", "cascade", "proposer", "recipe", "trainer", "logger", "callbacks", "paths")
+CONFIG_ORDER = ("data", "cascade", "painter", "proposer", "seg3dto2d", "recipe", "trainer", "logger", "callbacks", "paths")
 
 
 def print_config(cfg: DictConfig, console: Console | None = None) -> None:
@@ -30,12 +31,45 @@ def print_config(cfg: DictConfig, console: Console | None = None) -> None:
     console.print(tree)
 
 
-def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, console: Console | None = None) -> Path:
-    """Print the per-class table (mean ± std over the seeds) and write it as markdown + JSON."""
+def evaluation_tables(result: RepeatedResult, title: str, detection: bool,
+                      segmentation_rows: dict[str, tuple[str, ...]] | None = None) -> list:
+    """The 3D detection table (per class, AP@0.25/0.50/0.75 and mAP) when the cascade detects, and one
+    2D table of every 2D stage's heads (``segmentation_rows``: metric prefix -> the stage's labels)."""
+    runs = f"{len(result.seeds)} evaluation(s), seeds {list(result.seeds)}"
+    tables = []
+    if detection:
+        tables.append(metrics_table(result, title=f"{title} — 3D detection, {runs}"))
+    by_labels: dict[tuple[str, ...], list[str]] = {}
+    for prefix, labels in (segmentation_rows or {}).items():
+        by_labels.setdefault(tuple(labels), []).append(prefix)
+    for labels, rows in by_labels.items():
+        tables.append(segmentation_table(result, rows, labels, title=f"{title} — 2D segmentation mIoU, {runs}"))
+    return tables
+
+
+def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, detection: bool = True,
+                            segmentation_rows: dict[str, tuple[str, ...]] | None = None,
+                            console: Console | None = None) -> Path:
+    """Print the tables (mean ± std over the seeds) and write them: ``table.md`` (all of them),
+    ``table.json`` (the 3D table, or the 2D one for a 2D-only cascade), ``segmentation.json`` (the 2D
+    table, if any) and ``metrics.json`` (every metric of every run)."""
     folder = Path(folder)
-    table = metrics_table(result, title=f"{title} — {len(result.seeds)} evaluation(s), seeds {list(result.seeds)}")
-    table.print(console)
-    table.write_markdown(folder / "table.md")
-    table.write_json(folder / "table.json")
+    tables = evaluation_tables(result, title, detection, segmentation_rows)
+    for table in tables:
+        table.print(console)
+    atomic_write_text(folder / "table.md", "\n".join(table.to_markdown() for table in tables))
+    if tables:
+        tables[0].write_json(folder / "table.json")
+    if segmentation_rows:
+        tables[-1].write_json(folder / "segmentation.json")
     atomic_write_text(folder / "metrics.json", json.dumps(result.to_dict(), indent=2, sort_keys=True))
     return folder
+
+
+def report_model_evaluation(model, result: RepeatedResult, folder: Path, title: str) -> Path:
+    """:func:`write_evaluation_report` with the tables that fit ``model`` (a CascadeModule)."""
+    from ..models.segmenter import PROBABILITY_SOURCES, SegmentationStage
+
+    rows = {f"{name}/{source}": stage.class_names for name, stage in model.stages.items()
+            if isinstance(stage, SegmentationStage) for source in PROBABILITY_SOURCES}
+    return write_evaluation_report(result, folder, title, detection=model.makes_detections, segmentation_rows=rows)

@@ -103,6 +103,7 @@ def schema_from_signature(name: str, target: type, extra: dict[str, tuple[Any, A
 class EvalSchema:
     seeds: list[int] = field(default_factory=lambda: [0])
     iou_thresholds: Optional[list[float]] = None
+    pictures: int = 4
 
 
 @dataclasses.dataclass
@@ -111,7 +112,9 @@ class TrainSchema:
 
     data: Any = None
     cascade: Any = None
+    painter: Any = None
     proposer: Any = None
+    seg3dto2d: Any = None
     recipe: Any = None
     trainer: Any = None
     logger: Any = None

@@ -203,3 +203,17 @@ def paper_tables(results: Mapping[str, Result], metrics: Sequence[str] | None = 
     """Tables 9-12 of the paper for these methods: AP@0.25, AP@0.50, AP@0.75 and mAP."""
     metrics = default_metrics() if metrics is None else tuple(metrics)
     return [methods_table(results, metric, decimals=decimals) for metric in metrics]
+
+
+def segmentation_table(result: Result, rows: Sequence[str], class_names: Sequence[str],
+                       title: str = "2D segmentation (generated GT)", decimals: int = 1) -> ResultTable:
+    """2D stages and heads as rows (``rows``: metric-key prefixes such as ``"painter/dl3"``), columns the
+    labels' IoU (background first) and the mIoU over all labels (the paper's "2D mIoU")."""
+    if isinstance(result, DetectionResult):
+        raise TypeError("segmentation_table takes segmentation metrics, not a DetectionResult")
+    means, stds = (result.mean, result.std) if isinstance(result, RepeatedResult) else (result, None)
+    cells = tuple(tuple(_cell(means, stds, f"{row}/IoU/{name}") for name in class_names)
+                  + (_cell(means, stds, f"{row}/mIoU"),) for row in rows)
+    columns = tuple(PAPER_CLASS_HEADERS.get(name, name.capitalize()) for name in class_names) + ("mIoU",)
+    return ResultTable(title=title, row_header="2D stage / head", rows=tuple(row.replace("/", " ") for row in rows),
+                       columns=columns, cells=cells, decimals=decimals)

@@ -75,29 +75,24 @@ class Proposer(Stage):
         return {PROPOSAL_BOXES: out["boxes"], PROPOSAL_CLASS_PROBS: out["class_probs"],
                 PROPOSAL_OBJECTNESS: out["objectness"], RAW: out}
 
-    def compute_loss(self, batch: dict, outputs: dict) -> dict[str, torch.Tensor]:
-        return self.loss(outputs[RAW], batch[keys.GT_BOXES], batch[keys.GT_LABELS], batch[keys.GT_VALID])
+    def compute_loss(self, batch: dict) -> dict[str, torch.Tensor]:
+        return self.loss(batch[RAW], batch[keys.GT_BOXES], batch[keys.GT_LABELS], batch[keys.GT_VALID])
 
-    def detections(self, batch: dict, outputs: dict) -> list[dict[str, torch.Tensor]]:
-        return self.postprocess(outputs[PROPOSAL_BOXES], outputs[PROPOSAL_OBJECTNESS], outputs[PROPOSAL_CLASS_PROBS],
+    def detections(self, batch: dict) -> list[dict[str, torch.Tensor]]:
+        """Per scene: the post-processed boxes, scores and labels of an output batch."""
+        return self.postprocess(batch[PROPOSAL_BOXES], batch[PROPOSAL_OBJECTNESS], batch[PROPOSAL_CLASS_PROBS],
                                 batch[keys.POINTS])
 
-    # -- Lightning ----------------------------------------------------------------------------------
-    def training_step(self, batch: dict, batch_index: int) -> torch.Tensor:
-        losses = self.compute_loss(batch, self(batch))
-        self.log_losses("train", losses, batch_size=len(batch[keys.SCENE_ID]))
-        return losses["loss"]
+    def update_metrics(self, batch: dict, split: str) -> None:
+        # AP needs NMS over every proposal: measured on the validation split only.
+        if split == "val":
+            self.val_detection.update(self.detections(batch), ground_truth_per_scene(batch))
 
-    def validation_step(self, batch: dict, batch_index: int) -> None:
-        outputs = self(batch)
-        losses = self.compute_loss(batch, outputs)
-        self.log_losses("val", losses, batch_size=len(batch[keys.SCENE_ID]))
-        self.val_detection.update(self.detections(batch, outputs), ground_truth_per_scene(batch))
-
-    def on_validation_epoch_end(self) -> None:
+    def compute_metrics(self, split: str) -> dict[str, float]:
+        if split != "val" or not self.val_detection.update_called:
+            return {}
         flat = self.val_detection.compute()
         self.last_validation = self.val_detection.last_result
         self.val_detection.reset()
         # The headline figures go to the loggers; the per-class table comes from mtc-eval.
-        headline = {key: flat[key] for key in HEADLINE_METRICS if key in flat}
-        self.log_dict({f"val/{self.NAME}/{key}": float(value) for key, value in headline.items()})
+        return {key: float(flat[key]) for key in HEADLINE_METRICS if key in flat}

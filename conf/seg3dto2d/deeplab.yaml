@@ -1,0 +1,25 @@
+# Seg3Dto2D (paper §3.3): the second 2D network, DeepLabV3+ on RGB-D + the 3D-to-2D fusion map of the
+# proposals (Eq. 1), 23 input channels. Backbone: seg3dto2d/backbone=resnet18 | resnet50 | resnet101.
+defaults:
+  - backbone: resnet18
+  - _self_
+_target_: mtc.models.seg3dto2d.Seg3Dto2D
+network:
+  _target_: mtc.models.deeplab.DeepLabV3Plus
+  num_classes: 11
+  channels: 128
+  low_level_channels: 48
+  aux_channels: 256
+  dropout: 0.1
+loss:
+  _target_: mtc.models.segmenter.SegmentationLoss
+  aux_weight: 0.4
+fusion:
+  _target_: mtc.models.fusion.ProposalFusion
+  points_per_proposal: 512   # n of Eq. 1
+  mode: fuse                 # fuse | zeros (Table 5 "without 3D-to-2D fusion": RGB-D only, same network)
+                             # | drop (RGB-D only, network in_channels 4)
+num_object_classes: 10
+eval_sampling_seed: 0
+output_head: dl3             # the probabilities handed on when the caller does not choose: dl3 | aux | dl3+aux
+ckpt: null

@@ -1,0 +1,122 @@
+"""CascadeModule: the stages of a cascade run in order over one batch dictionary, trained jointly.
+
+``stages`` is an ordered mapping ``{name: Stage}`` (``cascade.stages`` of the config, each built from
+the config group of the same name). Every step:
+
+1. ``outputs = batch``; for each stage in order, ``outputs.update(stage(outputs))`` -- a stage sees
+   the data and everything the stages before it added (the Seg3Dto2D stage reads the Proposer's
+   proposals), and autograd connects them, so
+2. the total loss, the sum of the stages' ``compute_loss(outputs)["loss"]`` (Eq. 7's sum of the
+   stage losses), trains every stage end to end (Seg3Dto2D's loss reaches the Proposer through the
+   fusion map's class distributions and boxes).
+
+Logged per stage under its cascade name: ``<split>/<name>/<loss>`` every step (``train/loss`` is
+the total), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of the
+3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
+
+The optimiser gets one parameter group per modality over all stages (weight decay 0.01 for 3D,
+1e-4 for 2D: supplement). The run's configuration is stored in every checkpoint
+(``checkpoint["mtc_config"]``) as plain containers, so checkpoints load with ``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import pytorch_lightning as pl
+import torch
+from torch import nn
+
+from .stage import DEFAULT_WEIGHT_DECAY, Stage, batch_size, configure_modality_optimizers
+
+
+class CascadeModule(pl.LightningModule):
+    def __init__(self, stages: Mapping[str, Stage], optimizer: Callable[..., torch.optim.Optimizer] | None = None,
+                 scheduler: Callable[..., Any] | None = None, weight_decay: dict[str, float] | None = None,
+                 name: str = "cascade"):
+        super().__init__()
+        if not stages:
+            raise ValueError("a cascade needs at least one stage")
+        self.stages = nn.ModuleDict(dict(stages))
+        self.optimizer_factory = optimizer
+        self.scheduler_factory = scheduler
+        self.weight_decay = dict(DEFAULT_WEIGHT_DECAY if weight_decay is None else weight_decay)
+        self.name = name
+        self.mtc_config: dict | None = None
+
+    def __getitem__(self, name: str) -> Stage:
+        return self.stages[name]
+
+    def stage_of_type(self, kind: type, last: bool = True) -> tuple[str, Stage] | None:
+        """(name, stage) of the last (or first) stage that is a ``kind``, or None."""
+        found = [(name, stage) for name, stage in self.stages.items() if isinstance(stage, kind)]
+        return (found[-1] if last else found[0]) if found else None
+
+    @property
+    def class_names(self) -> tuple[str, ...]:
+        detector = self._detector(required=False)
+        return detector[1].class_names if detector else ()
+
+    def _detector(self, required: bool = True):
+        """The stage whose boxes are the cascade's detections: the last one that makes detections."""
+        found = [(name, stage) for name, stage in self.stages.items() if hasattr(stage, "detections")]
+        if not found and required:
+            raise ValueError(f"cascade {self.name!r} has no 3D stage; its stages {list(self.stages)} make no detections")
+        return found[-1] if found else None
+
+    @property
+    def makes_detections(self) -> bool:
+        return self._detector(required=False) is not None
+
+    def forward(self, batch: dict) -> dict:
+        outputs = dict(batch)
+        for stage in self.stages.values():
+            outputs.update(stage(outputs))
+        return outputs
+
+    def detections(self, outputs: dict) -> list[dict[str, torch.Tensor]]:
+        return self._detector()[1].detections(outputs)
+
+    def compute_losses(self, outputs: dict) -> dict[str, dict[str, torch.Tensor]]:
+        return {name: stage.compute_loss(outputs) for name, stage in self.stages.items()}
+
+    # -- Lightning ----------------------------------------------------------------------------------
+    def _step(self, batch: dict, split: str) -> tuple[dict, torch.Tensor]:
+        outputs = self(batch)
+        losses = self.compute_losses(outputs)
+        total = torch.stack([stage_losses["loss"] for stage_losses in losses.values()]).sum()
+        flat = {f"{split}/{name}/{key}": value.detach() for name, stage_losses in losses.items()
+                for key, value in stage_losses.items()}
+        flat[f"{split}/loss"] = total.detach()
+        self.log_dict(flat, batch_size=batch_size(batch), on_step=split == "train", on_epoch=True,
+                      sync_dist=split != "train")
+        for stage in self.stages.values():
+            stage.update_metrics(outputs, split)
+        return outputs, total
+
+    def training_step(self, batch: dict, batch_index: int) -> torch.Tensor:
+        return self._step(batch, "train")[1]
+
+    def validation_step(self, batch: dict, batch_index: int) -> None:
+        self._step(batch, "val")
+
+    def _log_epoch_metrics(self, split: str) -> None:
+        for name, stage in self.stages.items():
+            metrics = stage.compute_metrics(split)
+            if metrics:
+                # torchmetrics states are already reduced over the DDP ranks.
+                self.log_dict({f"{split}/{name}/{key}": float(value) for key, value in metrics.items()})
+
+    def on_train_epoch_end(self) -> None:
+        self._log_epoch_metrics("train")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_epoch_metrics("val")
+
+    def configure_optimizers(self):
+        return configure_modality_optimizers(self, [(stage.MODALITY, stage) for stage in self.stages.values()])
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        if self.mtc_config is not None:
+            checkpoint["mtc_config"] = self.mtc_config
