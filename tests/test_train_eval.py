@@ -161,3 +161,81 @@ def test_configs_ship_in_a_non_editable_install(tmp_path):
     assert result.returncode == 0, result.stderr
     assert str(target) in result.stdout.splitlines()[0]
     assert "votenet" in result.stdout.lower() or "VoteNet" in result.stdout
+
+
+# ------------------------------------------------------------------------------------------
+# The 2D stages in cascades: cascade=2d (Painter alone) and cascade=3d2d (Proposer + Seg3Dto2D)
+# ------------------------------------------------------------------------------------------
+
+TINY_2D = [o for o in TINY if not o.startswith("cascade=")] + [
+    "data.synthesize.height=64", "data.synthesize.width=80", "data.augmentation.short_side_range=[56,72]",
+    "data.eval_short_side=64", "seg3dto2d.fusion.points_per_proposal=64", "trainer.max_epochs=1"]
+
+
+def test_backbone_groups_select_each_2d_network_separately(tmp_path):
+    cfg = compose_train(tmp_path, ["painter/backbone=resnet50", "seg3dto2d/backbone=resnet101"])
+    assert cfg.painter.network.backbone.depth == 50 and cfg.painter.network.backbone.in_channels == 4
+    assert cfg.seg3dto2d.network.backbone.depth == 101 and cfg.seg3dto2d.network.backbone.in_channels == 23
+    default = compose_train(tmp_path, [])
+    assert default.painter.network.backbone.depth == default.seg3dto2d.network.backbone.depth == 18
+    assert default.painter.network.backbone.pretrained is None  # tests and presets never need weights
+
+
+def test_unknown_stage_list_is_a_config_error(tmp_path):
+    from mtc.engine.build import ConfigError, build_model
+
+    cfg = compose_train(tmp_path, TINY)
+    with open_dict(cfg):
+        cfg.cascade.stages = ["proposer", "refinr"]
+    with pytest.raises(ConfigError, match="refinr"):
+        build_model(cfg)
+
+
+@pytest.fixture(scope="module")
+def trained_2d_runs(tmp_path_factory):
+    from mtc.engine.train import train
+
+    runs = {}
+    for cascade in ("2d", "3d2d"):
+        tmp_path = tmp_path_factory.mktemp(f"train_{cascade}")
+        cfg = compose_train(tmp_path, TINY_2D + [f"cascade={cascade}"])
+        runs[cascade] = (tmp_path, train(cfg))
+    return runs
+
+
+@pytest.mark.parametrize("cascade", ["2d", "3d2d"])
+def test_2d_cascades_train_evaluate_and_round_trip_through_mtc_eval(trained_2d_runs, cascade):
+    from mtc.cli.eval import main
+
+    tmp_path, headline = trained_2d_runs[cascade]
+    before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
+    stage = "painter" if cascade == "2d" else "seg3dto2d"
+    for head in ("dl3", "aux", "dl3+aux"):
+        assert 0.0 <= before["mean"][f"{stage}/{head}/mIoU"] <= 1.0
+    assert ("mAP" in before["mean"]) == (cascade == "3d2d")
+    expected = before["mean"]["mAP" if cascade == "3d2d" else "painter/dl3/mIoU"]
+    assert headline == pytest.approx(expected)
+    table = (tmp_path / "run" / "evaluation" / "table.md").read_text()
+    assert f"{stage} dl3+aux" in table and "Background" in table
+    pictures = sorted((tmp_path / "run" / "evaluation" / "pictures").glob("*_seg.png"))
+    assert len(pictures) == 2  # eval.pictures=4, but the tiny val split has 2 scenes
+    out = tmp_path / "eval"
+    assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
+                 "eval.device=cpu"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["runs"] == before["runs"]
+
+
+def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):
+    from mtc.engine.build import build_model
+    from mtc.engine.checkpoint import CheckpointError
+
+    run, _, _ = trained_run
+    checkpoint = run / "run" / "checkpoints" / "last.ckpt"
+    cfg = compose_train(tmp_path, TINY + ["cascade=3d2d", f"proposer.ckpt={checkpoint}"])
+    model = build_model(cfg)
+    stored = torch.load(checkpoint, weights_only=True)["state_dict"]
+    for key, value in model.stages["proposer"].state_dict().items():
+        torch.testing.assert_close(value, stored[f"stages.proposer.{key}"], rtol=0, atol=0)
+    cfg = compose_train(tmp_path, TINY + ["cascade=2d", f"painter.ckpt={checkpoint}"])
+    with pytest.raises(CheckpointError, match="has no 'painter' stage"):
+        build_model(cfg)

@@ -8,6 +8,8 @@ the evaluation itself:
     eval.split=val             the split to evaluate
     eval.output_dir=PATH       where the table goes (default: <run folder>/eval_<time>)
     eval.device=cpu|cuda       default: cuda when available
+    eval.pictures=N            validation scenes drawn with every 2D head next to the GT (default 4;
+                               cascades with 2D stages), in <output_dir>/pictures/
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-EVAL_KEYS = {"seeds", "split", "output_dir", "device"}
+EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures"}
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
@@ -47,10 +49,15 @@ def main(argv: list[str] | None = None) -> int:
 
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
-    from ..engine.evaluate import evaluate_model
-    from ..engine.report import write_evaluation_report
+    from ..engine.evaluate import evaluate_model, write_pictures
+    from ..engine.report import report_model_evaluation
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
+    try:
+        num_pictures = int(settings.get("pictures", 4))
+    except ValueError:
+        print(f"mtc-eval: error: eval.pictures must be an integer, got {settings['pictures']!r}", file=sys.stderr)
+        return 2
     try:
         model, cfg = load_model(checkpoint, overrides)
     except (CheckpointError, ConfigError) as error:
@@ -65,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
     datamodule.prepare_data()
     result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=settings.get("split", "val"),
                             iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"))
-    write_evaluation_report(result, output_dir, title=f"{checkpoint} (cascade {cfg.cascade.name})")
+    report_model_evaluation(model, result, output_dir, title=f"{checkpoint} (cascade {cfg.cascade.name})")
+    write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)
     print(f"report written to {output_dir}")
     return 0
 

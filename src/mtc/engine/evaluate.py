@@ -1,5 +1,11 @@
-"""The evaluation protocol: run a model over the validation split K times with different point-sampling
-seeds (the paper uses 5) and report mean +- std of every metric."""
+"""The evaluation protocol: run a cascade over the validation split K times with different point-sampling
+seeds (the paper uses 5) and report mean +- std of every metric.
+
+One pass gives a flat ``{metric: value}``: the 3D detection figures of the cascade's final boxes
+(``mAP``, ``AP@0.25``, ``AP/<class>@0.25``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
+has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
+(heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
+"""
 
 from __future__ import annotations
 
@@ -7,36 +13,48 @@ from collections.abc import Sequence
 
 import torch
 
-from ..data.classes import CLASS_NAMES
+from ..data import batch as keys
 from ..evaluation import evaluate_detections
+from ..evaluation.metrics import SegmentationIoU
 from ..models.proposer import ground_truth_per_scene
+from ..models.segmenter import PROBABILITY_SOURCES, SegmentationStage, head_probabilities
 
 
 def move_batch(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
+def segmentation_stages(model) -> dict[str, SegmentationStage]:
+    return {name: stage for name, stage in model.stages.items() if isinstance(stage, SegmentationStage)}
+
+
 @torch.no_grad()
-def collect_detections(model, loader, device: torch.device) -> tuple[list[dict], list[dict]]:
-    """Every scene's detections and GT boxes from one pass over ``loader``."""
-    model.eval()
-    predictions, ground_truth = [], []
-    for batch in loader:
-        batch = move_batch(batch, device)
-        outputs = model(batch)
-        predictions += model.detections(batch, outputs)
-        ground_truth += ground_truth_per_scene(batch)
-    return predictions, ground_truth
-
-
 def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str = "val",
-                  iou_thresholds: Sequence[float] | None = None, class_names: Sequence[str] = CLASS_NAMES):
-    """The full :class:`~mtc.evaluation.detection.DetectionResult` of one pass with ``seed``."""
+                  iou_thresholds: Sequence[float] | None = None) -> dict[str, float]:
+    """Every metric of one pass over ``split`` with point-sampling ``seed``, as a flat dict."""
+    model.eval()
     datamodule.set_sampling_seed(seed)
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
-    predictions, ground_truth = collect_detections(model, loader, device)
-    kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
-    return evaluate_detections(predictions, ground_truth, list(class_names), **kwargs)
+    segmenters = segmentation_stages(model)
+    ious = {(name, source): SegmentationIoU(stage.num_classes, class_names=stage.class_names).to(device)
+            for name, stage in segmenters.items() for source in PROBABILITY_SOURCES}
+    predictions, ground_truth = [], []
+    for batch in loader:
+        outputs = model(move_batch(batch, device))
+        if model.makes_detections:
+            predictions += model.detections(outputs)
+            ground_truth += ground_truth_per_scene(outputs)
+        for (name, source), metric in ious.items():
+            stage = segmenters[name]
+            probs = head_probabilities(outputs[stage.keys.dl3_logits], outputs[stage.keys.aux_logits], source)
+            metric.update(probs.argmax(1), outputs[keys.SEG_GT])
+    flat: dict[str, float] = {}
+    if model.makes_detections:
+        kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
+        flat.update(evaluate_detections(predictions, ground_truth, list(model.class_names), **kwargs).to_flat_dict())
+    for (name, source), metric in ious.items():
+        flat.update({f"{name}/{source}/{key}": float(value) for key, value in metric.compute().items()})
+    return flat
 
 
 def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device, split: str = "val",
@@ -46,9 +64,33 @@ def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device
 
     datamodule.setup("validate")
     model = model.to(device)
+    return evaluate_repeated(lambda seed: evaluate_once(model, datamodule, seed, device, split, iou_thresholds),
+                             seeds=tuple(seeds))
 
-    def once(seed: int) -> dict[str, float]:
-        return evaluate_once(model, datamodule, seed, device, split, iou_thresholds,
-                             getattr(model, "class_names", CLASS_NAMES)).to_flat_dict()
 
-    return evaluate_repeated(once, seeds=tuple(seeds))
+def headline(model, result) -> tuple[str, float] | None:
+    """(name, mean) of the figure a sweep optimises: 3D mAP, or the last 2D stage's mIoU."""
+    if model.makes_detections:
+        return "mAP", result.mean["mAP"]
+    segmenters = segmentation_stages(model)
+    if not segmenters:
+        return None
+    name, stage = list(segmenters.items())[-1]
+    key = f"{name}/{stage.output_head}/mIoU"
+    return key, result.mean[key]
+
+
+@torch.no_grad()
+def write_pictures(model, datamodule, folder, num_scenes: int, device: torch.device, seed: int = 0) -> list:
+    """The first ``num_scenes`` validation scenes as pictures of every 2D stage's heads next to the GT
+    (``<folder>/<scene>_seg.png``, :mod:`mtc.viz.segmentation`); nothing for a cascade without 2D stages."""
+    from ..viz.segmentation import write_segmentation_pictures
+
+    stages = list(segmentation_stages(model))
+    if not stages or num_scenes <= 0:
+        return []
+    model.eval()
+    datamodule.setup("validate")
+    datamodule.set_sampling_seed(seed)
+    outputs = (model(move_batch(batch, device)) for batch in datamodule.val_dataloader())
+    return write_segmentation_pictures(outputs, stages, folder, max_scenes=num_scenes)

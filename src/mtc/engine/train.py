@@ -9,12 +9,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from ..io import atomic_write_text
 from .build import build_datamodule, build_model, build_trainer
-from .evaluate import evaluate_model
-from .report import print_config, write_evaluation_report
+from .evaluate import evaluate_model, headline, write_pictures
+from .report import print_config, report_model_evaluation
 
 
 def train(cfg: DictConfig) -> float | None:
-    """Train the configured cascade; returns the evaluated mAP (what a sweep optimises), if evaluated."""
+    """Train the configured cascade; returns what a sweep optimises (3D mAP, or the last 2D stage's
+    mIoU for a 2D-only cascade), if evaluated."""
     print_config(cfg)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
@@ -30,5 +31,8 @@ def train(cfg: DictConfig) -> float | None:
         return None
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=trainer.strategy.root_device,
                             iou_thresholds=cfg.eval.get("iou_thresholds"))
-    write_evaluation_report(result, output_dir / "evaluation", title=f"cascade {cfg.cascade.name}")
-    return result.mean["mAP"]
+    report_model_evaluation(model, result, output_dir / "evaluation", title=f"cascade {cfg.cascade.name}")
+    write_pictures(model, datamodule, output_dir / "evaluation" / "pictures", cfg.eval.get("pictures", 0),
+                   device=trainer.strategy.root_device)
+    figure = headline(model, result)
+    return None if figure is None else figure[1]
