@@ -88,13 +88,20 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             if not reader.split_path(split).is_file():
                 raise DataError(f"the {split} split file is missing", path=reader.split_path(split))
 
-    def _dataset(self, split: str, train: bool) -> SUNRGBDDataset:
+    def _dataset(self, split: str, train: bool, painted: bool = True) -> SUNRGBDDataset:
         seed = self.seed if self.seed is not None else torch.initial_seed() % _SEED_MODULUS
         return SUNRGBDDataset(
             self.root, split, label_version=self.label_version, num_points=self.num_points, train=train,
             augmentation=self.augmentation, eval_short_side=self.eval_short_side,
-            painter_cache_dir=self.painter_cache_dir, painter_channels=self.painter_channels, seed=seed,
+            painter_cache_dir=self.painter_cache_dir if painted else None,
+            painter_channels=self.painter_channels if painted else None, seed=seed,
             sampling_seed=self.sampling_seed, max_depth=self.max_depth, point_cache_dir=self.point_cache_dir)
+
+    def evaluation_dataset(self, split: str, painted: bool = False) -> SUNRGBDDataset:
+        """The unaugmented dataset of any split (train included), e.g. to paint it; ``painted=False``
+        reads no painter cache (the configured one may be the cache being written)."""
+        self._check_files()
+        return self._dataset(split, train=False, painted=painted)
 
     def setup(self, stage: str | None = None) -> None:
         """Check the files and build the datasets of ``stage`` (fit / validate / test / predict / None)."""

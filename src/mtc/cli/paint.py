@@ -1,0 +1,236 @@
+"""``mtc-paint CHECKPOINT [key=value ...]``: write a trained Painter's class probabilities to a painter cache.
+
+PointPainting (paper §3.5): the Painter's per-scene class-probability maps of the train and val
+splits go to the painter cache (:mod:`mtc.data.painter_cache`, format; :func:`mtc.engine.paint.paint`,
+procedure), which a Proposer is then trained on:
+
+    mtc-paint runs/2d/checkpoints/last.ckpt
+    mtc-train cascade=3d data.painter_cache_dir=DIR data.painter_channels=11
+
+The checkpoint may be a Painter alone (``cascade=2d``) or any cascade with a ``painter`` stage. The
+model and the data are rebuilt from the configuration stored in it; ``key=value`` overrides apply
+on top of it (``data.root=/elsewhere``, ``data.eval_short_side=530``), and these keys set the
+painting itself:
+
+    paint.out=DIR              the cache folder (default: <data.root>/mtc_painter/<run>_<checkpoint
+                               stem>, <run> the folder holding checkpoints/)
+    paint.splits=[train,val]   the splits to paint (default both)
+    paint.head=dl3             dl3 | aux | dl3+aux (default: the Painter's output_head)
+    paint.device=cpu|cuda      default: cuda when available
+    paint.batch_size=N         scenes per forward pass (default: data.eval_batch_size); the maps do
+                               not depend on it
+    paint.overwrite=true       repaint scenes already in the cache (default: skip them, so an
+                               interrupted painting resumes)
+
+Exit status: 0 done, 1 a data error (named scene and file), 2 bad arguments, an unusable
+checkpoint or one without a Painter.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import shlex
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+PROGRAM = "mtc-paint"
+PAINT_KEYS = ("out", "splits", "head", "device", "batch_size", "overwrite")
+PAINTER_STAGE = "painter"
+DEFAULT_CACHE_FOLDER = "mtc_painter"
+_HASH_CHUNK = 1 << 20
+
+
+class UsageError(ValueError):
+    """Arguments that cannot be used; ``main`` prints the message and exits with 2."""
+
+
+@dataclass
+class PaintSettings:
+    """The ``paint.*`` arguments, parsed (None: the default applies)."""
+
+    out: Path | None = None
+    splits: tuple[str, ...] = ("train", "val")
+    head: str | None = None
+    device: str | None = None
+    batch_size: int | None = None
+    overwrite: bool = False
+    overrides: list[str] = field(default_factory=list)
+
+
+def _parse_value(key: str, text: str):
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        value = OmegaConf.from_dotlist([f"value={text}"]).value
+    except OmegaConfBaseException as error:
+        raise UsageError(f"paint.{key}={text}: cannot parse the value ({error})") from error
+    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
+
+
+def _setting(settings: PaintSettings, key: str, text: str) -> None:
+    from ..data.sunrgbd import SPLITS
+    from ..models.segmenter import PROBABILITY_SOURCES
+
+    if key == "out":
+        if not text:
+            raise UsageError("paint.out must name a folder")
+        settings.out = Path(text)
+    elif key == "splits":
+        value = _parse_value(key, text)
+        splits = [value] if isinstance(value, str) else value
+        if not isinstance(splits, list) or not splits or any(s not in SPLITS for s in splits):
+            raise UsageError(f"paint.splits={text}: give a non-empty list of {list(SPLITS)}, "
+                             "e.g. paint.splits=[train,val]")
+        settings.splits = tuple(dict.fromkeys(splits))
+    elif key == "head":
+        if text not in PROBABILITY_SOURCES:
+            raise UsageError(f"paint.head={text}: choose one of {list(PROBABILITY_SOURCES)}")
+        settings.head = text
+    elif key == "device":
+        if not text:
+            raise UsageError("paint.device must name a device (cpu, cuda, cuda:1)")
+        settings.device = text
+    elif key == "batch_size":
+        value = _parse_value(key, text)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise UsageError(f"paint.batch_size={text}: must be an integer >= 1")
+        settings.batch_size = value
+    elif key == "overwrite":
+        value = _parse_value(key, text)
+        if not isinstance(value, bool):
+            raise UsageError(f"paint.overwrite={text}: must be true or false")
+        settings.overwrite = value
+
+
+def parse_arguments(argv: list[str]) -> tuple[Path, PaintSettings]:
+    """(checkpoint, settings with the remaining ``key=value`` config overrides); UsageError if unusable."""
+    checkpoint, settings = None, PaintSettings()
+    for argument in argv:
+        key, separator, value = argument.partition("=")
+        if not separator:
+            if checkpoint is not None:
+                raise UsageError(f"two checkpoints given ({checkpoint}, {argument})")
+            checkpoint = Path(argument)
+        elif key in ("checkpoint", "ckpt_path"):
+            checkpoint = Path(value)
+        elif key.startswith("paint."):
+            if key[len("paint."):] not in PAINT_KEYS:
+                raise UsageError(f"unknown setting {key!r}; the paint settings are "
+                                 f"{', '.join('paint.' + k for k in PAINT_KEYS)}")
+            _setting(settings, key[len("paint."):], value)
+        else:
+            settings.overrides.append(argument)
+    if checkpoint is None:
+        raise UsageError(f"give a checkpoint: {PROGRAM} path/to/last.ckpt [paint.out=DIR] [key=value ...]")
+    return checkpoint, settings
+
+
+def find_painter(model):
+    """The Painter of a model: the model itself, or the ``painter`` entry of a cascade's ``stages``.
+    ValueError when there is none."""
+    from ..models.painter import Painter
+
+    if isinstance(model, Painter):
+        return model
+    stages = getattr(model, "stages", None)
+    if stages is not None and PAINTER_STAGE in stages:
+        return stages[PAINTER_STAGE]
+    names = list(stages.keys()) if stages is not None else []
+    raise ValueError(f"the model has no Painter stage (a {type(model).__name__}"
+                     + (f" with stages {names}" if stages is not None else "")
+                     + "): paint with a checkpoint of cascade=2d, or of a cascade that lists 'painter'")
+
+
+def default_output_dir(data_root: str | Path, checkpoint: Path) -> Path:
+    """``<data root>/mtc_painter/<run>_<checkpoint stem>``: ``<run>`` is the folder that holds
+    ``checkpoints/`` (else the checkpoint's folder); characters other than letters, digits and
+    ``._-`` become ``-`` so the path is a plain Hydra override value (``=`` is not)."""
+    path = checkpoint.resolve()
+    run = path.parent.parent.name if path.parent.name == "checkpoints" else path.parent.name
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", f"{run}_{path.stem}").strip("-") or "painter"
+    return Path(data_root) / DEFAULT_CACHE_FOLDER / name
+
+
+def checkpoint_source(checkpoint: Path, head: str) -> str:
+    """What meta.json records as the producer: the checkpoint's name, content digest and head.
+    The digest, not the path, so a moved checkpoint still resumes its cache."""
+    digest = hashlib.sha256()
+    with open(checkpoint, "rb") as stream:
+        for chunk in iter(lambda: stream.read(_HASH_CHUNK), b""):
+            digest.update(chunk)
+    return f"{PROGRAM} {checkpoint.name} sha256:{digest.hexdigest()[:16]} head={head}"
+
+
+def override_argument(key: str, value: str | int) -> str:
+    """``key=value`` as one shell word that Hydra parses back to ``value`` (a string quoted for
+    Hydra where its grammar would refuse or retype it, e.g. a path with ``=``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    argument = f"{key}={value}"
+    try:
+        plain = OverridesParser.create().parse_override(argument).value() == value
+    except Exception:  # Hydra's grammar refuses it unquoted
+        plain = False
+    if not plain:
+        # Hydra's quoted strings: escape the quotes, and double the backslashes before a quote or the end.
+        text = re.sub(r"(\\*)('|$)", lambda m: 2 * m.group(1) + ("\\'" if m.group(2) else ""), str(value))
+        argument = f"{key}='{text}'"
+    return shlex.quote(argument)
+
+
+def main(argv: list[str] | None = None) -> int:
+    arguments = sys.argv[1:] if argv is None else argv
+    if any(argument in ("-h", "--help") for argument in arguments):
+        print(__doc__)
+        return 0
+    try:
+        checkpoint, settings = parse_arguments(arguments)
+    except UsageError as error:
+        print(f"{PROGRAM}: error: {error}", file=sys.stderr)
+        return 2
+
+    import torch
+
+    from ..data.errors import DataError
+    from ..engine.build import ConfigError, build_datamodule
+    from ..engine.checkpoint import CheckpointError, load_model
+    from ..engine.paint import paint
+
+    try:
+        model, cfg = load_model(checkpoint, settings.overrides)
+    except (CheckpointError, ConfigError) as error:
+        print(f"{PROGRAM}: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        painter = find_painter(model)
+    except ValueError as error:
+        print(f"{PROGRAM}: error: {checkpoint}: {error}", file=sys.stderr)
+        return 2
+    data_root = cfg.get("data", {}).get("root")
+    if settings.out is None and not data_root:
+        print(f"{PROGRAM}: error: the configuration has no data.root; give paint.out=DIR", file=sys.stderr)
+        return 2
+    out = settings.out if settings.out is not None else default_output_dir(data_root, checkpoint)
+    head = settings.head or painter.output_head
+    device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        datamodule = build_datamodule(cfg)
+        datamodule.prepare_data()
+        report = paint(painter, datamodule, out, splits=settings.splits, device=device, head=head,
+                       batch_size=settings.batch_size, overwrite=settings.overwrite,
+                       source=checkpoint_source(checkpoint, head))
+    except (DataError, ValueError) as error:
+        print(f"{PROGRAM}: error: {error}", file=sys.stderr)
+        return 1
+    print("\n".join(report.lines()))
+    print("train on the painted points with:\n  "
+          + " ".join([override_argument("data.painter_cache_dir", str(out)),
+                      override_argument("data.painter_channels", report.num_channels)]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,512 @@
+"""Painting (mtc.engine.paint, mtc-paint): 2D probabilities -> painter cache -> painted points.
+
+The fixture is a synthetic dataset of two image sizes (96x128 and 64x96), so batches mix padded
+sizes. Two fake stages with predictable outputs check the whole chain paint -> cache -> dataset:
+one whose probabilities are the one-hot 2D GT (scene contents must land on the right scene and
+pixels), one whose probabilities are an affine function of the pixel position (exact geometry of
+crop and resize). A small real Painter checks that the maps do not depend on the batch size.
+"""
+
+from __future__ import annotations
+
+import shlex
+import shutil
+import string
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from omegaconf import OmegaConf
+from torch import nn
+
+from mtc.cli import paint as cli
+from mtc.data import batch as keys
+from mtc.data.classes import NUM_SEG_CLASSES, SEG_CLASS_NAMES
+from mtc.data.collate import collate_scenes
+from mtc.data.datamodule import SUNRGBDDataModule
+from mtc.data.errors import DataError
+from mtc.data.painter_cache import PainterCache, stored_shape
+from mtc.data.synth import generate_dataset
+from mtc.data.synth.writer import SUBDIRS
+from mtc.data.sunrgbd import SUNRGBDReader
+from mtc.data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, ImageResize
+from mtc.engine.paint import _scene_probabilities, paint
+from mtc.models.deeplab import build_deeplabv3plus
+from mtc.models.painter import Painter
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+SPLIT_SCENES = {"train": ["000001", "000002", "000004", "000005"], "val": ["000003", "000006"]}
+NATIVE_HW = {"000001": (96, 128), "000002": (96, 128), "000003": (96, 128),
+             "000004": (64, 96), "000005": (64, 96), "000006": (64, 96)}
+EXTENSIONS = {"image": "jpg", "depth": "mat", "calib": "txt", "label": "txt", "label_v1": "txt"}
+# The one-hot fake: label k -> one-hot k; ignore (255) -> uniform.
+LOOKUP = np.full((256, NUM_SEG_CLASSES), 1.0 / NUM_SEG_CLASSES, dtype=np.float32)
+LOOKUP[:NUM_SEG_CLASSES] = np.eye(NUM_SEG_CLASSES, dtype=np.float32)
+QUANTUM = 0.5 / 255  # uint8 storage error
+
+
+# -- fixtures -------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def mixed_root(tmp_path_factory) -> Path:
+    """Scenes 1-3 at 96x128 (1, 2 train; 3 val) and 4-6 at 64x96 (4, 5 train; 6 val), one dataset."""
+    base = tmp_path_factory.mktemp("paint_data")
+    parts = [(base / "large", 3, 96, 128), (base / "small", 4, 64, 96)]
+    root = base / "sunrgbd_trainval"
+    for sub in SUBDIRS:
+        (root / sub).mkdir(parents=True)
+    number = 0
+    for folder, seed, height, width in parts:
+        generate_dataset(folder, 2, 1, seed=seed, height=height, width=width)
+        for source_number in range(1, 4):
+            number += 1
+            for sub, extension in EXTENSIONS.items():
+                shutil.copy(folder / sub / f"{source_number:06d}.{extension}", root / sub / f"{number:06d}.{extension}")
+    for split, scenes in SPLIT_SCENES.items():
+        (root / f"{split}_data_idx.txt").write_text("".join(f"{int(s)}\n" for s in scenes))
+    return root
+
+
+def datamodule(root: Path, **kwargs) -> SUNRGBDDataModule:
+    # The default (paper) training augmentation stays on: painting must not use it.
+    kwargs = {"num_points": 2000, "batch_size": 2, "num_workers": 0, "point_cache_dir": root.parent / "points",
+              **kwargs}
+    return SUNRGBDDataModule(root, **kwargs)
+
+
+class GroundTruthStage(nn.Module):
+    """Probabilities = LOOKUP of the batch's seg_gt; records what it saw."""
+
+    def __init__(self, class_names=SEG_CLASS_NAMES):
+        super().__init__()
+        self.class_names = tuple(class_names)
+        self.output_head = "dl3"
+        self.heads: list = []
+        self.modes: list[bool] = []
+        self.seen: dict[str, torch.Tensor] = {}
+
+    def forward(self, batch: dict) -> dict:
+        self.modes.append(self.training)
+        for i, scene_id in enumerate(batch[keys.SCENE_ID]):
+            height, width = batch[keys.IMAGE_SIZE][i].tolist()
+            self.seen[scene_id] = batch[keys.IMAGE][i, :, :height, :width].clone()
+        probs = torch.from_numpy(LOOKUP[:, :len(self.class_names)].copy())[batch[keys.SEG_GT]]
+        return {"fake_probs": probs.permute(0, 3, 1, 2)}
+
+    def probabilities(self, batch: dict, head: str | None = None) -> torch.Tensor:
+        self.heads.append(head)
+        return batch["fake_probs"]
+
+
+class PositionStage(nn.Module):
+    """Probabilities affine in the normalised position x = (u + 0.5) / w, y = (v + 0.5) / h of each
+    scene's own (unpadded) image: (x / 2, y / 2, 1 - x / 2 - y / 2). Resizing keeps x and y of a
+    point (pixel-centre convention), so at a native pixel the painted values are known exactly."""
+
+    class_names = ("x", "y", "rest")
+
+    def forward(self, batch: dict) -> dict:
+        count, _, height, width = batch[keys.IMAGE].shape
+        sizes = batch[keys.IMAGE_SIZE].float()
+        x = ((torch.arange(width) + 0.5)[None, None, :] / sizes[:, 1, None, None]).expand(count, height, width)
+        y = ((torch.arange(height) + 0.5)[None, :, None] / sizes[:, 0, None, None]).expand(count, height, width)
+        x, y = x.clamp(0, 1) / 2, y.clamp(0, 1) / 2  # the padding (x > 1) is cropped away anyway
+        return {"position_probs": torch.stack([x, y, 1 - x - y], 1)}
+
+    def probabilities(self, batch: dict, head: str | None = None) -> torch.Tensor:
+        return batch["position_probs"]
+
+
+def position_expected(native_pixels: np.ndarray, native_hw: tuple[int, int]) -> np.ndarray:
+    x = (native_pixels[:, 0] + 0.5) / native_hw[1] / 2
+    y = (native_pixels[:, 1] + 0.5) / native_hw[0] / 2
+    return np.stack([x, y, 1 - x - y], 1)
+
+
+def painted_samples(root: Path, cache: Path, channels: int, **kwargs):
+    """Every scene's PreparedSample read with the cache: val unaugmented, train augmented (the
+    points are painted from their native pixels before augmentation)."""
+    module = datamodule(root, painter_cache_dir=cache, painter_channels=channels, **kwargs)
+    for split in SPLIT_SCENES:
+        dataset = module._dataset(split, train=split == "train")
+        for index in range(len(dataset)):
+            yield dataset.prepare(index, epoch=1)
+
+
+def stored_maps(cache: Path) -> dict[str, np.ndarray]:
+    reader = PainterCache(cache)
+    return {scene: reader.read_map(scene, NATIVE_HW[scene]) for scene in NATIVE_HW}
+
+
+# -- the chain: paint -> cache -> painted points --------------------------------------------------
+@pytest.mark.parametrize("eval_short_side, radius", [(None, 6), (72, 9)])
+def test_one_hot_gt_paints_every_point_with_its_own_label(mixed_root, tmp_path, eval_short_side, radius):
+    cache = tmp_path / "cache"
+    report = paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=eval_short_side), cache,
+                   batch_size=3, progress=False)
+    assert {s: (r.written, r.skipped, r.scenes) for s, r in report.splits.items()} == \
+        {"train": (4, 0, 4), "val": (2, 0, 2)}
+    assert report.cache_dir == cache and report.num_channels == NUM_SEG_CLASSES
+    assert PainterCache(cache).channel_names == list(SEG_CLASS_NAMES)
+    # A point's stored value mixes native pixels within `radius` (x4 cells, bilinear, resize), so
+    # where the GT is uniform over that neighbourhood it must be the label's one-hot exactly.
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    checked, labels = 0, set()
+    for prepared in painted_samples(mixed_root, cache, NUM_SEG_CLASSES, eval_short_side=eval_short_side):
+        seg = prepared.scene.seg_gt
+        uniform = cv2.erode(seg, kernel) == cv2.dilate(seg, kernel)
+        height, width = seg.shape
+        col = np.clip(np.rint(prepared.native_pixels[:, 0]).astype(int), 0, width - 1)
+        row = np.clip(np.rint(prepared.native_pixels[:, 1]).astype(int), 0, height - 1)
+        inside = uniform[row, col]
+        painted = prepared.sample[keys.POINTS][:, 4:].numpy()
+        assert painted.shape == (2000, NUM_SEG_CLASSES)
+        np.testing.assert_allclose(painted.sum(1), 1, atol=NUM_SEG_CLASSES * QUANTUM)
+        np.testing.assert_allclose(painted[inside], LOOKUP[seg[row, col]][inside], atol=QUANTUM + 1e-6)
+        checked += int(inside.sum())
+        labels |= set(np.unique(seg[row, col][inside]).tolist())
+    assert checked > 3000
+    assert len(labels - {0, 255}) >= 2  # objects, not only background
+
+
+def test_native_maps_are_stored_exactly(mixed_root, tmp_path):
+    """At native resolution the written map is the stage's map: its x4 area average, quantised."""
+    cache = tmp_path / "cache"
+    paint(GroundTruthStage(), datamodule(mixed_root), cache, progress=False)
+    reader = SUNRGBDReader(mixed_root, cache_dir=mixed_root.parent / "points")
+    for scene, stored in stored_maps(cache).items():
+        seg = reader.read_scene(scene, with_maps=True).seg_gt
+        native = LOOKUP[seg]  # (H, W, C)
+        h, w = stored_shape(seg.shape, 4)
+        expected = np.stack([cv2.resize(np.ascontiguousarray(native[:, :, c]), (w, h), interpolation=cv2.INTER_AREA)
+                             for c in range(NUM_SEG_CLASSES)])
+        assert stored.shape == (NUM_SEG_CLASSES, h, w) and stored.dtype == np.uint8
+        assert np.abs(stored.astype(int) - np.rint(expected * 255).astype(int)).max() <= 1, scene
+
+
+def test_resized_batches_go_back_to_the_native_pixels(mixed_root, tmp_path):
+    """Batch images 4x smaller than native (24x32, 24x36): the positions painted onto the points
+    are those of their native pixels (crop to image_size, pixel-centre resize back)."""
+    cache = tmp_path / "cache"
+    stage = PositionStage()
+    paint(stage, datamodule(mixed_root, eval_short_side=24), cache, batch_size=4, progress=False)
+    margin = 8  # native pixels: inside it no resize or map cell is clamped at the border
+    checked = 0
+    for prepared in painted_samples(mixed_root, cache, 3, eval_short_side=24):
+        native_hw = prepared.scene.seg_gt.shape
+        painted = prepared.sample[keys.POINTS][:, 4:].numpy()
+        expected = position_expected(prepared.native_pixels, native_hw)
+        u, v = prepared.native_pixels.T
+        interior = (u >= margin) & (u <= native_hw[1] - 1 - margin) & (v >= margin) & (v <= native_hw[0] - 1 - margin)
+        np.testing.assert_allclose(painted[interior], expected[interior], atol=QUANTUM + 1e-4)
+        np.testing.assert_allclose(painted, expected, atol=0.03)  # border: clamped by half a batch pixel
+        checked += int(interior.sum())
+    assert checked > 5000
+
+
+@pytest.mark.parametrize("source_hw, target_hw", [((24, 32), (96, 128)), ((30, 41), (96, 128)),
+                                                  ((72, 96), (96, 128)), ((100, 133), (64, 96))])
+def test_scene_resize_is_cv2_bilinear_after_the_crop(source_hw, target_hw):
+    rng = np.random.default_rng(0)
+    padded = torch.from_numpy(rng.random((5, source_hw[0] + 7, source_hw[1] + 13)).astype(np.float32))
+    out = _scene_probabilities(padded, source_hw, target_hw)
+    crop = np.ascontiguousarray(padded[:, :source_hw[0], :source_hw[1]].numpy().transpose(1, 2, 0))
+    resize = ImageResize(source_hw, target_hw)
+    reference = np.concatenate([resize.apply_image(np.ascontiguousarray(crop[:, :, c:c + 1])).reshape(*target_hw, -1)
+                                for c in range(5)], axis=2).transpose(2, 0, 1)
+    assert out.shape == (5, *target_hw) and out.dtype == np.float32
+    np.testing.assert_allclose(out, reference, atol=2e-5)
+    same = _scene_probabilities(padded, source_hw, source_hw)
+    np.testing.assert_array_equal(same, padded[:, :source_hw[0], :source_hw[1]].numpy())
+
+
+def test_train_split_is_painted_without_augmentation_in_eval_mode(mixed_root, tmp_path):
+    stage = GroundTruthStage()
+    stage.train()
+    paint(stage, datamodule(mixed_root), tmp_path / "cache", splits=["train"], head="aux", progress=False)
+    assert sorted(stage.seen) == SPLIT_SCENES["train"]
+    assert set(stage.heads) == {"aux"} and stage.modes and not any(stage.modes)
+    assert stage.training  # mode restored
+    reader = SUNRGBDReader(mixed_root)
+    mean, std = np.array(IMAGENET_MEAN_RGB), np.array(IMAGENET_STD_RGB)
+    for scene, image in stage.seen.items():
+        native = (reader.read_image(scene).astype(np.float64) - mean) / std  # not flipped, resized, recoloured
+        assert tuple(image.shape[1:]) == NATIVE_HW[scene]
+        np.testing.assert_allclose(image[:3].numpy().transpose(1, 2, 0), native, atol=1e-4)
+    assert not (tmp_path / "cache" / "probs" / "000003.npz").exists()  # val not asked for
+
+
+# -- resuming, mismatching caches, bad arguments --------------------------------------------------
+def test_resume_skips_painted_scenes_and_overwrite_repaints(mixed_root, tmp_path):
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, cache, progress=False)
+    before = stored_maps(cache)
+    (cache / "probs" / "000004.npz").unlink()
+    (cache / "probs" / "000006.npz").unlink()
+    stage = GroundTruthStage()
+    report = paint(stage, module, cache, progress=False)
+    assert {s: (r.written, r.skipped) for s, r in report.splits.items()} == {"train": (1, 3), "val": (1, 1)}
+    assert sorted(stage.seen) == ["000004", "000006"]  # the others were not even loaded
+    after = stored_maps(cache)
+    for scene in NATIVE_HW:
+        np.testing.assert_array_equal(after[scene], before[scene])
+    report = paint(GroundTruthStage(), module, cache, overwrite=True, progress=True)
+    assert (report.written, report.skipped) == (6, 0)
+    assert any("total: 6 written, 0 skipped" in line for line in report.lines())
+
+
+def test_loader_workers_give_the_same_maps(mixed_root, tmp_path):
+    paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=72), tmp_path / "w0", progress=False)
+    paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=72, num_workers=2), tmp_path / "w2",
+          batch_size=3, progress=False)
+    serial, parallel = stored_maps(tmp_path / "w0"), stored_maps(tmp_path / "w2")
+    for scene in NATIVE_HW:
+        np.testing.assert_array_equal(serial[scene], parallel[scene])
+
+
+def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_path):
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, cache, splits="val", progress=False)
+    with pytest.raises(DataError, match="num_channels") as error:
+        paint(PositionStage(), module, cache, progress=False)
+    assert str(cache) in str(error.value)
+    renamed = GroundTruthStage(class_names=("void",) + SEG_CLASS_NAMES[1:])
+    with pytest.raises(DataError, match="channel_names") as error:
+        paint(renamed, module, cache, progress=False)
+    assert str(cache) in str(error.value)
+    with pytest.raises(DataError, match="painted by") as error:
+        paint(GroundTruthStage(), module, cache, source="another network", progress=False)
+    assert str(cache) in str(error.value)
+    with pytest.warns(UserWarning, match="painted by"):
+        report = paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
+    assert report.written == 6
+
+
+def test_the_cache_the_configuration_reads_may_be_the_one_being_written(mixed_root, tmp_path):
+    """A configuration that already names the (not yet existing) cache can paint it."""
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root, painter_cache_dir=cache, painter_channels=NUM_SEG_CLASSES)
+    assert paint(GroundTruthStage(), module, cache, progress=False).written == 6
+    assert module.painter_cache_dir == cache
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"splits": ["test"]}, ValueError, "unknown split"),
+    ({"splits": []}, ValueError, "at least one"),
+    ({"batch_size": 0}, ValueError, "batch_size"),
+])
+def test_bad_arguments_are_refused_before_writing(mixed_root, tmp_path, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        paint(GroundTruthStage(), datamodule(mixed_root), tmp_path / "cache", progress=False, **kwargs)
+    assert not (tmp_path / "cache").exists()
+
+
+def test_bad_cache_folder_and_bad_stage_outputs_are_named(mixed_root, tmp_path):
+    (tmp_path / "file").write_text("not a folder")
+    with pytest.raises(DataError, match="not a folder") as error:
+        paint(GroundTruthStage(), datamodule(mixed_root), tmp_path / "file", progress=False)
+    assert "file" in str(error.value)
+
+    class Strided(PositionStage):
+        def probabilities(self, batch, head=None):
+            return batch["position_probs"][:, :, ::4, ::4]
+
+    with pytest.raises(ValueError, match=r"\(B, C, H, W\).*000001"):
+        paint(Strided(), datamodule(mixed_root), tmp_path / "cache", progress=False)
+
+    class NotProbabilities(PositionStage):
+        def probabilities(self, batch, head=None):
+            return 0.5 * batch["position_probs"]
+
+    with pytest.raises(ValueError, match="scene 000001: .*sum to 1"):
+        paint(NotProbabilities(), datamodule(mixed_root), tmp_path / "cache2", progress=False)
+
+    class NotFinite(PositionStage):
+        def probabilities(self, batch, head=None):
+            return batch["position_probs"] * torch.nan
+
+    with pytest.raises(ValueError, match="scene 000001: .*NaN"):
+        paint(NotFinite(), datamodule(mixed_root), tmp_path / "cache3", progress=False)
+    with pytest.raises(DataError, match="does not exist"):
+        paint(PositionStage(), datamodule(mixed_root.parent / "nowhere"), tmp_path / "cache4", progress=False)
+
+
+# -- a real Painter: the maps do not depend on the batch size --------------------------------------
+@pytest.fixture(scope="module")
+def tiny_painter() -> Painter:
+    torch.manual_seed(0)
+    network = build_deeplabv3plus(18, 4, output_stride=8, channels=32, low_level_channels=16, aux_channels=32)
+    generator = torch.Generator().manual_seed(1)
+    for module in network.modules():
+        if isinstance(module, nn.BatchNorm2d):  # non-trivial eval-mode statistics
+            module.running_mean.copy_(torch.randn(module.num_features, generator=generator) * 0.1)
+            module.running_var.copy_(torch.rand(module.num_features, generator=generator) + 0.5)
+    with torch.no_grad():  # confident predictions, so the maps vary over the image
+        network.dl3_classifier[1].weight.mul_(300)
+        network.aux_classifier[1].weight.mul_(300)
+    return Painter(network).eval()
+
+
+def test_real_painter_maps_do_not_depend_on_the_batch_size(mixed_root, tmp_path, tiny_painter):
+    module = datamodule(mixed_root)
+    paint(tiny_painter, module, tmp_path / "b1", batch_size=1, progress=False)
+    paint(tiny_painter, module, tmp_path / "b3", batch_size=3, progress=False)  # mixes both image sizes
+    paint(tiny_painter, module, tmp_path / "b3again", batch_size=3, progress=False)
+    one, three, again = (stored_maps(tmp_path / name) for name in ("b1", "b3", "b3again"))
+    for scene in NATIVE_HW:
+        assert one[scene].std() > 5  # the maps are not near-constant: the comparison means something
+        assert np.abs(one[scene].astype(int) - three[scene].astype(int)).max() <= 1, scene
+        np.testing.assert_array_equal(three[scene], again[scene])  # deterministic
+    assert meta_source(tmp_path / "b1") == "Painter head=dl3"
+
+    # Why scenes are grouped by padded size: padded with a larger scene, a small one's output changes.
+    dataset = module._dataset("train", train=False)
+    large, small = dataset[0], dataset[2]
+    with torch.no_grad():
+        alone = tiny_painter.probabilities(tiny_painter.run(collate_scenes([small])))
+        mixed = tiny_painter.probabilities(tiny_painter.run(collate_scenes([large, small])))
+    assert (alone[0] - mixed[1, :, :64, :96]).abs().max() > 0.05
+
+
+def meta_source(cache: Path) -> str:
+    return PainterCache(cache).meta["source"]
+
+
+# -- mtc-paint ------------------------------------------------------------------------------------
+class FakeCascade(nn.Module):
+    def __init__(self, **stages):
+        super().__init__()
+        self.stages = nn.ModuleDict(stages)
+
+
+@pytest.fixture()
+def fake_checkpoint(tmp_path) -> Path:
+    path = tmp_path / "run7" / "checkpoints" / "last.ckpt"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(b"weights")
+    return path
+
+
+def patch_loading(monkeypatch, model, root: Path, calls: list | None = None):
+    def load_model(path, overrides=None):
+        if calls is not None:
+            calls.append((Path(path), list(overrides or [])))
+        return model, OmegaConf.create({"data": {"root": str(root)}})
+
+    monkeypatch.setattr("mtc.engine.checkpoint.load_model", load_model)
+    monkeypatch.setattr("mtc.engine.build.build_datamodule", lambda cfg: datamodule(Path(cfg.data.root)))
+
+
+def test_cli_paints_a_cascade_painter_into_the_default_folder(mixed_root, fake_checkpoint, monkeypatch, capsys):
+    stage, calls = GroundTruthStage(), []
+    patch_loading(monkeypatch, FakeCascade(painter=stage, proposer=nn.Identity()), mixed_root, calls)
+    assert cli.main([str(fake_checkpoint), "paint.device=cpu", "paint.batch_size=2", "data.eval_short_side=72"]) == 0
+    assert calls == [(fake_checkpoint, ["data.eval_short_side=72"])]
+    out = mixed_root / "mtc_painter" / "run7_last"
+    assert sorted(p.stem for p in (out / "probs").glob("*.npz")) == sorted(NATIVE_HW)
+    printed = capsys.readouterr().out
+    assert f"data.painter_cache_dir={out} data.painter_channels=11" in printed
+    assert "train: 4 written, 0 skipped of 4 scenes" in printed and "val: 2 written, 0 skipped of 2" in printed
+    assert meta_source(out).startswith("mtc-paint last.ckpt sha256:") and meta_source(out).endswith("head=dl3")
+    # Rerun: everything is skipped.
+    assert cli.main([str(fake_checkpoint), f"paint.out={out}", "paint.device=cpu"]) == 0
+    assert "total: 0 written, 6 skipped" in capsys.readouterr().out
+    shutil.rmtree(out)
+
+
+def test_cli_settings_reach_paint(mixed_root, fake_checkpoint, tmp_path, monkeypatch, capsys):
+    stage = GroundTruthStage()
+    patch_loading(monkeypatch, FakeCascade(painter=stage), mixed_root)
+    out = tmp_path / "a=b cache"
+    assert cli.main([str(fake_checkpoint), f"paint.out={out}", "paint.splits=val", "paint.head=dl3+aux",
+                     "paint.device=cpu"]) == 0
+    assert sorted(stage.seen) == SPLIT_SCENES["val"] and set(stage.heads) == {"dl3+aux"}
+    printed = capsys.readouterr().out
+    suggested = next(line for line in printed.splitlines() if "data.painter_cache_dir" in line)
+    words = shlex.split(suggested)
+    assert words[1] == "data.painter_channels=11"
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    assert OverridesParser.create().parse_override(words[0]).value() == str(out)  # quoted: '=' in the path
+    assert meta_source(out).endswith("head=dl3+aux")
+
+
+def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, monkeypatch, fake_checkpoint,
+                                                                  mixed_root, capsys):
+    assert cli.find_painter(tiny_painter) is tiny_painter
+    assert cli.find_painter(FakeCascade(painter=tiny_painter)) is tiny_painter
+    for model, message in [(FakeCascade(proposer=nn.Identity()), "stages ['proposer']"), (nn.Identity(), "Identity")]:
+        patch_loading(monkeypatch, model, mixed_root)
+        assert cli.main([str(fake_checkpoint)]) == 2
+        error = capsys.readouterr().err
+        assert "no Painter stage" in error and message in error and str(fake_checkpoint) in error
+
+
+def test_cli_reports_unusable_checkpoints(tmp_path, capsys):
+    missing = tmp_path / "missing.ckpt"
+    assert cli.main([str(missing)]) == 2
+    assert f"{missing}: checkpoint file does not exist" in capsys.readouterr().err
+    corrupt = tmp_path / "corrupt.ckpt"
+    corrupt.write_bytes(b"not a zip archive")
+    assert cli.main([str(corrupt)]) == 2
+    assert f"{corrupt}: cannot read the checkpoint safely" in capsys.readouterr().err
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {}}, foreign)
+    assert cli.main([str(foreign)]) == 2
+    assert "no stored mtc configuration" in capsys.readouterr().err
+
+
+def test_cli_parses_settings_and_overrides():
+    checkpoint, settings = cli.parse_arguments(
+        ["run/last.ckpt", "paint.out=/tmp/x", "paint.splits=[val,train]", "paint.head=aux", "paint.device=cuda:1",
+         "paint.batch_size=4", "paint.overwrite=true", "data.root=/data", "data.eval_short_side=530"])
+    assert checkpoint == Path("run/last.ckpt")
+    assert settings.out == Path("/tmp/x") and settings.splits == ("val", "train") and settings.head == "aux"
+    assert settings.device == "cuda:1" and settings.batch_size == 4 and settings.overwrite is True
+    assert settings.overrides == ["data.root=/data", "data.eval_short_side=530"]
+    checkpoint, settings = cli.parse_arguments(["checkpoint=a.ckpt", "paint.splits=train"])
+    assert checkpoint == Path("a.ckpt") and settings.splits == ("train",) and settings.overwrite is False
+    assert settings.head is None and settings.batch_size is None and settings.out is None
+
+
+@pytest.mark.parametrize("argv, match", [
+    ([], "give a checkpoint"),
+    (["a.ckpt", "b.ckpt"], "two checkpoints"),
+    (["a.ckpt", "paint.outdir=x"], "unknown setting 'paint.outdir'"),
+    (["a.ckpt", "paint.splits=[test]"], "paint.splits"),
+    (["a.ckpt", "paint.splits=[]"], "paint.splits"),
+    (["a.ckpt", "paint.head=best"], "paint.head=best"),
+    (["a.ckpt", "paint.overwrite=maybe"], "paint.overwrite"),
+    (["a.ckpt", "paint.batch_size=0"], "paint.batch_size"),
+    (["a.ckpt", "paint.batch_size=two"], "paint.batch_size"),
+    (["a.ckpt", "paint.out="], "paint.out"),
+])
+def test_cli_usage_errors_exit_2(argv, match, capsys):
+    with pytest.raises(cli.UsageError, match=match):
+        cli.parse_arguments(argv)
+    assert cli.main(argv) == 2
+    assert capsys.readouterr().err.startswith("mtc-paint: error: ")
+
+
+def test_cli_help_and_default_folder_names(capsys, tmp_path):
+    assert cli.main(["--help"]) == 0
+    assert "paint.out=DIR" in capsys.readouterr().out
+    checkpoint = tmp_path / "runs" / "2d run" / "checkpoints" / "epoch=3-step=10.ckpt"
+    assert cli.default_output_dir("/data", checkpoint) == Path("/data/mtc_painter/2d-run_epoch-3-step-10")
+    assert cli.default_output_dir("/data", tmp_path / "x" / "model.ckpt") == Path("/data/mtc_painter/x_model")
+    assert cli.override_argument("data.painter_cache_dir", "/plain/path") == "data.painter_cache_dir=/plain/path"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.text(alphabet=string.ascii_letters + string.digits + " /._-=',\\[]{}()$:\"~+@#!*?%&", min_size=1))
+def test_suggested_override_parses_back_to_the_folder(folder):
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    words = shlex.split(cli.override_argument("data.painter_cache_dir", folder))
+    assert len(words) == 1
+    assert OverridesParser.create().parse_override(words[0]).value() == folder
