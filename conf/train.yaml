@@ -2,15 +2,17 @@
 #   mtc-train cascade=3d proposer=votenet_small trainer.max_steps=5
 #   mtc-train cascade=2d painter/backbone=resnet50
 #   mtc-train experiment=sunrgbd_paper_3d data.root=/data/sunrgbd_trainval
-# Every stage group is composed; the cascade builds the stages it lists (cascade.stages).
+# Every stage group is composed; the cascade builds the stages it lists (cascade.stages) and, coming
+# after them, sets how they connect.
 # recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch).
 defaults:
   - train_schema
   - data: synthetic
-  - cascade: 3d
   - painter: deeplab
   - proposer: votenet_small
   - seg3dto2d: deeplab
+  - refiner: pointnet_small
+  - cascade: 3d
   - trainer: default
   - logger: csv
   - callbacks: default

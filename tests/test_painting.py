@@ -4,34 +4,24 @@ from __future__ import annotations
 
 import pytest
 import torch
-import torch.nn.functional as F
 
-from mtc.models.painting import fusion_dropout_mask, paint_points, sample_pixel_features
+from mtc.models.painting import fusion_dropout_mask, paint_points
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
-def test_integer_pixels_read_their_own_cell_and_half_pixels_interpolate():
-    feature_map = torch.arange(2 * 3 * 4 * 5, dtype=torch.float64).view(2, 3, 4, 5)
+def test_paint_points_reads_integer_pixels_exactly_and_interpolates_half_pixels():
+    probabilities = torch.arange(2 * 3 * 4 * 5, dtype=torch.float64).view(2, 3, 4, 5)
     pixels = torch.tensor([[[0.0, 0.0], [4.0, 3.0], [2.0, 1.0]], [[1.5, 2.0], [3.0, 0.5], [-3.0, 9.0]]],
                           dtype=torch.float64)
-    got = sample_pixel_features(feature_map, pixels)
-    torch.testing.assert_close(got[0, 0], feature_map[0, :, 0, 0])
-    torch.testing.assert_close(got[0, 1], feature_map[0, :, 3, 4])
-    torch.testing.assert_close(got[0, 2], feature_map[0, :, 1, 2])
-    torch.testing.assert_close(got[1, 0], (feature_map[1, :, 2, 1] + feature_map[1, :, 2, 2]) / 2)
-    torch.testing.assert_close(got[1, 1], (feature_map[1, :, 0, 3] + feature_map[1, :, 1, 3]) / 2)
-    torch.testing.assert_close(got[1, 2], feature_map[1, :, 3, 0])  # off the image: the nearest border cell
-
-
-def test_strided_map_equals_sampling_its_bilinear_upsampling():
-    generator = torch.Generator().manual_seed(0)
-    coarse = torch.randn(1, 6, 5, 7, generator=generator, dtype=torch.float64)
-    fine = F.interpolate(coarse, scale_factor=4, mode="bilinear", align_corners=False)
-    rows, cols = torch.meshgrid(torch.arange(2, 18), torch.arange(2, 26), indexing="ij")  # away from the border
-    pixels = torch.stack([cols.flatten(), rows.flatten()], -1)[None].double()
-    got = sample_pixel_features(coarse, pixels, stride=4)
-    torch.testing.assert_close(got[0], fine[0, :, rows.flatten(), cols.flatten()].T)
+    points = torch.zeros(2, 3, 4, dtype=torch.float64)
+    got = paint_points(points, pixels, probabilities)[..., 4:]
+    torch.testing.assert_close(got[0, 0], probabilities[0, :, 0, 0])
+    torch.testing.assert_close(got[0, 1], probabilities[0, :, 3, 4])
+    torch.testing.assert_close(got[0, 2], probabilities[0, :, 1, 2])
+    torch.testing.assert_close(got[1, 0], (probabilities[1, :, 2, 1] + probabilities[1, :, 2, 2]) / 2)
+    torch.testing.assert_close(got[1, 1], (probabilities[1, :, 0, 3] + probabilities[1, :, 1, 3]) / 2)
+    assert not got[1, 2].any()  # off the image: no paint
 
 
 def test_paint_points_replaces_the_painted_channels_and_is_differentiable():

@@ -169,13 +169,14 @@ def test_configs_ship_in_a_non_editable_install(tmp_path):
 
 TINY_2D = [o for o in TINY if not o.startswith("cascade=")] + [
     "data.synthesize.height=64", "data.synthesize.width=80", "data.augmentation.short_side_range=[56,72]",
-    "data.eval_short_side=64", "seg3dto2d.fusion.points_per_proposal=64", "trainer.max_epochs=1"]
+    "data.eval_short_side=64", "seg3dto2d.fusion.points_per_proposal=64", "trainer.max_epochs=1",
+    "refiner.points_per_roi=32", "refiner.eval_points_per_roi=32"]
 
 
 def test_backbone_groups_select_each_2d_network_separately(tmp_path):
     cfg = compose_train(tmp_path, ["painter/backbone=resnet50", "seg3dto2d/backbone=resnet101"])
     assert cfg.painter.network.backbone.depth == 50 and cfg.painter.network.backbone.in_channels == 4
-    assert cfg.seg3dto2d.network.backbone.depth == 101 and cfg.seg3dto2d.network.backbone.in_channels == 23
+    assert cfg.seg3dto2d.network.backbone.depth == 101
     default = compose_train(tmp_path, [])
     assert default.painter.network.backbone.depth == default.seg3dto2d.network.backbone.depth == 18
     assert default.painter.network.backbone.pretrained is None  # tests and presets never need weights
@@ -191,34 +192,36 @@ def test_unknown_stage_list_is_a_config_error(tmp_path):
         build_model(cfg)
 
 
+CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d")
+
+
 @pytest.fixture(scope="module")
-def trained_2d_runs(tmp_path_factory):
+def trained_cascades(tmp_path_factory):
     from mtc.engine.train import train
 
     runs = {}
-    for cascade in ("2d", "3d2d"):
+    for cascade in CASCADES:
         tmp_path = tmp_path_factory.mktemp(f"train_{cascade}")
         cfg = compose_train(tmp_path, TINY_2D + [f"cascade={cascade}"])
         runs[cascade] = (tmp_path, train(cfg))
     return runs
 
 
-@pytest.mark.parametrize("cascade", ["2d", "3d2d"])
-def test_2d_cascades_train_evaluate_and_round_trip_through_mtc_eval(trained_2d_runs, cascade):
+@pytest.mark.parametrize("cascade", CASCADES)
+def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained_cascades, cascade):
     from mtc.cli.eval import main
 
-    tmp_path, headline = trained_2d_runs[cascade]
+    tmp_path, headline = trained_cascades[cascade]
     before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
-    stage = "painter" if cascade == "2d" else "seg3dto2d"
-    for head in ("dl3", "aux", "dl3+aux"):
+    stage = {"2d": "painter", "3d3d": None}.get(cascade, "seg3dto2d")
+    for head in ("dl3", "aux", "dl3+aux") if stage else ():
         assert 0.0 <= before["mean"][f"{stage}/{head}/mIoU"] <= 1.0
-    assert ("mAP" in before["mean"]) == (cascade == "3d2d")
-    expected = before["mean"]["mAP" if cascade == "3d2d" else "painter/dl3/mIoU"]
-    assert headline == pytest.approx(expected)
+    assert ("mAP" in before["mean"]) == (cascade != "2d")
+    assert headline == pytest.approx(before["mean"]["mAP" if cascade != "2d" else "painter/dl3/mIoU"])
     table = (tmp_path / "run" / "evaluation" / "table.md").read_text()
-    assert f"{stage} dl3+aux" in table and "Background" in table
+    assert (f"{stage} dl3+aux" in table) == (stage is not None)
     pictures = sorted((tmp_path / "run" / "evaluation" / "pictures").glob("*_seg.png"))
-    assert len(pictures) == 2  # eval.pictures=4, but the tiny val split has 2 scenes
+    assert len(pictures) == (2 if stage else 0)  # eval.pictures=4, but the tiny val split has 2 scenes
     out = tmp_path / "eval"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
                  "eval.device=cpu"]) == 0
@@ -239,3 +242,21 @@ def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):
     cfg = compose_train(tmp_path, TINY + ["cascade=2d", f"painter.ckpt={checkpoint}"])
     with pytest.raises(CheckpointError, match="has no 'painter' stage"):
         build_model(cfg)
+
+
+@pytest.mark.parametrize("overrides, stage, width", [
+    (["cascade=3d3d"], "refiner", 9),
+    (["cascade=3d2d3d"], "refiner", 9 + 11),
+    (["cascade=3d2d3d", "refiner.fusion_train=dl3_features", "refiner.fusion_test=dl3_features"], "refiner", 9 + 128),
+    (["cascade=3d2d"], "seg3dto2d", 4 + 10 + 9),
+    (["cascade=3d2d", "seg3dto2d.fusion.mode=drop"], "seg3dto2d", 4),
+    (["cascade=3d", "data.painter_channels=11"], "proposer", 1 + 11),
+])
+def test_input_widths_propagate_from_what_feeds_each_stage(tmp_path, overrides, stage, width):
+    from mtc.engine.build import build_model
+
+    model = build_model(compose_train(tmp_path, TINY + overrides))
+    built = model.stages[stage]
+    got = {"refiner": lambda: built.network.in_channels, "seg3dto2d": lambda: built.network.in_channels,
+           "proposer": lambda: built.input_feature_dim}[stage]()
+    assert got == width

@@ -4,7 +4,7 @@ network:
   _target_: mtc.models.votenet.VoteNet
   backbone:
     _target_: mtc.models.pointnet2.PointNet2Backbone
-    input_feature_dim: 1          # height; the cascade adds the painted channels
+    input_feature_dim: null       # null: 1 (height) + the data's painted channels (data.painter_channels)
     num_points: [2048, 1024, 512, 256]
     radii: [0.2, 0.4, 0.8, 1.2]
     num_neighbours: [64, 32, 16, 16]

@@ -18,7 +18,7 @@ fusion:
   _target_: mtc.models.fusion.ProposalFusion
   points_per_proposal: 512   # n of Eq. 1
   mode: fuse                 # fuse | zeros (Table 5 "without 3D-to-2D fusion": RGB-D only, same network)
-                             # | drop (RGB-D only, network in_channels 4)
+                             # | drop (RGB-D only, 4 input channels)
 num_object_classes: 10
 eval_sampling_seed: 0
 output_head: dl3             # the probabilities handed on when the caller does not choose: dl3 | aux | dl3+aux

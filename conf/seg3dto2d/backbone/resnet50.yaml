@@ -1,7 +1,7 @@
 # @package seg3dto2d.network.backbone
 # ResNet50 for Seg3Dto2D (mtc-train seg3dto2d/backbone=resnet50): conf/backbone/resnet50.yaml on
-# RGB-D + the 3D-to-2D fusion map: 4 + C + 9 = 23 channels (4 with seg3dto2d.fusion.mode=drop).
+# RGB-D + the 3D-to-2D fusion map.
 defaults:
   - /backbone/resnet50@_here_
   - _self_
-in_channels: 23
+in_channels: null   # null: 4 + C + 9 = 23 (RGB-D + the fusion map), 4 with seg3dto2d.fusion.mode=drop

@@ -8,7 +8,7 @@ from omegaconf import DictConfig, OmegaConf
 from ..models.cascade import CascadeModule
 
 # The stage kinds a cascade is made of; each is built from the config group of the same name.
-STAGE_GROUPS = ("painter", "proposer", "seg3dto2d")
+STAGE_GROUPS = ("painter", "proposer", "seg3dto2d", "refiner")
 # A stage config may name a checkpoint to start from: ``<stage>.ckpt=PATH`` (e.g. a trained Painter).
 INIT_CHECKPOINT_KEY = "ckpt"
 
@@ -36,6 +36,29 @@ def cascade_stage_names(cfg: DictConfig) -> list[str]:
     return stages
 
 
+def fill_input_widths(cfg: DictConfig, name: str, node: dict) -> None:
+    """Shapes propagate from stage to stage: an input width left ``null`` in a stage's config is set
+    from what feeds that stage (the data's painted channels, the fusion mode, the fused 2D source)."""
+    from ..data.classes import NUM_CLASSES, NUM_SEG_CLASSES
+    from ..geometry import GEOMETRIC_FEATURE_DIM
+    from ..models.fusion import fusion_channels
+    from ..models.painter import RGBD_CHANNELS
+    from ..models.refiner import fused_channels
+
+    network = node.get("network") or {}
+    if name == "proposer" and network.get("backbone", {}).get("input_feature_dim", 0) is None:
+        # height + the painted class probabilities of the data
+        network["backbone"]["input_feature_dim"] = 1 + int(cfg.data.get("painter_channels") or 0)
+    elif name == "seg3dto2d" and network.get("backbone", {}).get("in_channels", 0) is None:
+        mode = (node.get("fusion") or {}).get("mode", "fuse")
+        extra = 0 if mode == "drop" else fusion_channels(int(node.get("num_object_classes", NUM_CLASSES)))
+        network["backbone"]["in_channels"] = RGBD_CHANNELS + extra
+    elif name == "refiner" and network.get("in_channels", 0) is None:
+        network["in_channels"] = GEOMETRIC_FEATURE_DIM + fused_channels(
+            node.get("segmentation_stage"), node.get("fusion_train", "aux"),
+            int(node.get("num_seg_classes", NUM_SEG_CLASSES)), int(node.get("dl3_feature_channels", 128)))
+
+
 def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
     node = cfg.get(name)
     if node is None:
@@ -43,8 +66,9 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
                           f"add `- {name}: <option>` to the defaults or `+{name}=<option>`")
     node = OmegaConf.to_container(node, resolve=True)
     init_checkpoint = node.pop(INIT_CHECKPOINT_KEY, None)
+    fill_input_widths(cfg, name, node)
     extra = {}
-    if name == "proposer":
+    if name in ("proposer", "refiner"):  # the 3D stages measure AP
         extra["eval_iou_thresholds"] = cfg.get("eval", {}).get("iou_thresholds")
     stage = instantiate(node, **extra)
     if init_checkpoint is not None and load_init_weights:

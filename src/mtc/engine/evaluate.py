@@ -16,7 +16,7 @@ import torch
 from ..data import batch as keys
 from ..evaluation import evaluate_detections
 from ..evaluation.metrics import SegmentationIoU
-from ..models.proposer import ground_truth_per_scene
+from ..models.detector import ground_truth_per_scene
 from ..models.segmenter import PROBABILITY_SOURCES, SegmentationStage, head_probabilities
 
 

@@ -15,7 +15,7 @@ from ..evaluation.tables import segmentation_table
 from ..io import atomic_write_text
 
 # The groups shown first in the printed config; the rest follow in their own order.
-CONFIG_ORDER = ("data", "cascade", "painter", "proposer", "seg3dto2d", "recipe", "trainer", "logger", "callbacks", "paths")
+CONFIG_ORDER = ("data", "cascade", "painter", "proposer", "seg3dto2d", "refiner", "recipe", "trainer", "logger", "callbacks", "paths")
 
 
 def print_config(cfg: DictConfig, console: Console | None = None) -> None:

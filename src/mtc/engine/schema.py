@@ -115,6 +115,7 @@ class TrainSchema:
     painter: Any = None
     proposer: Any = None
     seg3dto2d: Any = None
+    refiner: Any = None
     recipe: Any = None
     trainer: Any = None
     logger: Any = None

@@ -1,0 +1,510 @@
+"""The Refiner stage (paper §3.4, Eq. 4-6): RoI sampling, targets, 2D-to-3D fusion policies, loss, detections."""
+
+from __future__ import annotations
+
+import inspect
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mtc.data.classes import NUM_CLASSES, NUM_SEG_CLASSES
+from mtc.geometry import box3d_iou_aligned, enlarge_boxes, geometric_features, limit_period, points_in_boxes
+from mtc.models.cascade import CascadeModule
+from mtc.models.detector import HEADLINE_METRICS
+from mtc.models.refiner import RAW, Refiner
+from mtc.models.refiner_network import RefinerPointNet
+from mtc.models.painting import bilinear_pixel_values, fusion_dropout_mask
+from mtc.models.refiner_points import sample_roi_points
+from mtc.models.refiner_targets import decode_residuals, encode_residuals, iou_target, refiner_targets
+from test_segmentation_stages import HEIGHT, WIDTH, camera_batch, proposer
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "refiner"
+SEG = "seg3dto2d"
+
+
+def tiny_network(in_channels: int = 9) -> RefinerPointNet:
+    return RefinerPointNet(in_channels, point_mlp=(16, 16, 32), fc=(32, 32), head_channels=32)
+
+
+def refiner(segmentation_stage: str | None = None, fusion_train: str = "aux", fusion_test: str = "dl3+aux",
+            **kwargs) -> Refiner:
+    channels = 9
+    if segmentation_stage is not None:
+        channels += 128 if fusion_train == "dl3_features" else NUM_SEG_CLASSES
+    kwargs = {"points_per_roi": 32, "eval_points_per_roi": 48, **kwargs}
+    return Refiner(tiny_network(channels), segmentation_stage=segmentation_stage, fusion_train=fusion_train,
+                   fusion_test=fusion_test, **kwargs)
+
+
+def with_proposals(batch: dict, copies: int = 3, seed: int = 1) -> dict:
+    """Proposals: the GT boxes jittered ``copies`` times, random class distributions and objectness."""
+    generator = torch.Generator().manual_seed(seed)
+    gt = batch["gt_boxes"]
+    boxes = gt.repeat(1, copies, 1) + 0.05 * torch.randn(gt.shape[0], gt.shape[1] * copies, 7, generator=generator)
+    boxes[..., 3:6] = boxes[..., 3:6].abs() + 0.2
+    b, k = boxes.shape[:2]
+    probs = torch.rand(b, k, NUM_CLASSES, generator=generator).softmax(-1)
+    return {**batch, "proposal_boxes": boxes, "proposal_class_probs": probs,
+            "proposal_objectness": torch.rand(b, k, generator=generator)}
+
+
+def with_segmentation(batch: dict, seed: int = 2) -> dict:
+    """The keys a 2D stage named seg3dto2d adds: random logits of both heads and stride-4 DL3 features."""
+    generator = torch.Generator().manual_seed(seed)
+    b = batch["image"].shape[0]
+    return {**batch, f"{SEG}_dl3_logits": torch.randn(b, NUM_SEG_CLASSES, HEIGHT, WIDTH, generator=generator),
+            f"{SEG}_aux_logits": torch.randn(b, NUM_SEG_CLASSES, HEIGHT, WIDTH, generator=generator),
+            f"{SEG}_dl3_features": torch.randn(b, 128, HEIGHT // 4, WIDTH // 4, generator=generator)}
+
+
+def same_boxes(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-6) -> None:
+    """Equal as boxes: same centre and sizes, yaw equal modulo pi (a box turned by pi is the same box)."""
+    torch.testing.assert_close(a[..., :6], b[..., :6], atol=atol, rtol=0)
+    yaw_difference = limit_period(a[..., 6] - b[..., 6], 0.5, math.pi)
+    torch.testing.assert_close(yaw_difference, torch.zeros_like(yaw_difference), atol=atol, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------
+# Sampling points per RoI
+# ------------------------------------------------------------------------------------------
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), num_points=st.integers(0, 60), num_boxes=st.integers(1, 5),
+       num_samples=st.integers(1, 24))
+def test_sampling_draws_inside_without_replacement_when_it_can(seed, num_points, num_boxes, num_samples):
+    generator = torch.Generator().manual_seed(seed)
+    points = torch.rand(2, num_points, 3, generator=generator, dtype=torch.float64) * 4 - 2
+    boxes = torch.cat([torch.rand(2, num_boxes, 3, generator=generator, dtype=torch.float64) * 4 - 2,
+                       torch.rand(2, num_boxes, 3, generator=generator, dtype=torch.float64) * 2 + 0.05,
+                       torch.rand(2, num_boxes, 1, generator=generator, dtype=torch.float64) * 6 - 3], -1)
+    sample = sample_roi_points(points, boxes, num_samples, torch.Generator().manual_seed(seed))
+    assert sample.index.shape == (2, num_boxes, num_samples) and sample.count.shape == (2, num_boxes)
+    for b in range(2):
+        inside = points_in_boxes(points[b], boxes[b])  # (N, K), the reference containment
+        for k in range(num_boxes):
+            members = set(inside[:, k].nonzero()[:, 0].tolist())
+            drawn = sample.index[b, k].tolist()
+            assert sample.count[b, k] == len(members)
+            if not members:
+                continue  # an empty RoI: indices are meaningless, count says so
+            assert set(drawn) <= members
+            if len(members) >= num_samples:
+                assert len(set(drawn)) == num_samples  # without replacement
+            else:
+                assert set(drawn) == members  # every inside point, the rest drawn with replacement
+    again = sample_roi_points(points, boxes, num_samples, torch.Generator().manual_seed(seed))
+    assert torch.equal(again.index, sample.index)
+
+
+def test_replacement_draws_are_spread_over_the_inside_points():
+    points = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0], [5.0, 5.0, 5.0]]])
+    box = torch.tensor([[[0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]]])
+    sample = sample_roi_points(points, box, 3000, torch.Generator().manual_seed(0))
+    counts = torch.bincount(sample.index.flatten(), minlength=4)
+    assert counts[3] == 0 and (counts[:3] > 800).all()  # ~1000 each: uniform with replacement
+
+
+def test_points_drawn_lie_in_the_enlarged_box_and_features_are_the_geometric_features():
+    stage = refiner(enlarge_ratio=1.5, enlarge_margin=0.1).train()
+    batch = with_proposals(camera_batch())
+    rois = stage.roi_features(batch, torch.Generator().manual_seed(3))
+    proposals = batch["proposal_boxes"]
+    enlarged = enlarge_boxes(proposals, 1.5, 0.1)
+    xyz = batch["points"][..., :3]
+    assert rois.features.shape == (2, proposals.shape[1], 32, 9) and rois.valid.all()
+    some_outside_the_proposal = False
+    for b in range(2):
+        for k in range(proposals.shape[1]):
+            drawn = xyz[b, rois.point_index[b, k]]
+            assert points_in_boxes(drawn, enlarged[b, k][None]).all()
+            some_outside_the_proposal |= bool((~points_in_boxes(drawn, proposals[b, k][None])).any())
+            # Features w.r.t. the un-enlarged proposal, exactly geometric_features of the drawn points.
+            expected = geometric_features(drawn[None], proposals[b, k][None])[0]
+            torch.testing.assert_close(rois.features[b, k], expected, rtol=0, atol=0)
+    assert some_outside_the_proposal  # the enlargement adds context points (negative face distances)
+    for b in range(2):
+        assert rois.point_count[b].tolist() == points_in_boxes(xyz[b], enlarged[b]).sum(0).tolist()
+
+
+def test_an_empty_proposal_gets_zero_features_and_keeps_its_box():
+    stage = refiner().train()
+    batch = with_proposals(camera_batch())
+    batch["proposal_boxes"][0, 1] = torch.tensor([40.0, 40.0, 40.0, 0.5, 0.5, 0.5, 0.3])  # far from every point
+    out = stage(batch)
+    valid = out[RAW]["roi_valid"]
+    assert not valid[0, 1] and valid.sum() == valid.numel() - 1
+    assert not stage.roi_features(batch).features[0, 1].any()
+    torch.testing.assert_close(out["refined_boxes"][0, 1], batch["proposal_boxes"][0, 1], rtol=0, atol=0)
+    torch.testing.assert_close(out["refined_class_probs"][0, 1], batch["proposal_class_probs"][0, 1], rtol=0, atol=0)
+    assert out["refined_iou"][0, 1] == 0 and out["refined_confidence"][0, 1] == 0
+    losses = stage.compute_loss({**batch, **out})
+    assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_every_proposal_empty_gives_a_zero_loss_with_gradients():
+    stage = refiner().train()
+    batch = with_proposals(camera_batch())
+    batch["proposal_boxes"][..., :3] += 50.0
+    out = stage(batch)
+    losses = stage.compute_loss({**batch, **out})
+    assert float(losses["loss"].detach()) == 0.0
+    losses["loss"].backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in stage.network.parameters())
+
+
+# ------------------------------------------------------------------------------------------
+# Targets: residual coding, matching, Eq. 6
+# ------------------------------------------------------------------------------------------
+
+box_values = st.tuples(*[st.floats(-5, 5)] * 3, *[st.floats(0.05, 5)] * 3, st.floats(-math.pi, math.pi))
+
+
+@settings(max_examples=200, deadline=None)
+@given(gt=box_values, proposal=box_values)
+def test_decode_inverts_encode(gt, proposal):
+    gt, proposal = torch.tensor(gt, dtype=torch.float64), torch.tensor(proposal, dtype=torch.float64)
+    residuals = encode_residuals(gt, proposal)
+    assert -math.pi / 2 <= residuals[6] < math.pi / 2  # heading modulo pi: the nearer equivalent heading
+    decoded = decode_residuals(residuals, proposal)
+    same_boxes(decoded, gt, atol=1e-9)
+    assert float(box3d_iou_aligned(decoded, gt)) == pytest.approx(1.0, abs=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(proposal=box_values, centre=st.tuples(*[st.floats(-2, 2)] * 3), sizes=st.tuples(*[st.floats(-3, 3)] * 3),
+       heading=st.floats(-1.5, 1.5))
+def test_encode_inverts_decode(proposal, centre, sizes, heading):
+    proposal = torch.tensor(proposal, dtype=torch.float64)
+    residuals = torch.tensor([*centre, *sizes, heading], dtype=torch.float64)
+    torch.testing.assert_close(encode_residuals(decode_residuals(residuals, proposal), proposal), residuals,
+                               atol=1e-9, rtol=0)
+
+
+def test_residuals_of_an_analytic_case():
+    proposal = torch.tensor([1.0, 2.0, 0.5, 2.0, 1.0, 0.5, math.pi / 2])  # heading along +y
+    gt = torch.tensor([1.0, 3.0, 0.75, 4.0, 1.0, 0.25, math.pi / 2 + 0.1 + math.pi])  # 1 m ahead, turned by pi + 0.1
+    expected = torch.tensor([0.5, 0.0, 0.5, math.log(2.0), 0.0, math.log(0.5), 0.1])
+    torch.testing.assert_close(encode_residuals(gt, proposal), expected, atol=1e-6, rtol=0)
+
+
+def test_matching_by_3d_iou_on_a_constructed_case():
+    gt = torch.tensor([[[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0], [5.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.3],
+                        [10.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0]],
+                       [[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0], [0.0] * 7, [0.0] * 7]])
+    labels = torch.tensor([[4, 7, 1], [2, -1, -1]])
+    valid = torch.tensor([[True, True, False], [False, False, False]])  # scene 1 has no (valid) GT
+    proposals = torch.tensor([[0.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0],  # = GT 0: IoU 1
+                              [1.0, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0],  # half of GT 0: IoU 1/3
+                              [1.5, 0.0, 0.0, 2.0, 1.0, 1.0, 0.0],  # a quarter: IoU 1/7
+                              [10.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0],  # on the padding box only: IoU 0
+                              [5.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.3 - math.pi]])  # GT 1 turned by pi: IoU 1
+    targets = refiner_targets(proposals[None].repeat(2, 1, 1), gt, labels, valid, NUM_CLASSES, positive_iou=0.25)
+    torch.testing.assert_close(targets.matched_iou[0], torch.tensor([1.0, 1 / 3, 1 / 7, 0.0, 1.0]), atol=1e-5, rtol=0)
+    assert targets.matched_index[0, [0, 1, 2, 4]].tolist() == [0, 0, 0, 1]
+    assert targets.positive[0].tolist() == [True, True, False, False, True]
+    assert targets.class_target[0].tolist() == [4, 4, NUM_CLASSES, NUM_CLASSES, 7]  # background = C
+    residuals = targets.residual_target[0]
+    torch.testing.assert_close(residuals[1], torch.tensor([-0.5, 0, 0, 0, 0, 0, 0.0]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(residuals[[0, 2, 3, 4]], torch.zeros(4, 7), atol=1e-6, rtol=0)  # pi turn: 0
+    torch.testing.assert_close(targets.iou_target[0], iou_target(targets.matched_iou[0]), rtol=0, atol=0)
+    # Scene 1: no GT, every proposal a background negative with IoU target 0.
+    assert not targets.positive[1].any() and (targets.class_target[1] == NUM_CLASSES).all()
+    assert not targets.iou_target[1].any() and not targets.residual_target[1].any()
+
+
+def test_iou_targets_are_eq6():
+    iou = torch.tensor([0.0, 0.1, 0.15, 0.4, 0.5, 0.65, 0.8, 1.0])
+    torch.testing.assert_close(iou_target(iou), torch.tensor([0.0, 0.0, 0.0, 0.5, 0.7, 1.0, 1.0, 1.0]),
+                               atol=1e-6, rtol=0)
+
+
+def test_the_perfect_residuals_decode_to_the_gt_and_cost_no_box_loss():
+    stage = refiner().train()
+    batch = with_proposals(camera_batch())
+    out = stage(batch)
+    targets = refiner_targets(batch["proposal_boxes"], batch["gt_boxes"], batch["gt_labels"], batch["gt_valid"],
+                              NUM_CLASSES, stage.positive_iou)
+    assert targets.positive.all()  # the jittered copies overlap their GT well
+    matched = torch.gather(batch["gt_boxes"], 1, targets.matched_index[..., None].expand(-1, -1, 7))
+    same_boxes(decode_residuals(targets.residual_target, batch["proposal_boxes"]), matched, atol=1e-5)
+    perfect = {**out, RAW: {**out[RAW], "residuals": targets.residual_target}}
+    assert float(stage.compute_loss({**batch, **perfect})["loss_box"].detach()) == pytest.approx(0.0, abs=1e-12)
+    assert float(stage.compute_loss({**batch, **out})["loss_box"].detach()) > 0
+
+
+# ------------------------------------------------------------------------------------------
+# The stage: shapes, loss, gradients, training, detections, determinism
+# ------------------------------------------------------------------------------------------
+
+def test_outputs_have_the_documented_shapes_and_ranges():
+    stage = refiner().train()
+    batch = with_proposals(camera_batch())
+    out = stage(batch)
+    b, k = batch["proposal_boxes"].shape[:2]
+    assert out["refined_boxes"].shape == (b, k, 7) and out["refined_class_probs"].shape == (b, k, NUM_CLASSES)
+    assert out["refined_iou"].shape == (b, k) and out["refined_confidence"].shape == (b, k)
+    assert out[RAW]["class_logits"].shape == (b, k, NUM_CLASSES + 1) and out[RAW]["residuals"].shape == (b, k, 7)
+    torch.testing.assert_close(out["refined_class_probs"].sum(-1), torch.ones(b, k))
+    for key in ("refined_iou", "refined_confidence"):
+        assert ((out[key] >= 0) & (out[key] <= 1)).all()
+    assert (out["refined_boxes"][..., 3:6] > 0).all()
+    # score_mode=class_iou: P(foreground) x IoU estimate.
+    foreground = 1 - out[RAW]["class_logits"].softmax(-1)[..., -1]
+    torch.testing.assert_close(out["refined_confidence"], foreground * out["refined_iou"])
+    stage.eval()
+    assert stage.roi_features(batch).features.shape[2] == 48  # eval_points_per_roi
+
+
+def test_loss_is_finite_and_the_box_term_vanishes_without_gt():
+    stage = refiner().train()
+    batch = with_proposals(camera_batch())
+    losses = stage.compute_loss({**batch, **stage(batch)})
+    assert set(losses) >= {"loss", "loss_box", "loss_cls", "loss_iou"}
+    torch.testing.assert_close(losses["loss"], losses["loss_box"] + losses["loss_cls"] + losses["loss_iou"])
+    no_gt = {**batch, "gt_valid": torch.zeros_like(batch["gt_valid"]),
+             "gt_labels": torch.full_like(batch["gt_labels"], -1)}
+    out = stage(no_gt)
+    losses = stage.compute_loss({**no_gt, **out})
+    assert float(losses["loss_box"].detach()) == 0.0 and all(torch.isfinite(v) for v in losses.values())
+    losses["loss"].backward()
+    assert all(torch.isfinite(p.grad).all() for p in stage.network.parameters() if p.grad is not None)
+    # Empty GT tensors (M = 0) work too.
+    empty = {**batch, "gt_boxes": torch.zeros(2, 0, 7), "gt_labels": torch.zeros(2, 0, dtype=torch.long),
+             "gt_valid": torch.zeros(2, 0, dtype=torch.bool)}
+    losses = stage.compute_loss({**empty, **stage(empty)})
+    assert float(losses["loss_box"].detach()) == 0.0 and torch.isfinite(losses["loss"])
+
+
+def test_the_refiner_loss_trains_the_proposer_through_the_geometric_features():
+    torch.manual_seed(0)
+    cascade = CascadeModule({"proposer": proposer(), "refiner": refiner()})
+    outputs = cascade(camera_batch())
+    assert outputs[RAW]["roi_valid"].any()
+    cascade.stages["refiner"].compute_loss(outputs)["loss"].backward()  # the refiner's loss alone
+    reached = [name for name, p in cascade.stages["proposer"].named_parameters()
+               if p.grad is not None and p.grad.abs().sum() > 0]
+    assert any("proposal_head" in name for name in reached), "no gradient reached the proposal head"
+    assert any("backbone" in name for name in reached), "no gradient reached the point backbone"
+    # Control: with the proposals cut from the graph, nothing reaches the Proposer.
+    cascade.zero_grad(set_to_none=True)
+    outputs = cascade.stages["proposer"].run(camera_batch())
+    outputs["proposal_boxes"] = outputs["proposal_boxes"].detach()
+    stage = cascade.stages["refiner"]
+    stage.compute_loss({**outputs, **stage(outputs)})["loss"].backward()
+    assert all(p.grad is None for p in cascade.stages["proposer"].parameters())
+    assert cascade.detections(cascade.eval()(camera_batch())) is not None  # the cascade's detector: the refiner
+
+
+def test_a_few_steps_on_a_fixed_batch_lower_the_loss():
+    torch.manual_seed(0)
+    stage = refiner().train()
+    batch = with_proposals(camera_batch(), copies=4)
+    optimizer = torch.optim.Adam(stage.parameters(), lr=3e-3)
+    history = []
+    for _ in range(40):
+        losses = stage.compute_loss({**batch, **stage(batch)})
+        optimizer.zero_grad()
+        losses["loss"].backward()
+        optimizer.step()
+        history.append(float(losses["loss"].detach()))
+    assert np.mean(history[-5:]) < 0.5 * np.mean(history[:5]), history
+
+
+def test_detections_are_valid_per_scene_dicts_and_feed_the_ap():
+    stage = refiner().eval()
+    batch = with_proposals(camera_batch())
+    outputs = {**batch, **stage(batch)}
+    detections = stage.detections(outputs)
+    assert len(detections) == 2
+    for scene in detections:
+        assert set(scene) == {"boxes", "scores", "labels"}
+        d = len(scene["scores"])
+        assert d > 0 and scene["boxes"].shape == (d, 7) and scene["labels"].shape == (d,)
+        assert torch.isfinite(scene["boxes"]).all() and ((scene["scores"] >= 0) & (scene["scores"] <= 1)).all()
+        assert ((scene["labels"] >= 0) & (scene["labels"] < NUM_CLASSES)).all()
+    stage.update_metrics(outputs, "train")
+    assert stage.compute_metrics("train") == {}
+    stage.update_metrics(outputs, "val")
+    metrics = stage.compute_metrics("val")
+    assert set(metrics) == set(HEADLINE_METRICS) and all(0 <= v <= 1 for v in metrics.values())
+    assert stage.compute_metrics("val") == {}  # reset
+
+
+def test_evaluation_is_deterministic():
+    stage = refiner(SEG, fusion_test="dl3+aux").eval()
+    batch = with_segmentation(with_proposals(camera_batch()))
+    first, second = stage(batch), stage(batch)
+    for key in ("refined_boxes", "refined_class_probs", "refined_iou", "refined_confidence"):
+        assert torch.equal(first[key], second[key]), key
+
+
+# ------------------------------------------------------------------------------------------
+# 2D-to-3D fusion policies and fusion dropout
+# ------------------------------------------------------------------------------------------
+
+def nearest_reference(probabilities: torch.Tensor, pixels: torch.Tensor) -> np.ndarray:
+    """(B, C, H, W), (B, N, 2) -> (B, N, C) in numpy: np.rint to the nearest pixel, zeros off the image."""
+    probabilities, pixels = probabilities.detach().numpy(), pixels.numpy()
+    b, c, h, w = probabilities.shape
+    u, v = np.rint(pixels[..., 0]).astype(int), np.rint(pixels[..., 1]).astype(int)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros((*pixels.shape[:2], c), dtype=np.float32)
+    for scene in range(b):
+        rows = np.nonzero(inside[scene])[0]
+        out[scene, rows] = probabilities[scene][:, v[scene, rows], u[scene, rows]].T
+    return out
+
+
+def drawn(values: np.ndarray, index: torch.Tensor) -> torch.Tensor:
+    """(B, N, C) per-point values -> (B, K, n, C) at the drawn points."""
+    return torch.from_numpy(np.stack([values[b][index[b].numpy()] for b in range(len(values))]))
+
+
+@pytest.mark.parametrize("train, test", [("aux", "dl3"), ("dl3", "dl3+aux"), ("aux", "aux")])
+def test_training_fuses_fusion_train_and_evaluation_fusion_test(train, test):
+    stage = refiner(SEG, fusion_train=train, fusion_test=test, fusion_dropout=0.0)
+    batch = with_segmentation(with_proposals(camera_batch()))
+    pixels = batch["point_pixels"]
+    u, v = torch.round(pixels[..., 0]), torch.round(pixels[..., 1])
+    on_image = (u >= 0) & (u < WIDTH) & (v >= 0) & (v < HEIGHT)
+    assert on_image.any() and (~on_image).any()  # the room reaches past the image: both cases are exercised
+    dl3, aux = batch[f"{SEG}_dl3_logits"].softmax(1), batch[f"{SEG}_aux_logits"].softmax(1)
+    heads = {"dl3": dl3, "aux": aux, "dl3+aux": 0.5 * (dl3 + aux)}
+    for mode, source in (("train", train), ("eval", test)):
+        getattr(stage, mode)()
+        rois = stage.roi_features(batch)
+        assert rois.fused_source == source and rois.fusion_kept.all()
+        expected = drawn(nearest_reference(heads[source], pixels), rois.point_index)
+        torch.testing.assert_close(rois.features[..., 9:], expected, rtol=0, atol=1e-6)
+        for other in set(heads) - {source}:
+            assert not torch.allclose(rois.features[..., 9:], drawn(nearest_reference(heads[other], pixels),
+                                                                     rois.point_index))
+
+
+def test_dl3_features_are_sampled_bilinearly_at_the_exact_pixel():
+    stage = refiner(SEG, fusion_train="dl3_features", fusion_test="dl3_features", fusion_dropout=0.0).eval()
+    batch = with_segmentation(with_proposals(camera_batch()))
+    features = batch[f"{SEG}_dl3_features"]
+    rois = stage.roi_features(batch)
+    assert rois.features.shape[-1] == 9 + 128 and rois.fused_source == "dl3_features"
+    # Reference: F.interpolate's align_corners=False bilinear, written out in numpy.
+    maps, pixels = features.numpy(), batch["point_pixels"].numpy().astype(np.float64)
+    h, w = maps.shape[-2:]
+    x = np.clip((pixels[..., 0] + 0.5) * w / WIDTH - 0.5, 0, w - 1)
+    y = np.clip((pixels[..., 1] + 0.5) * h / HEIGHT - 0.5, 0, h - 1)
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    reference = np.zeros((*pixels.shape[:2], 128))
+    for b in range(2):
+        m = maps[b].transpose(1, 2, 0)  # (h, w, C)
+        reference[b] = ((1 - fy[b]) * ((1 - fx[b]) * m[y0[b], x0[b]] + fx[b] * m[y0[b], x1[b]])
+                        + fy[b] * ((1 - fx[b]) * m[y1[b], x0[b]] + fx[b] * m[y1[b], x1[b]]))
+    u, v = np.rint(pixels[..., 0]), np.rint(pixels[..., 1])
+    reference[~((u >= 0) & (u < WIDTH) & (v >= 0) & (v < HEIGHT))] = 0
+    expected = drawn(reference.astype(np.float32), rois.point_index)
+    torch.testing.assert_close(rois.features[..., 9:], expected, rtol=0, atol=1e-5)
+    # At integer pixels this is exactly F.interpolate onto the image (how DL3 logits reach full size).
+    full = F.interpolate(features, size=(HEIGHT, WIDTH), mode="bilinear", align_corners=False)
+    grid = torch.tensor([[[0.0, 0.0], [WIDTH - 1.0, HEIGHT - 1.0], [17.0, 30.0], [62.0, 3.0]]]).repeat(2, 1, 1)
+    sampled = bilinear_pixel_values(features, grid, (HEIGHT, WIDTH))
+    expected = torch.stack([full[:, :, int(vv), int(uu)] for uu, vv in grid[0]], 1)
+    torch.testing.assert_close(sampled, expected, rtol=0, atol=1e-5)
+
+
+def test_fusion_dropout_zeroes_exactly_the_chosen_scenes():
+    stage = refiner(SEG, fusion_train="aux", fusion_dropout=0.5).train()
+    batch = with_segmentation(with_proposals(camera_batch(batch=4)))
+    rois = stage.roi_features(batch, torch.Generator().manual_seed(5))
+    kept = rois.fusion_kept
+    assert kept.sum() == 2  # exactly half of an even batch
+    fused = rois.features[..., 9:]
+    assert not fused[~kept].any()
+    expected = drawn(nearest_reference(batch[f"{SEG}_aux_logits"].softmax(1), batch["point_pixels"]), rois.point_index)
+    torch.testing.assert_close(fused[kept], expected[kept], rtol=0, atol=1e-6)
+    assert fused[kept].any()
+    # The geometric part is never dropped; evaluation fuses every scene.
+    assert rois.features[~kept][..., :9].any()
+    assert stage.eval().roi_features(batch).fusion_kept.all()
+
+
+def test_fusion_dropout_mask_drops_half_exactly_or_on_average():
+    for seed in range(20):
+        generator = torch.Generator().manual_seed(seed)
+        assert int((~fusion_dropout_mask(8, 0.5, generator)).sum()) == 4
+    dropped = [int((~fusion_dropout_mask(3, 0.5, torch.Generator().manual_seed(s))).sum()) for s in range(200)]
+    assert set(dropped) == {1, 2} and abs(np.mean(dropped) - 1.5) < 0.15
+    assert fusion_dropout_mask(5, 0.0).all() and not fusion_dropout_mask(5, 1.0).any()
+    chosen = torch.stack([~fusion_dropout_mask(4, 0.5, torch.Generator().manual_seed(s)) for s in range(200)])
+    assert (chosen.float().mean(0) - 0.5).abs().max() < 0.12  # every scene equally likely
+
+
+def test_gradients_reach_the_fused_2d_predictions():
+    stage = refiner(SEG, fusion_train="aux", fusion_dropout=0.0).train()
+    batch = with_segmentation(with_proposals(camera_batch()))
+    batch[f"{SEG}_aux_logits"].requires_grad_(True)
+    stage.compute_loss({**batch, **stage(batch)})["loss"].backward()
+    assert batch[f"{SEG}_aux_logits"].grad.abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------
+# Errors and configuration
+# ------------------------------------------------------------------------------------------
+
+def test_bad_inputs_name_what_is_wrong():
+    batch = with_proposals(camera_batch())
+    with pytest.raises(ValueError, match="put a proposer stage before the refiner"):
+        refiner()(camera_batch())
+    nan = {**batch, "proposal_boxes": batch["proposal_boxes"].clone()}
+    nan["proposal_boxes"][0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="proposal_boxes holds NaN"):
+        refiner()(nan)
+    with pytest.raises(ValueError, match=r"proposal_boxes must be \(B, K, 7\)"):
+        refiner()({**batch, "proposal_boxes": batch["proposal_boxes"][..., :6]})
+    with pytest.raises(ValueError, match="proposal_class_probs must be"):
+        refiner()({**batch, "proposal_class_probs": batch["proposal_class_probs"][..., :5]})
+    with pytest.raises(ValueError, match="put the seg3dto2d stage before the refiner"):
+        refiner(SEG)(batch)
+    with pytest.raises(ValueError, match="in_channels=20"):
+        Refiner(tiny_network(9), segmentation_stage=SEG)
+    with pytest.raises(ValueError, match="in_channels=137"):
+        Refiner(tiny_network(9), segmentation_stage=SEG, fusion_train="dl3_features", fusion_test="dl3_features")
+    with pytest.raises(ValueError, match="must be used in both or neither"):
+        Refiner(tiny_network(137), segmentation_stage=SEG, fusion_train="dl3_features", fusion_test="dl3")
+    with pytest.raises(ValueError, match="fusion_test must be one of"):
+        refiner(SEG, fusion_test="dl4")
+    with pytest.raises(ValueError, match="score_mode"):
+        refiner(score_mode="best")
+    with pytest.raises(ValueError, match="compute_loss"):
+        refiner().compute_loss(batch)
+
+
+def test_configs_build_and_name_every_argument():
+    from hydra import compose, initialize_config_dir
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from mtc.engine.build import fill_input_widths
+
+    documented = set(OmegaConf.load(CONF / "pointnet.yaml"))
+    arguments = set(inspect.signature(Refiner.__init__).parameters) - {"self", "stage_kwargs", "class_names",
+                                                                       "eval_iou_thresholds"}
+    assert arguments <= documented, arguments - documented
+    network = set(OmegaConf.load(CONF / "pointnet.yaml").network) - {"_target_"}
+    assert network == set(inspect.signature(RefinerPointNet.__init__).parameters) - {"self"}
+    with initialize_config_dir(config_dir=str(CONF.parent), version_base=None):
+        for name in ("pointnet", "pointnet_small"):
+            node = OmegaConf.to_container(compose(config_name=f"refiner/{name}").refiner, resolve=True)
+            assert node.pop("ckpt") is None
+            assert node["network"]["in_channels"] is None  # set by the build from what the refiner fuses
+            fill_input_widths(OmegaConf.create({"data": {}}), "refiner", node)
+            stage = instantiate(node)
+            assert isinstance(stage, Refiner) and stage.network.in_channels == 9
