@@ -24,6 +24,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from mtc.cli import paint as cli
+from mtc.engine import paint as painting_engine
 from mtc.data import batch as keys
 from mtc.data.classes import NUM_SEG_CLASSES, SEG_CLASS_NAMES
 from mtc.data.collate import collate_scenes
@@ -438,8 +439,8 @@ def test_cli_settings_reach_paint(mixed_root, fake_checkpoint, tmp_path, monkeyp
 
 def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, monkeypatch, fake_checkpoint,
                                                                   mixed_root, capsys):
-    assert cli.find_painter(tiny_painter) is tiny_painter
-    assert cli.find_painter(FakeCascade(painter=tiny_painter)) is tiny_painter
+    assert painting_engine.find_painter(tiny_painter) is tiny_painter
+    assert painting_engine.find_painter(FakeCascade(painter=tiny_painter)) is tiny_painter
     for model, message in [(FakeCascade(proposer=nn.Identity()), "stages ['proposer']"), (nn.Identity(), "Identity")]:
         patch_loading(monkeypatch, model, mixed_root)
         assert cli.main([str(fake_checkpoint)]) == 2
@@ -497,8 +498,8 @@ def test_cli_help_and_default_folder_names(capsys, tmp_path):
     assert cli.main(["--help"]) == 0
     assert "paint.out=DIR" in capsys.readouterr().out
     checkpoint = tmp_path / "runs" / "2d run" / "checkpoints" / "epoch=3-step=10.ckpt"
-    assert cli.default_output_dir("/data", checkpoint) == Path("/data/mtc_painter/2d-run_epoch-3-step-10")
-    assert cli.default_output_dir("/data", tmp_path / "x" / "model.ckpt") == Path("/data/mtc_painter/x_model")
+    assert painting_engine.default_output_dir("/data", checkpoint) == Path("/data/mtc_painter/2d-run_epoch-3-step-10")
+    assert painting_engine.default_output_dir("/data", tmp_path / "x" / "model.ckpt") == Path("/data/mtc_painter/x_model")
     assert cli.override_argument("data.painter_cache_dir", "/plain/path") == "data.painter_cache_dir=/plain/path"
 
 

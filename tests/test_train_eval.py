@@ -192,7 +192,7 @@ def test_unknown_stage_list_is_a_config_error(tmp_path):
         build_model(cfg)
 
 
-CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d")
+CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d", "2d3d2d3d")
 
 
 @pytest.fixture(scope="module")
@@ -214,6 +214,9 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     tmp_path, headline = trained_cascades[cascade]
     before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
     stage = {"2d": "painter", "3d3d": None}.get(cascade, "seg3dto2d")
+    if cascade == "2d3d2d3d":  # trained its Painter first, in its own run folder, and painted both splits
+        assert (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").is_file()
+        assert len(list((tmp_path / "run" / "painter" / "painted" / "probs").glob("*.npz"))) == 6
     for head in ("dl3", "aux", "dl3+aux") if stage else ():
         assert 0.0 <= before["mean"][f"{stage}/{head}/mIoU"] <= 1.0
     assert ("mAP" in before["mean"]) == (cascade != "2d")
@@ -260,3 +263,34 @@ def test_input_widths_propagate_from_what_feeds_each_stage(tmp_path, overrides, 
     got = {"refiner": lambda: built.network.in_channels, "seg3dto2d": lambda: built.network.in_channels,
            "proposer": lambda: built.input_feature_dim}[stage]()
     assert got == width
+
+
+def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades):
+    from mtc.data import batch as keys
+    from mtc.engine.checkpoint import load_model
+    from mtc.models.cascade import ENSEMBLE_CANDIDATES
+    from mtc.models.painting import paint_points
+
+    tmp_path, _ = trained_cascades["2d3d2d3d"]
+    checkpoint = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    model, cfg = load_model(checkpoint, ["cascade.recursions=2"])
+    assert model.recursions == 2
+    from mtc.engine.build import build_datamodule
+
+    datamodule = build_datamodule(cfg)
+    datamodule.setup("validate")
+    batch = next(iter(datamodule.val_dataloader()))
+    seen = []
+    model.stages["proposer"].register_forward_pre_hook(lambda module, args: seen.append(args[0][keys.POINTS]))
+    with torch.no_grad():
+        first = model.run_stages(batch)
+        seen.clear()
+        outputs = model(batch)
+    assert len(seen) == 2
+    torch.testing.assert_close(seen[0], batch[keys.POINTS])  # pass 1: the painter cache's paint
+    probabilities = model.stages["seg3dto2d"].probabilities(first, "dl3+aux")
+    torch.testing.assert_close(seen[1], paint_points(batch[keys.POINTS], batch[keys.POINT_PIXELS], probabilities))
+    boxes, scores, class_probs = outputs[ENSEMBLE_CANDIDATES]
+    assert boxes.shape[1] == 2 * first["refined_boxes"].shape[1]
+    torch.testing.assert_close(boxes[:, :first["refined_boxes"].shape[1]], first["refined_boxes"])
+    assert len(model.detections(outputs)) == len(batch[keys.SCENE_ID])

@@ -28,7 +28,6 @@ checkpoint or one without a Painter.
 
 from __future__ import annotations
 
-import hashlib
 import re
 import shlex
 import sys
@@ -37,9 +36,6 @@ from pathlib import Path
 
 PROGRAM = "mtc-paint"
 PAINT_KEYS = ("out", "splits", "head", "device", "batch_size", "overwrite")
-PAINTER_STAGE = "painter"
-DEFAULT_CACHE_FOLDER = "mtc_painter"
-_HASH_CHUNK = 1 << 20
 
 
 class UsageError(ValueError):
@@ -128,42 +124,6 @@ def parse_arguments(argv: list[str]) -> tuple[Path, PaintSettings]:
     return checkpoint, settings
 
 
-def find_painter(model):
-    """The Painter of a model: the model itself, or the ``painter`` entry of a cascade's ``stages``.
-    ValueError when there is none."""
-    from ..models.painter import Painter
-
-    if isinstance(model, Painter):
-        return model
-    stages = getattr(model, "stages", None)
-    if stages is not None and PAINTER_STAGE in stages:
-        return stages[PAINTER_STAGE]
-    names = list(stages.keys()) if stages is not None else []
-    raise ValueError(f"the model has no Painter stage (a {type(model).__name__}"
-                     + (f" with stages {names}" if stages is not None else "")
-                     + "): paint with a checkpoint of cascade=2d, or of a cascade that lists 'painter'")
-
-
-def default_output_dir(data_root: str | Path, checkpoint: Path) -> Path:
-    """``<data root>/mtc_painter/<run>_<checkpoint stem>``: ``<run>`` is the folder that holds
-    ``checkpoints/`` (else the checkpoint's folder); characters other than letters, digits and
-    ``._-`` become ``-`` so the path is a plain Hydra override value (``=`` is not)."""
-    path = checkpoint.resolve()
-    run = path.parent.parent.name if path.parent.name == "checkpoints" else path.parent.name
-    name = re.sub(r"[^A-Za-z0-9._-]+", "-", f"{run}_{path.stem}").strip("-") or "painter"
-    return Path(data_root) / DEFAULT_CACHE_FOLDER / name
-
-
-def checkpoint_source(checkpoint: Path, head: str) -> str:
-    """What meta.json records as the producer: the checkpoint's name, content digest and head.
-    The digest, not the path, so a moved checkpoint still resumes its cache."""
-    digest = hashlib.sha256()
-    with open(checkpoint, "rb") as stream:
-        for chunk in iter(lambda: stream.read(_HASH_CHUNK), b""):
-            digest.update(chunk)
-    return f"{PROGRAM} {checkpoint.name} sha256:{digest.hexdigest()[:16]} head={head}"
-
-
 def override_argument(key: str, value: str | int) -> str:
     """``key=value`` as one shell word that Hydra parses back to ``value`` (a string quoted for
     Hydra where its grammar would refuse or retype it, e.g. a path with ``=``)."""
@@ -197,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..data.errors import DataError
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
-    from ..engine.paint import paint
+    from ..engine.paint import checkpoint_source, default_output_dir, find_painter, paint
 
     try:
         model, cfg = load_model(checkpoint, settings.overrides)

@@ -82,7 +82,10 @@ def build_model(cfg: DictConfig, load_init_weights: bool = True) -> CascadeModul
     """The cascade of ``cfg.cascade.stages``. ``load_init_weights=False`` skips the stages' ``ckpt``
     (a checkpoint being restored brings all weights itself)."""
     stages = {name: build_stage(cfg, name, load_init_weights) for name in cascade_stage_names(cfg)}
-    model = CascadeModule(stages, name=str(cfg.cascade.name), **recipe_kwargs(cfg))
+    cascade = cfg.cascade
+    model = CascadeModule(stages, name=str(cascade.name), recursions=int(cascade.get("recursions", 1)),
+                          repaint_from=cascade.get("repaint_from"), repaint_head=cascade.get("repaint_head", "dl3+aux"),
+                          **recipe_kwargs(cfg))
     model.mtc_config = OmegaConf.to_container(cfg, resolve=True)
     return model
 

@@ -34,6 +34,8 @@ meta.json); so is one written by another ``source`` (another checkpoint or head)
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import re
 import time
 import warnings
 from collections.abc import Sequence
@@ -51,6 +53,10 @@ from ..data.errors import DataError
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS
 from .evaluate import move_batch
+
+PAINTER_STAGE = "painter"
+DEFAULT_CACHE_FOLDER = "mtc_painter"
+_HASH_CHUNK = 1 << 20
 
 DEFAULT_SPLITS = ("train", "val")
 
@@ -290,3 +296,39 @@ def _progress_bar():
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                     console=Console(stderr=True))
+
+
+def find_painter(model):
+    """The Painter of a model: the model itself, or the ``painter`` entry of a cascade's ``stages``.
+    ValueError when there is none."""
+    from ..models.painter import Painter
+
+    if isinstance(model, Painter):
+        return model
+    stages = getattr(model, "stages", None)
+    if stages is not None and PAINTER_STAGE in stages:
+        return stages[PAINTER_STAGE]
+    names = list(stages.keys()) if stages is not None else []
+    raise ValueError(f"the model has no Painter stage (a {type(model).__name__}"
+                     + (f" with stages {names}" if stages is not None else "")
+                     + "): paint with a checkpoint of cascade=2d, or of a cascade that lists 'painter'")
+
+
+def default_output_dir(data_root: str | Path, checkpoint: Path) -> Path:
+    """``<data root>/mtc_painter/<run>_<checkpoint stem>``: ``<run>`` is the folder that holds
+    ``checkpoints/`` (else the checkpoint's folder); characters other than letters, digits and
+    ``._-`` become ``-`` so the path is a plain Hydra override value (``=`` is not)."""
+    path = checkpoint.resolve()
+    run = path.parent.parent.name if path.parent.name == "checkpoints" else path.parent.name
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", f"{run}_{path.stem}").strip("-") or "painter"
+    return Path(data_root) / DEFAULT_CACHE_FOLDER / name
+
+
+def checkpoint_source(checkpoint: Path, head: str) -> str:
+    """What meta.json records as the producer: the checkpoint's name, content digest and head.
+    The digest, not the path, so a moved checkpoint still resumes its cache."""
+    digest = hashlib.sha256()
+    with open(checkpoint, "rb") as stream:
+        for chunk in iter(lambda: stream.read(_HASH_CHUNK), b""):
+            digest.update(chunk)
+    return f"mtc-paint {checkpoint.name} sha256:{digest.hexdigest()[:16]} head={head}"

@@ -10,12 +10,16 @@ from omegaconf import DictConfig, OmegaConf
 from ..io import atomic_write_text
 from .build import build_datamodule, build_model, build_trainer
 from .evaluate import evaluate_model, headline, write_pictures
+from .pointpainting import needs_painting, prepare_painted_data
 from .report import print_config, report_model_evaluation
 
 
 def train(cfg: DictConfig) -> float | None:
     """Train the configured cascade; returns what a sweep optimises (3D mAP, or the last 2D stage's
-    mIoU for a 2D-only cascade), if evaluated."""
+    mIoU for a 2D-only cascade), if evaluated. A painted cascade without a painter cache trains and
+    runs its Painter first (:mod:`mtc.engine.pointpainting`)."""
+    if needs_painting(cfg):
+        cfg = prepare_painted_data(cfg, train)
     print_config(cfg)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)

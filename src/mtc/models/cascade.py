@@ -14,6 +14,15 @@ Logged per stage under its cascade name: ``<split>/<name>/<loss>`` every step (`
 the total), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of the
 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
 
+**Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
+``repaint_from`` (Seg3Dto2D) repaints the points with its class probabilities (head
+``repaint_head``, :func:`mtc.models.painting.paint_points`), and the same stages run again on the
+repainted points. The detections are the ensemble of every pass's final candidates: all passes'
+scored boxes go through the last 3D stage's post-processing (per-class NMS) together. Training
+always runs one pass -- the paper trains the cascade once and applies it recursively -- so a
+checkpoint evaluates at any depth: ``mtc-eval CKPT cascade.recursions=2``. It needs painted
+points (the Proposer must read the paint it is given).
+
 The optimiser gets one parameter group per modality over all stages (weight decay 0.01 for 3D,
 1e-4 for 2D: supplement). The run's configuration is stored in every checkpoint
 (``checkpoint["mtc_config"]``) as plain containers, so checkpoints load with ``weights_only=True``.
@@ -28,17 +37,37 @@ import pytorch_lightning as pl
 import torch
 from torch import nn
 
+from ..data import batch as keys
+from .detector import DetectionStage
+from .painting import paint_points
+from .segmenter import PROBABILITY_SOURCES, SegmentationStage
 from .stage import DEFAULT_WEIGHT_DECAY, Stage, batch_size, configure_modality_optimizers
+
+# Added by a recursive forward: (boxes, scores, class probabilities) of every pass, concatenated over K.
+ENSEMBLE_CANDIDATES = "cascade_candidates"
 
 
 class CascadeModule(pl.LightningModule):
     def __init__(self, stages: Mapping[str, Stage], optimizer: Callable[..., torch.optim.Optimizer] | None = None,
                  scheduler: Callable[..., Any] | None = None, weight_decay: dict[str, float] | None = None,
-                 name: str = "cascade"):
+                 name: str = "cascade", recursions: int = 1, repaint_from: str | None = None,
+                 repaint_head: str = "dl3+aux"):
         super().__init__()
         if not stages:
             raise ValueError("a cascade needs at least one stage")
+        if not isinstance(recursions, int) or recursions < 1:
+            raise ValueError(f"cascade.recursions must be a positive integer, got {recursions!r}")
+        if recursions > 1:
+            if repaint_from not in stages or not isinstance(stages[repaint_from], SegmentationStage):
+                raise ValueError(f"cascade.recursions={recursions} repaints the points from a 2D stage of the cascade: "
+                                 f"cascade.repaint_from={repaint_from!r} is not one of its 2D stages "
+                                 f"{[n for n, s in stages.items() if isinstance(s, SegmentationStage)]}")
+            if repaint_head not in PROBABILITY_SOURCES:
+                raise ValueError(f"cascade.repaint_head must be one of {PROBABILITY_SOURCES}, got {repaint_head!r}")
         self.stages = nn.ModuleDict(dict(stages))
+        self.recursions = recursions
+        self.repaint_from = repaint_from
+        self.repaint_head = repaint_head
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.weight_decay = dict(DEFAULT_WEIGHT_DECAY if weight_decay is None else weight_decay)
@@ -48,11 +77,6 @@ class CascadeModule(pl.LightningModule):
     def __getitem__(self, name: str) -> Stage:
         return self.stages[name]
 
-    def stage_of_type(self, kind: type, last: bool = True) -> tuple[str, Stage] | None:
-        """(name, stage) of the last (or first) stage that is a ``kind``, or None."""
-        found = [(name, stage) for name, stage in self.stages.items() if isinstance(stage, kind)]
-        return (found[-1] if last else found[0]) if found else None
-
     @property
     def class_names(self) -> tuple[str, ...]:
         detector = self._detector(required=False)
@@ -60,7 +84,7 @@ class CascadeModule(pl.LightningModule):
 
     def _detector(self, required: bool = True):
         """The stage whose boxes are the cascade's detections: the last one that makes detections."""
-        found = [(name, stage) for name, stage in self.stages.items() if hasattr(stage, "detections")]
+        found = [(name, stage) for name, stage in self.stages.items() if isinstance(stage, DetectionStage)]
         if not found and required:
             raise ValueError(f"cascade {self.name!r} has no 3D stage; its stages {list(self.stages)} make no detections")
         return found[-1] if found else None
@@ -69,14 +93,38 @@ class CascadeModule(pl.LightningModule):
     def makes_detections(self) -> bool:
         return self._detector(required=False) is not None
 
-    def forward(self, batch: dict) -> dict:
+    def run_stages(self, batch: dict) -> dict:
         outputs = dict(batch)
         for stage in self.stages.values():
             outputs.update(stage(outputs))
         return outputs
 
+    def forward(self, batch: dict) -> dict:
+        outputs = self.run_stages(batch)
+        passes = 1 if self.training else self.recursions
+        if passes == 1:
+            return outputs
+        detector = self._detector()[1]
+        candidates = [detector.candidates(outputs)]
+        for _ in range(passes - 1):
+            probabilities = self.stages[self.repaint_from].probabilities(outputs, self.repaint_head)
+            repainted = paint_points(batch[keys.POINTS], batch[keys.POINT_PIXELS], probabilities)
+            if repainted.shape != batch[keys.POINTS].shape:
+                raise ValueError(f"cascade.recursions repaints points of {batch[keys.POINTS].shape[-1]} channels with "
+                                 f"{probabilities.shape[1]} probabilities: the recursion needs points painted with the "
+                                 "same classes (a cascade with a painter, e.g. 2d3d2d3d)")
+            outputs = self.run_stages({**batch, keys.POINTS: repainted})
+            candidates.append(detector.candidates(outputs))
+        outputs[ENSEMBLE_CANDIDATES] = tuple(torch.cat(parts, 1) for parts in zip(*candidates))
+        return outputs
+
     def detections(self, outputs: dict) -> list[dict[str, torch.Tensor]]:
-        return self._detector()[1].detections(outputs)
+        """The last 3D stage's detections; with recursion, of every pass's candidates together."""
+        detector = self._detector()[1]
+        if ENSEMBLE_CANDIDATES in outputs:
+            boxes, scores, class_probs = outputs[ENSEMBLE_CANDIDATES]
+            return detector.postprocess(boxes, scores, class_probs, outputs[keys.POINTS])
+        return detector.detections(outputs)
 
     def compute_losses(self, outputs: dict) -> dict[str, dict[str, torch.Tensor]]:
         return {name: stage.compute_loss(outputs) for name, stage in self.stages.items()}

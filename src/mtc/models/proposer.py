@@ -23,6 +23,7 @@ import torch
 from ..data import batch as keys
 from ..data.classes import CLASS_NAMES
 from .detector import DetectionStage
+from .painting import fusion_dropout_mask
 from .postprocess import ProposalPostprocess
 from .votenet import VoteNet
 from .votenet_loss import VoteNetLoss
@@ -31,15 +32,27 @@ PROPOSAL_BOXES = "proposal_boxes"
 PROPOSAL_CLASS_PROBS = "proposal_class_probs"
 PROPOSAL_OBJECTNESS = "proposal_objectness"
 RAW = "proposer"
+
+
 class Proposer(DetectionStage):
     NAME = "proposer"
 
+    """Args:
+        network, loss, postprocess: VoteNet, its loss, the NMS of its proposals.
+        fusion_dropout: sample-level dropout of the painted channels in training (the supplement's
+            dropout "at both 2D->3D junctures"): the paint of that share of each batch's scenes is
+            zeroed (:func:`mtc.models.painting.fusion_dropout_mask`). No effect on unpainted points.
+    """
+
     def __init__(self, network: VoteNet, loss: VoteNetLoss, postprocess: ProposalPostprocess,
                  class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None,
-                 **stage_kwargs):
+                 fusion_dropout: float = 0.0, **stage_kwargs):
         super().__init__(postprocess, class_names, eval_iou_thresholds, **stage_kwargs)
+        if not 0.0 <= fusion_dropout <= 1.0:
+            raise ValueError(f"Proposer: fusion_dropout must be in [0, 1], got {fusion_dropout}")
         self.network = network
         self.loss = loss
+        self.fusion_dropout = float(fusion_dropout)
 
     @property
     def input_feature_dim(self) -> int:
@@ -52,6 +65,10 @@ class Proposer(DetectionStage):
             raise ValueError(
                 f"the Proposer expects points with {expected} channels (xyz + height + painted), got "
                 f"{points.shape[-1]}: set proposer.network.backbone.input_feature_dim to {points.shape[-1] - 3}")
+        if self.training and self.fusion_dropout > 0 and points.shape[-1] > keys.POINT_BASE_CHANNELS:
+            fused = fusion_dropout_mask(points.shape[0], self.fusion_dropout, device=points.device)
+            paint = points[..., keys.POINT_BASE_CHANNELS:] * fused[:, None, None].to(points.dtype)
+            points = torch.cat([points[..., :keys.POINT_BASE_CHANNELS], paint], -1)
         out = self.network(points)
         return {PROPOSAL_BOXES: out["boxes"], PROPOSAL_CLASS_PROBS: out["class_probs"],
                 PROPOSAL_OBJECTNESS: out["objectness"], RAW: out}
