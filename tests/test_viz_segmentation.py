@@ -326,3 +326,15 @@ def test_real_scenes_with_gt_derived_logits(sunrgbd_mini: Path, tmp_path: Path, 
         pred = torch.where(target[index, :h, :w] == 1, 2, target[index, :h, :w])
         assert miou == evaluate_segmentation([pred], [gt]).miou
         assert (miou < 1.0) == bool((gt == 1).any())
+
+
+def test_long_titles_fit_small_panels_on_two_lines():
+    from mtc.viz.draw import hstack_panels
+
+    panel = np.zeros((10, 120, 3), np.uint8)
+    picture = hstack_panels([panel, panel], ["seg3dto2d DL3+Aux (mIoU 24.4%)", "RGB"])
+    inked = (picture[:TITLE_BAR, :120] < 128).any(-1)
+    assert inked.any() and not inked[:, 120 - 5:].any()  # the text stays inside its panel
+    assert inked[:12].any() and inked[13:].any()  # split before " (" onto two lines
+    short = (picture[:TITLE_BAR, 124:] < 128).any(-1)
+    assert not short[:8].any()  # a title that fits stays one line, on the usual baseline

@@ -105,6 +105,25 @@ def draw_legend(height: int, labels: list[int] | None = None, width: int = 150) 
     return panel
 
 
+TITLE_BAR_HEIGHT = 24
+_TITLE_SCALE, _MIN_ONE_LINE_SCALE, _TWO_LINE_SCALE = 0.55, 0.45, 0.38
+
+
+def _title_lines(title: str, width: int) -> list[tuple[str, float, int]]:
+    """(text, font scale, baseline y) per line, so that ``title`` fits ``width`` pixels (6 px margins)
+    in the fixed-height bar: one line, smaller if need be, or two (split before " (") on small panels."""
+    def fitted(text: str, scale: float) -> float:
+        text_width = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0]
+        return min(scale, scale * max(width - 12, 1) / max(text_width, 1))
+
+    one_line = fitted(title, _TITLE_SCALE)
+    if one_line >= _MIN_ONE_LINE_SCALE or " (" not in title:
+        return [(title, max(one_line, 0.3), 17)]
+    head, tail = title.split(" (", 1)
+    scale = max(min(fitted(head, _TWO_LINE_SCALE), fitted("(" + tail, _TWO_LINE_SCALE)), 0.3)
+    return [(head, scale, 10), ("(" + tail, scale, 21)]
+
+
 def hstack_panels(panels: list[np.ndarray], titles: list[str] | None = None, gap: int = 4) -> np.ndarray:
     """Panels side by side (resized to a common height) with an optional title bar above each."""
     height = max(p.shape[0] for p in panels)
@@ -115,10 +134,12 @@ def hstack_panels(panels: list[np.ndarray], titles: list[str] | None = None, gap
             panel = cv2.resize(panel, (max(1, round(panel.shape[1] * scale)), height), interpolation=cv2.INTER_NEAREST)
         resized.append(panel)
     if titles is not None:
+        # A title too wide for its panel (small images) is split before " (" and/or drawn smaller.
         titled = []
         for panel, title in zip(resized, titles):
-            bar = np.full((24, panel.shape[1], 3), 255, dtype=np.uint8)
-            cv2.putText(bar, title, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+            bar = np.full((TITLE_BAR_HEIGHT, panel.shape[1], 3), 255, dtype=np.uint8)
+            for text, scale, baseline in _title_lines(title, panel.shape[1]):
+                cv2.putText(bar, text, (6, baseline), cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 1, cv2.LINE_AA)
             titled.append(np.concatenate([bar, panel], 0))
         resized = titled
     spacer = np.full((resized[0].shape[0], gap, 3), 255, dtype=np.uint8)
