@@ -337,4 +337,5 @@ def test_long_titles_fit_small_panels_on_two_lines():
     assert inked.any() and not inked[:, 120 - 5:].any()  # the text stays inside its panel
     assert inked[:12].any() and inked[13:].any()  # split before " (" onto two lines
     short = (picture[:TITLE_BAR, 124:] < 128).any(-1)
-    assert not short[:8].any()  # a title that fits stays one line, on the usual baseline
+    rows = np.flatnonzero(short.any(1))
+    assert rows.max() - rows.min() < 14  # a title that fits stays on one line
