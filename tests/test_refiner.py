@@ -495,7 +495,7 @@ def test_configs_build_and_name_every_argument():
     from mtc.engine.build import fill_input_widths
 
     documented = set(OmegaConf.load(CONF / "pointnet.yaml"))
-    arguments = set(inspect.signature(Refiner.__init__).parameters) - {"self", "stage_kwargs", "class_names",
+    arguments = set(inspect.signature(Refiner.__init__).parameters) - {"self", "class_names",
                                                                        "eval_iou_thresholds"}
     assert arguments <= documented, arguments - documented
     network = set(OmegaConf.load(CONF / "pointnet.yaml").network) - {"_target_"}

@@ -34,8 +34,8 @@ class DetectionStage(Stage):
     MODALITY = "3d"
 
     def __init__(self, postprocess: ProposalPostprocess | None = None, class_names: Sequence[str] = CLASS_NAMES,
-                 eval_iou_thresholds: Sequence[float] | None = None, **stage_kwargs):
-        super().__init__(**stage_kwargs)
+                 eval_iou_thresholds: Sequence[float] | None = None):
+        super().__init__()
         self.postprocess = postprocess if postprocess is not None else ProposalPostprocess()
         self.class_names = tuple(class_names)
         thresholds = {} if eval_iou_thresholds is None else {"iou_thresholds": tuple(eval_iou_thresholds)}

@@ -46,8 +46,8 @@ class Proposer(DetectionStage):
 
     def __init__(self, network: VoteNet, loss: VoteNetLoss, postprocess: ProposalPostprocess,
                  class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None,
-                 fusion_dropout: float = 0.0, **stage_kwargs):
-        super().__init__(postprocess, class_names, eval_iou_thresholds, **stage_kwargs)
+                 fusion_dropout: float = 0.0):
+        super().__init__(postprocess, class_names, eval_iou_thresholds)
         if not 0.0 <= fusion_dropout <= 1.0:
             raise ValueError(f"Proposer: fusion_dropout must be in [0, 1], got {fusion_dropout}")
         self.network = network

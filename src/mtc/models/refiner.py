@@ -150,9 +150,8 @@ class Refiner(DetectionStage):
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
                  score_mode: str = "class_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
                  iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
-                 class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None,
-                 **stage_kwargs):
-        super().__init__(postprocess, class_names, eval_iou_thresholds, **stage_kwargs)
+                 class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None):
+        super().__init__(postprocess, class_names, eval_iou_thresholds)
         for name, value in (("points_per_roi", points_per_roi), ("eval_points_per_roi", eval_points_per_roi)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"Refiner: {name} must be a positive integer, got {value!r}")

@@ -112,8 +112,8 @@ class SegmentationStage(Stage):
     MODALITY = "2d"
 
     def __init__(self, network: DeepLabV3Plus, loss: SegmentationLoss | None = None, output_head: str = "dl3",
-                 class_names: Sequence[str] = SEG_CLASS_NAMES, **stage_kwargs):
-        super().__init__(**stage_kwargs)
+                 class_names: Sequence[str] = SEG_CLASS_NAMES):
+        super().__init__()
         if output_head not in PROBABILITY_SOURCES:
             raise ValueError(f"{type(self).__name__}: output_head must be one of {PROBABILITY_SOURCES}, "
                              f"got {output_head!r}")

@@ -1,4 +1,4 @@
-"""What every stage LightningModule shares: the step protocol, the optimiser recipe, the checkpointed config.
+"""What every stage LightningModule shares: the step protocol, and the optimiser's parameter groups.
 
 The protocol (OpenPCDet's: one batch dictionary through an ordered list of stages):
 
@@ -8,20 +8,15 @@ The protocol (OpenPCDet's: one batch dictionary through an ordered list of stage
 * ``update_metrics(batch, split)`` / ``compute_metrics(split) -> {name: float}`` accumulate and
   return the stage's epoch metrics (``split`` is ``"train"`` or ``"val"``).
 
-The same module trains alone (the steps below) or inside :class:`mtc.models.cascade.CascadeModule`,
-which calls the same four methods stage after stage; losses and metrics are logged as
-``<split>/<stage NAME>/<name>`` either way.
-
-Checkpoints stay ``torch.load(weights_only=True)``-safe: the stage never pickles its injected parts
-(``save_hyperparameters`` is not used); the entry point stores the run's resolved configuration as
-plain containers under ``checkpoint["mtc_config"]``, and :func:`mtc.engine.checkpoint.load_model`
-rebuilds the model from it.
+A stage is trained, checkpointed and logged by :class:`mtc.models.cascade.CascadeModule`, which
+calls these methods stage after stage; a stage trains alone as a one-stage cascade (``cascade=3d``,
+``cascade=2d``). Stages never pickle their injected parts (``save_hyperparameters`` is not used), so
+checkpoints stay ``torch.load(weights_only=True)``-safe.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
-from typing import Any
+from collections.abc import Iterable
 
 import pytorch_lightning as pl
 import torch
@@ -64,20 +59,12 @@ def configure_modality_optimizers(module, parts: Iterable[tuple[str, nn.Module]]
 
 
 class Stage(pl.LightningModule):
-    """Base of the stage modules. ``MODALITY`` says which weight decay its parameters take."""
+    """Base of the stage modules. ``NAME`` names the stage; ``MODALITY`` says which weight decay its
+    parameters take in the cascade's optimiser."""
 
     MODALITY = "3d"
     NAME = "stage"
 
-    def __init__(self, optimizer: Callable[..., torch.optim.Optimizer] | None = None,
-                 scheduler: Callable[..., Any] | None = None, weight_decay: dict[str, float] | None = None):
-        super().__init__()
-        self.optimizer_factory = optimizer
-        self.scheduler_factory = scheduler
-        self.weight_decay = dict(DEFAULT_WEIGHT_DECAY if weight_decay is None else weight_decay)
-        self.mtc_config: dict | None = None  # set by the entry point; saved in every checkpoint
-
-    # -- the protocol (subclasses define forward and compute_loss; metrics are optional) -------------
     def compute_loss(self, batch: dict) -> dict[str, torch.Tensor]:
         raise NotImplementedError
 
@@ -91,41 +78,3 @@ class Stage(pl.LightningModule):
     def run(self, batch: dict) -> dict:
         """The batch with this stage's outputs merged in."""
         return {**batch, **self(batch)}
-
-    def training_step(self, batch: dict, batch_index: int) -> torch.Tensor:
-        outputs = self.run(batch)
-        losses = self.compute_loss(outputs)
-        self.log_losses("train", losses, batch_size=batch_size(batch))
-        self.update_metrics(outputs, "train")
-        return losses["loss"]
-
-    def validation_step(self, batch: dict, batch_index: int) -> None:
-        outputs = self.run(batch)
-        self.log_losses("val", self.compute_loss(outputs), batch_size=batch_size(batch))
-        self.update_metrics(outputs, "val")
-
-    def on_train_epoch_end(self) -> None:
-        self.log_metrics("train", self.compute_metrics("train"))
-
-    def on_validation_epoch_end(self) -> None:
-        self.log_metrics("val", self.compute_metrics("val"))
-
-    def log_metrics(self, split: str, metrics: dict[str, float]) -> None:
-        if metrics:
-            # Already reduced over ranks by the torchmetrics states.
-            self.log_dict({f"{split}/{self.NAME}/{key}": float(value) for key, value in metrics.items()})
-
-    def parameter_parts(self) -> list[tuple[str, nn.Module]]:
-        return [(self.MODALITY, self)]
-
-    def configure_optimizers(self):
-        return configure_modality_optimizers(self, self.parameter_parts())
-
-    def on_save_checkpoint(self, checkpoint: dict) -> None:
-        if self.mtc_config is not None:
-            checkpoint["mtc_config"] = self.mtc_config
-
-    def log_losses(self, prefix: str, losses: dict[str, torch.Tensor], batch_size: int) -> None:
-        self.log_dict({f"{prefix}/{self.NAME}/{key}": value.detach() for key, value in losses.items()},
-                      batch_size=batch_size, on_step=prefix == "train", on_epoch=True,
-                      prog_bar=False, sync_dist=prefix != "train")
