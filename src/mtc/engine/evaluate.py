@@ -13,11 +13,9 @@ from collections.abc import Sequence
 
 import torch
 
-from ..data import batch as keys
 from ..evaluation import evaluate_detections
-from ..evaluation.metrics import SegmentationIoU
 from ..models.detector import ground_truth_per_scene
-from ..models.segmenter import PROBABILITY_SOURCES, SegmentationStage, head_probabilities
+from ..models.segmenter import SegmentationStage
 
 
 def move_batch(batch: dict, device: torch.device) -> dict:
@@ -36,24 +34,24 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     datamodule.set_sampling_seed(seed)
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
     segmenters = segmentation_stages(model)
-    ious = {(name, source): SegmentationIoU(stage.num_classes, class_names=stage.class_names).to(device)
-            for name, stage in segmenters.items() for source in PROBABILITY_SOURCES}
+    for stage in segmenters.values():  # each 2D stage measures its heads with its own validation metrics
+        stage.reset_metrics("val")
     predictions, ground_truth = [], []
     for batch in loader:
         outputs = model(move_batch(batch, device))
         if model.makes_detections:
             predictions += model.detections(outputs)
             ground_truth += ground_truth_per_scene(outputs)
-        for (name, source), metric in ious.items():
-            stage = segmenters[name]
-            probs = head_probabilities(outputs[stage.keys.dl3_logits], outputs[stage.keys.aux_logits], source)
-            metric.update(probs.argmax(1), outputs[keys.SEG_GT])
+        for stage in segmenters.values():
+            stage.update_metrics(outputs, "val")
     flat: dict[str, float] = {}
     if model.makes_detections:
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
         flat.update(evaluate_detections(predictions, ground_truth, list(model.class_names), **kwargs).to_flat_dict())
-    for (name, source), metric in ious.items():
-        flat.update({f"{name}/{source}/{key}": float(value) for key, value in metric.compute().items()})
+    for name, stage in segmenters.items():
+        stage.compute_metrics("val")
+        flat.update({f"{name}/{source}/{key}": value for source, values in stage.last_validation.items()
+                     for key, value in values.items()})
     return flat
 
 

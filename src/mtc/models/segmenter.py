@@ -163,8 +163,13 @@ class SegmentationStage(Stage):
         for source in PROBABILITY_SOURCES:
             self.val_iou[source].update(head_probabilities(dl3, aux, source).argmax(1), target)
 
+    def reset_metrics(self, split: str) -> None:
+        for metric in (self.train_iou if split == "train" else self.val_iou).values():
+            metric.reset()
+
     def compute_metrics(self, split: str) -> dict[str, float]:
-        """``{"<head>/mIoU": ..., ...}`` of the epoch, and resets the metrics of ``split``."""
+        """``{"<head>/mIoU": ..., ...}`` of the epoch, and resets the metrics of ``split``; the full
+        per-label values of the validation metrics stay in ``last_validation``."""
         metrics = self.train_iou if split == "train" else self.val_iou
         flat: dict[str, float] = {}
         full: dict[str, dict[str, float]] = {}
