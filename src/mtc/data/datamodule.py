@@ -4,6 +4,14 @@ SUN RGB-D has no labelled test split, so ``test`` is the ``val`` split, evaluate
 (no augmentation, point sampling seeded by ``sampling_seed``). Training uses an
 :class:`~mtc.data.dataset.EpochSampler`, so each epoch draws fresh, reproducible randomness
 whatever the number of workers.
+
+DDP: both samplers shard themselves (Lightning leaves them in place): training pads the shards
+to equal length, evaluation (:class:`~mtc.data.dataset.EvaluationSampler`) shards whole batches and does not, so the
+gathered metrics count every validation scene exactly once. Resume: the training sampler starts
+at the trainer's restored epoch, and :meth:`SUNRGBDDataModule.resume_training` (called by
+:class:`mtc.engine.resume.DataPosition`) skips the batches a run killed mid-epoch had already
+trained on. The loaders draw their worker base seeds from their own generator, not torch's global
+one, so creating a loader does not shift the random stream the model's dropout draws from.
 """
 
 from __future__ import annotations
@@ -15,7 +23,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
-from .dataset import EpochSampler, SUNRGBDDataset
+from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset
 from .errors import DataError
 from .sunrgbd import SUNRGBDReader
 from .transforms import DEFAULT_MAX_DEPTH, AugmentationConfig
@@ -79,6 +87,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         self.persistent_workers = persistent_workers
         self.drop_last = drop_last
         self.datasets: dict[str, SUNRGBDDataset] = {}
+        self._resume_at: tuple[int, int] | None = None  # (epoch, batches already trained in it)
 
     def _check_files(self) -> None:
         if not self.root.is_dir():
@@ -130,17 +139,44 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         # No worker_init_fn: every random draw is seeded per sample, and OpenCV must not be
         # reconfigured in a forked worker (cv2.setNumThreads there deadlocked once the parent had
         # used OpenCV's thread pool: observed with 2 workers).
+        # Its own generator: a DataLoader iterator otherwise draws its base seed from torch's global
+        # RNG, and a resumed run creates its iterators at other points of that stream.
+        generator = torch.Generator().manual_seed(int(dataset.seed))
         return DataLoader(dataset, batch_size=batch_size, num_workers=workers, collate_fn=self.collate,
                           pin_memory=self.pin_memory and torch.cuda.is_available(),
-                          persistent_workers=self.persistent_workers and workers > 0, **kwargs)
+                          persistent_workers=self.persistent_workers and workers > 0, generator=generator,
+                          **kwargs)
+
+    def resume_training(self, epoch: int, batches_done: int) -> None:
+        """The next training loader starts in ``epoch`` after its first ``batches_done`` batches (of
+        this rank), if the trainer resumes in that epoch; a resumed run calls it before asking for
+        the loader (:class:`mtc.engine.resume.DataPosition`)."""
+        if epoch < 0 or batches_done < 0:
+            raise ValueError(f"resume_training: epoch and batches_done must be >= 0, got {epoch}, {batches_done}")
+        self._resume_at = (int(epoch), int(batches_done))
+
+    def _trainer_epoch(self) -> int:
+        trainer = getattr(self, "trainer", None)
+        return int(trainer.current_epoch) if trainer is not None else 0
 
     def train_dataloader(self) -> DataLoader:
         dataset = self._require("train")
         sampler = EpochSampler(len(dataset), shuffle=True, seed=dataset.seed)
-        return self._loader(dataset, self.batch_size, sampler=sampler, drop_last=self.drop_last)
+        # Lightning creates the iterator (and fetches a batch) before it calls set_epoch: a resumed
+        # run must start at its restored epoch, not at 0.
+        epoch = self._trainer_epoch()
+        sampler.set_epoch(epoch)
+        loader = self._loader(dataset, self.batch_size, sampler=sampler, drop_last=self.drop_last)
+        if self._resume_at is not None:
+            resume_epoch, batches_done = self._resume_at
+            self._resume_at = None
+            if resume_epoch == epoch and 0 < batches_done < len(loader):
+                sampler.resume(epoch, batches_done * self.batch_size)
+        return loader
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self._require("val"), self.eval_batch_size, shuffle=False)
+        dataset = self._require("val")
+        return self._loader(dataset, self.eval_batch_size, sampler=EvaluationSampler(len(dataset), self.eval_batch_size))
 
     def test_dataloader(self) -> DataLoader:
         """The val split (SUN RGB-D has no labelled test split), evaluated like val."""

@@ -42,6 +42,7 @@ augmentation off leaves the others' draws unchanged:
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -49,7 +50,7 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset, Sampler
+from torch.utils.data import Dataset, DistributedSampler
 
 from ..geometry import depth_to_pixel
 from . import batch as keys
@@ -81,28 +82,74 @@ class SampleKey(NamedTuple):
     epoch: int
 
 
-class EpochSampler(Sampler):
+def distributed_world() -> tuple[int, int]:
+    """(world size, rank) of the initialised default process group; (1, 0) without one."""
+    if torch.distributed.is_available() and torch.distributed.is_initialized():
+        return torch.distributed.get_world_size(), torch.distributed.get_rank()
+    return 1, 0
+
+
+class EpochSampler(DistributedSampler):
     """Yields ``SampleKey(index, epoch)`` over a dataset, shuffled per epoch from ``(seed, epoch)``.
 
     ``set_epoch(e)`` (Lightning calls it at the start of every epoch) fixes the next pass's epoch;
     a pass without a preceding ``set_epoch`` counts as the epoch after the last one.
+
+    **DDP.** The sampler shards itself, like ``DistributedSampler`` (whose subclass it is, so that
+    Lightning does not wrap it in a second, re-shuffling sampler): every rank draws the same
+    permutation of ``(seed, epoch)``, padded with its first indices to a multiple of the world
+    size (every rank must run as many steps, or the gradient all-reduce hangs), and takes every
+    ``world``-th position from its rank. ``num_replicas`` / ``rank`` default to the initialised
+    process group, read at each pass (1 and 0 without one); ``len()`` is the per-rank count.
+
+    **Resume.** ``resume(epoch, consumed)`` makes the next pass epoch ``epoch`` and skips the first
+    ``consumed`` keys of this rank's share of it -- those a run killed mid-epoch had trained on --
+    so a resumed run sees exactly the samples the uninterrupted run would (data are a pure
+    function of seed, epoch and position; :class:`mtc.engine.resume.DataPosition` stores them).
     """
 
-    def __init__(self, num_samples: int, shuffle: bool = True, seed: int = 0):
+    def __init__(self, num_samples: int, shuffle: bool = True, seed: int = 0, num_replicas: int | None = None,
+                 rank: int | None = None):
         if num_samples < 0:
             raise ValueError(f"num_samples must be >= 0, got {num_samples}")
-        self.num_samples = num_samples
+        if (num_replicas is None) != (rank is None):
+            raise ValueError("EpochSampler: give both num_replicas and rank, or neither (the process group's)")
+        if num_replicas is not None and not 0 <= rank < num_replicas:
+            raise ValueError(f"EpochSampler: rank {rank} outside [0, {num_replicas})")
+        # Not DistributedSampler.__init__: it would ask torch.distributed for the world now, and the
+        # attributes it sets mean per-rank counts; this class keeps the dataset size.
+        self.dataset_size = int(num_samples)
         self.shuffle = shuffle
         self.seed = seed
+        self._world = None if num_replicas is None else (int(num_replicas), int(rank))
         self.epoch = 0
         self._epoch_used = False
+        self._skip: tuple[int, int] | None = None
+
+    @property
+    def world(self) -> tuple[int, int]:
+        """(number of ranks, this rank)."""
+        return self._world if self._world is not None else distributed_world()
+
+    # DistributedSampler's attributes, for code that reads them.
+    num_replicas = property(lambda self: self.world[0])
+    rank = property(lambda self: self.world[1])
+    num_samples = property(lambda self: len(self))
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
         self._epoch_used = False
 
+    def resume(self, epoch: int, consumed: int) -> None:
+        """Make the next pass epoch ``epoch``, without the first ``consumed`` keys of this rank's share."""
+        if consumed < 0:
+            raise ValueError(f"EpochSampler.resume: consumed must be >= 0, got {consumed}")
+        self.set_epoch(epoch)
+        self._skip = (int(epoch), int(consumed)) if consumed else None
+
     def __len__(self) -> int:
-        return self.num_samples
+        world, _ = self.world
+        return math.ceil(self.dataset_size / world)
 
     def __iter__(self) -> Iterator[SampleKey]:
         if self._epoch_used:
@@ -110,10 +157,61 @@ class EpochSampler(Sampler):
         self._epoch_used = True
         epoch = self.epoch
         if self.shuffle:
-            order = np.random.default_rng([self.seed, epoch]).permutation(self.num_samples)
+            order = np.random.default_rng([self.seed, epoch]).permutation(self.dataset_size)
         else:
-            order = np.arange(self.num_samples)
+            order = np.arange(self.dataset_size)
+        world, rank = self.world
+        if world > 1 and order.size:
+            order = np.resize(order, len(self) * world)[rank::world]  # np.resize pads by repeating
+        if self._skip is not None:
+            skip_epoch, consumed = self._skip
+            self._skip = None
+            if skip_epoch == epoch:
+                order = order[consumed:]
         return (SampleKey(int(index), epoch) for index in order)
+
+
+class EvaluationSampler(DistributedSampler):
+    """Indices ``0..n-1`` in order -- every scene exactly once over all ranks, each in the batch it
+    has in a single process.
+
+    Under DDP the shards are whole batches: rank ``r`` of ``w`` takes batches ``r, r + w, ...`` of
+    the single-process sequence (``batch_size`` scenes each), with *no* padding. Two reasons: the
+    ``DistributedSampler`` Lightning would put here repeats scenes to even out the shards, and a
+    repeated scene counts twice in AP and mIoU; and a scene's 2D prediction depends on its batch
+    mates, because the images are padded to the largest of the batch and the padding reaches the
+    valid pixels through the convolutions and the ASPP image pooling -- the same batches give the
+    same predictions as one process. Uneven shards are safe for evaluation (no per-step collective;
+    the metrics gather once, at the end). The world is read from the process group at each pass, so
+    once it is destroyed the same loader yields every scene to a single process. A
+    ``DistributedSampler`` subclass, so that Lightning leaves it in place.
+    """
+
+    def __init__(self, num_samples: int, batch_size: int = 1):
+        if num_samples < 0:
+            raise ValueError(f"num_samples must be >= 0, got {num_samples}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        self.dataset_size = int(num_samples)
+        self.batch_size = int(batch_size)
+
+    num_replicas = property(lambda self: distributed_world()[0])
+    rank = property(lambda self: distributed_world()[1])
+    num_samples = property(lambda self: len(self))
+
+    def _indices(self) -> list[int]:
+        world, rank = distributed_world()
+        starts = range(rank * self.batch_size, self.dataset_size, world * self.batch_size)
+        return [index for start in starts for index in range(start, min(start + self.batch_size, self.dataset_size))]
+
+    def __len__(self) -> int:
+        return len(self._indices())
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self._indices())
+
+    def set_epoch(self, epoch: int) -> None:
+        """Evaluation order does not depend on the epoch."""
 
 
 @dataclass

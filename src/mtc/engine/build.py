@@ -103,11 +103,28 @@ def build_loggers(cfg: DictConfig) -> list:
 
 
 def build_trainer(cfg: DictConfig, **overrides):
+    """The configured Trainer, plus what every mtc run needs: atomic checkpoint writes
+    (:class:`~mtc.engine.checkpoint_io.AtomicCheckpointIO`, unless ``plugins`` are given) and the
+    callbacks of an exact resume (:func:`~mtc.engine.resume.resume_callbacks`)."""
+    from pytorch_lightning.callbacks import LearningRateMonitor, ProgressBar
+
+    from .checkpoint_io import AtomicCheckpointIO
+    from .resume import resume_callbacks
+
+    trainer_cfg = cfg.trainer
+    if trainer_cfg.get("sync_batchnorm") and str(trainer_cfg.get("accelerator")) == "cpu":
+        raise ConfigError("trainer.sync_batchnorm=true needs GPUs (torch's SyncBatchNorm has no CPU kernel): "
+                          "add trainer.sync_batchnorm=false to a CPU (gloo) DDP run")
     loggers = build_loggers(cfg)
     callbacks = build_callbacks(cfg)
     if not loggers:
         # Lightning refuses a LearningRateMonitor without a logger; with logger=none it has nothing to do.
-        from pytorch_lightning.callbacks import LearningRateMonitor
-
         callbacks = [c for c in callbacks if not isinstance(c, LearningRateMonitor)]
-    return instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False, **overrides)
+    if not trainer_cfg.get("enable_progress_bar", True):
+        # Lightning refuses a progress bar callback when the bar is switched off.
+        callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
+    present = {type(c) for c in callbacks}
+    callbacks += [c for c in resume_callbacks() if type(c) not in present]
+    if overrides.get("plugins") is None and trainer_cfg.get("plugins") is None:
+        overrides["plugins"] = [AtomicCheckpointIO()]
+    return instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)

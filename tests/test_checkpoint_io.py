@@ -1,0 +1,134 @@
+"""Atomic checkpoint writes (AtomicCheckpointIO) and what build_trainer adds to every Trainer."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+
+from mtc.engine.checkpoint_io import AtomicCheckpointIO, is_local_path
+
+
+class Unpicklable:
+    """Fails in the middle of torch.save, after the tensors before it were written."""
+
+    def __reduce__(self):
+        raise RuntimeError("cannot pickle this")
+
+
+def checkpoint(value: float) -> dict:
+    return {"state_dict": {"w": torch.full((1000,), value)}, "epoch": 1}
+
+
+def leftovers(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir() if p.name != "last.ckpt")
+
+
+def test_save_writes_a_weights_only_loadable_file_with_plain_permissions(tmp_path):
+    target = tmp_path / "deep" / "folder" / "last.ckpt"
+    AtomicCheckpointIO().save_checkpoint(checkpoint(1.0), target)
+    loaded = torch.load(target, weights_only=True)
+    assert torch.equal(loaded["state_dict"]["w"], torch.ones(1000)) and loaded["epoch"] == 1
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert leftovers(target.parent) == []
+    AtomicCheckpointIO().save_checkpoint(checkpoint(2.0), f"file://{target}")
+    assert torch.equal(torch.load(target, weights_only=True)["state_dict"]["w"], torch.full((1000,), 2.0))
+
+
+def test_a_failed_save_leaves_the_previous_checkpoint_and_no_temporary_file(tmp_path):
+    target = tmp_path / "last.ckpt"
+    io = AtomicCheckpointIO()
+    io.save_checkpoint(checkpoint(1.0), target)
+    good = target.read_bytes()
+    with pytest.raises(RuntimeError, match="cannot pickle"):
+        io.save_checkpoint({**checkpoint(2.0), "bad": Unpicklable()}, target)
+    assert target.read_bytes() == good and leftovers(tmp_path) == []
+
+
+def test_a_crash_while_writing_the_bytes_leaves_the_previous_checkpoint(tmp_path, monkeypatch):
+    """The write itself dies half-way (disk full): the bytes went to the temporary file, which is
+    removed; the target keeps the good checkpoint."""
+    target = tmp_path / "last.ckpt"
+    io = AtomicCheckpointIO()
+    io.save_checkpoint(checkpoint(1.0), target)
+    good = target.read_bytes()
+    real_save = torch.save
+
+    def half_write(obj, stream, *args, **kwargs):
+        real_save(obj, stream, *args, **kwargs)
+        stream.truncate(100)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(torch, "save", half_write)
+    with pytest.raises(OSError, match="No space left"):
+        io.save_checkpoint(checkpoint(2.0), target)
+    assert target.read_bytes() == good and leftovers(tmp_path) == []
+
+
+def test_remote_paths_fall_back_to_lightnings_fsspec_write():
+    import fsspec
+
+    path = "memory://mtc-test/checkpoints/last.ckpt"
+    assert not is_local_path(path)
+    io = AtomicCheckpointIO()
+    io.save_checkpoint(checkpoint(3.0), path)
+    assert fsspec.filesystem("memory").exists("/mtc-test/checkpoints/last.ckpt")
+    assert torch.equal(io.load_checkpoint(path, weights_only=True)["state_dict"]["w"], torch.full((1000,), 3.0))
+    with pytest.raises(TypeError, match="storage_options"):
+        io.save_checkpoint(checkpoint(3.0), path, storage_options={"x": 1})
+
+
+# -- the trainer mtc builds ---------------------------------------------------------------------------
+def compose_cfg(tmp_path: Path, overrides: list[str]):
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["logger=none", "trainer.accelerator=cpu", *overrides],
+                      return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(tmp_path)
+        cfg.paths.output_dir = str(tmp_path / "run")
+        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def test_build_trainer_installs_atomic_checkpoints_resume_callbacks_and_both_checkpoint_triggers(tmp_path):
+    from pytorch_lightning.callbacks import ModelCheckpoint, RichProgressBar
+
+    from mtc.engine.build import build_trainer
+    from mtc.engine.resume import DataPosition, RNGState
+
+    trainer = build_trainer(compose_cfg(tmp_path, ["callbacks.step_checkpoint.every_n_train_steps=7"]))
+    assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+    kinds = [type(c) for c in trainer.callbacks]
+    assert RNGState in kinds and DataPosition in kinds and RichProgressBar in kinds
+    checkpoints = [c for c in trainer.callbacks if isinstance(c, ModelCheckpoint)]
+    assert sorted((c._every_n_epochs, c._every_n_train_steps) for c in checkpoints) == [(0, 7), (1, 0)]
+    assert all(c.save_last and Path(c.dirpath) == tmp_path / "run" / "checkpoints" for c in checkpoints)
+
+
+def test_build_trainer_keeps_the_users_plugins_and_drops_the_bar_when_switched_off(tmp_path):
+    from pytorch_lightning.callbacks import ProgressBar
+    from pytorch_lightning.plugins.io import TorchCheckpointIO
+
+    from mtc.engine.build import build_trainer
+
+    cfg = compose_cfg(tmp_path, ["trainer.enable_progress_bar=false"])
+    trainer = build_trainer(cfg, plugins=[TorchCheckpointIO()])
+    assert type(trainer.strategy.checkpoint_io) is TorchCheckpointIO
+    assert not any(isinstance(c, ProgressBar) for c in trainer.callbacks)
+
+
+def test_cpu_ddp_with_sync_batchnorm_is_a_config_error(tmp_path):
+    from mtc.engine.build import ConfigError, build_trainer
+
+    cfg = compose_cfg(tmp_path, ["trainer=ddp", "trainer.accelerator=cpu"])
+    assert cfg.trainer.strategy == "ddp" and cfg.trainer.sync_batchnorm and cfg.trainer.devices == 2
+    with pytest.raises(ConfigError, match="trainer.sync_batchnorm=false"):
+        build_trainer(cfg)

@@ -1,0 +1,181 @@
+"""DDP: the samplers shard without Lightning's re-wrapping; a 2-process CPU (gloo) run of mtc-train
+trains on disjoint shards, and its validation -- every rank's scenes gathered -- gives the figures a
+single process gets from the same weights on the same data."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import torch
+from pytorch_lightning.callbacks import Callback
+
+from mtc.data.dataset import EpochSampler, EvaluationSampler
+from tiny_runs import TINY_IMAGES, TINY_PROPOSER
+
+TESTS = Path(__file__).resolve().parent
+DDP_TIMEOUT_S = 900  # about 90 s on an idle 2-core machine; far more when the cores are shared
+
+# 8 training scenes: 4 per rank in batches of 2 (a batch of 1 cannot train batch norm); 3 validation scenes: 2 + 1, uneven on purpose (a
+# padded DistributedSampler would evaluate 4, one twice).
+TINY_DDP = [
+    *TINY_PROPOSER,
+    *TINY_IMAGES,
+    "cascade=3d2d",
+    "logger=csv",
+    "evaluate=false",
+    "data.synthesize.train=8",
+    "data.synthesize.val=3",
+    "seg3dto2d.fusion.points_per_proposal=64",
+    "trainer=ddp",
+    "trainer.accelerator=cpu",
+    "trainer.devices=2",
+    "trainer.sync_batchnorm=false",
+    "trainer.max_epochs=1",
+    "trainer.check_val_every_n_epoch=1",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+]
+
+
+class RecordScenes(Callback):
+    """Writes the scenes each rank trained and validated on to ``<folder>/scenes_rank<r>.json``."""
+
+    def __init__(self, folder: str):
+        self.folder = Path(folder)
+        self.seen = {"train": [], "val": []}
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        self.seen["train"] += list(batch["scene_id"])
+
+    def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
+        self.seen["val"] += list(batch["scene_id"])
+
+    def on_fit_end(self, trainer, pl_module):
+        self.folder.mkdir(parents=True, exist_ok=True)
+        (self.folder / f"scenes_rank{trainer.global_rank}.json").write_text(json.dumps(self.seen))
+
+
+# -- the samplers ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("size, world", [(10, 2), (7, 3), (2, 4)])
+def test_epoch_sampler_shards_cover_the_epochs_permutation_with_equal_lengths(size, world):
+    shards = [list(EpochSampler(size, seed=3, num_replicas=world, rank=r)) for r in range(world)]
+    alone = [key.index for key in EpochSampler(size, seed=3)]
+    assert len({len(s) for s in shards}) == 1 == len({len(EpochSampler(size, num_replicas=world, rank=r))
+                                                       for r in range(world)})
+    interleaved = [shards[r][i].index for i in range(len(shards[0])) for r in range(world)]
+    assert interleaved[:size] == alone  # rank r takes positions r, r + world, ... of the same permutation
+    assert set(interleaved[size:]) <= set(alone) and len(interleaved) - size < world  # padding: < 1 per rank
+    assert {key.epoch for shard in shards for key in shard} == {0}
+
+
+def test_epoch_sampler_resume_skips_the_consumed_keys_of_its_own_shard():
+    sampler = EpochSampler(9, seed=1, num_replicas=2, rank=1)
+    sampler.set_epoch(4)
+    epoch4 = list(sampler)
+    sampler.resume(4, 2)
+    assert list(sampler) == epoch4[2:]
+    assert [k.epoch for k in sampler] == [5] * len(epoch4)  # the skip holds for one pass only
+    sampler.resume(6, 1)
+    sampler.set_epoch(7)  # a pass of another epoch than the resumed one skips nothing
+    assert len(list(sampler)) == len(epoch4) == 5
+    with pytest.raises(ValueError, match="rank 2"):
+        EpochSampler(4, num_replicas=2, rank=2)
+
+
+def test_evaluation_sampler_visits_each_scene_once_and_is_not_replaced_by_lightning():
+    from torch.utils.data import DistributedSampler
+
+    sampler = EvaluationSampler(5)
+    assert list(sampler) == [0, 1, 2, 3, 4] and len(sampler) == 5
+    assert isinstance(sampler, DistributedSampler) and isinstance(EpochSampler(3), DistributedSampler)
+
+
+def test_evaluation_sampler_shards_whole_batches_so_each_scene_keeps_its_batch_mates(monkeypatch):
+    import mtc.data.dataset as dataset
+
+    sampler = EvaluationSampler(7, batch_size=2)
+    assert list(sampler) == list(range(7))
+    shards = {}
+    for rank in (0, 1):
+        monkeypatch.setattr(dataset, "distributed_world", lambda rank=rank: (2, rank))
+        shards[rank] = list(sampler)
+        assert len(sampler) == len(shards[rank])
+    # single process: batches [0 1] [2 3] [4 5] [6]; rank 0 takes the 1st and 3rd, rank 1 the others
+    assert shards == {0: [0, 1, 4, 5], 1: [2, 3, 6]}
+    with pytest.raises(ValueError, match="batch_size"):
+        EvaluationSampler(3, batch_size=0)
+
+
+# -- a 2-process run ---------------------------------------------------------------------------------
+# The evaluation figures the stages log every validation epoch (mtc.models.detector / segmenter); not
+# the losses, whose DDP value is a mean of the ranks' means.
+METRICS = ("mAP", "AP@0.25", "AP@0.50", "AP@0.75", "mIoU", "mIoU_objects", "pixel_accuracy")
+
+
+def is_metric(key: str) -> bool:
+    return key.startswith(("val/proposer/", "val/seg3dto2d/")) and key.rsplit("/", 1)[1] in METRICS
+
+
+def read_last_validation(csv_path: Path) -> dict[str, float]:
+    rows = [row for row in csv.DictReader(csv_path.open()) if row.get("val/proposer/mAP")]
+    assert rows, f"no validation row in {csv_path}"
+    return {key: float(value) for key, value in rows[-1].items() if is_metric(key) and value != ""}
+
+
+@pytest.fixture(scope="module")
+def ddp_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ddp")
+    run = root / "run"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]),
+               HYDRA_FULL_ERROR="1", MTC_ROOT=str(root), OMP_NUM_THREADS="1", MASTER_PORT=str(29500 + os.getpid() % 1000))
+    command = [sys.executable, "-m", "mtc.cli.train", *TINY_DDP, f"hydra.run.dir={run}",
+               "+callbacks.record._target_=test_ddp.RecordScenes", f"+callbacks.record.folder={run / 'scenes'}"]
+    log = root / "ddp.log"
+    # A session of its own, so that a timeout ends rank 1 too (Lightning starts it as rank 0's child).
+    with log.open("w") as stream:
+        process = subprocess.Popen(command, cwd=root, env=env, stdout=stream, stderr=subprocess.STDOUT,
+                                   start_new_session=True)
+        try:
+            returncode = process.wait(timeout=DDP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+            pytest.fail(f"the 2-process run took over {DDP_TIMEOUT_S} s; its log ends:\n{log.read_text()[-4000:]}")
+    assert returncode == 0, log.read_text()[-8000:]
+    return run
+
+
+def test_ddp_ranks_train_on_disjoint_shards_and_validate_every_scene_once(ddp_run):
+    ranks = [json.loads((ddp_run / "scenes" / f"scenes_rank{r}.json").read_text()) for r in (0, 1)]
+    train = [scene for rank in ranks for scene in rank["train"]]
+    assert len(train) == 8 and len(set(train)) == 8  # 8 scenes, 4 per rank, none twice
+    assert all(len(rank["train"]) == 4 for rank in ranks)
+    validated = Counter(scene for rank in ranks for scene in rank["val"])
+    assert len(validated) == 3 and set(validated.values()) == {1}
+    assert sorted(len(rank["val"]) for rank in ranks) == [1, 2]
+
+
+def test_ddp_validation_equals_a_single_process_validation_of_the_same_weights(ddp_run):
+    import pytorch_lightning as pl
+
+    from mtc.engine.build import build_datamodule
+    from mtc.engine.checkpoint import load_model
+
+    gathered = read_last_validation(next((ddp_run / "csv").rglob("metrics.csv")))
+    assert {"val/proposer/mAP", "val/proposer/AP@0.25", "val/seg3dto2d/dl3+aux/mIoU"} <= set(gathered)
+    model, cfg = load_model(ddp_run / "checkpoints" / "last.ckpt")
+    trainer = pl.Trainer(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+                         enable_model_summary=False)
+    trainer.validate(model, datamodule=build_datamodule(cfg))
+    single = {key: float(value) for key, value in trainer.callback_metrics.items() if is_metric(key)}
+    assert single.keys() == gathered.keys()
+    assert single == pytest.approx(gathered, rel=1e-6, abs=1e-7)
+    assert not torch.distributed.is_initialized()

@@ -1,0 +1,188 @@
+"""Faults: a run killed mid-epoch resumes with ``ckpt_path=last`` and ends exactly like an uninterrupted
+run; the same seed gives the same metrics (and another seed other ones) on CPU."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import open_dict
+from pytorch_lightning.callbacks import Callback
+from tiny_runs import TINY_IMAGES, TINY_PROPOSER
+
+# 6 training scenes in batches of 2: 3 steps an epoch; a step checkpoint every 2 steps. The 3d3d cascade
+# draws from torch's global RNG in training (the Refiner's dropout and RoI point sampling).
+TINY = [
+    *TINY_PROPOSER,
+    *TINY_IMAGES,
+    "cascade=3d3d",
+    "refiner=pointnet_small",
+    "logger=none",
+    "evaluate=false",
+    "data.synthesize.train=6",
+    "data.synthesize.val=3",
+    "refiner.points_per_roi=32",
+    "refiner.eval_points_per_roi=32",
+    "trainer.max_epochs=2",
+    "trainer.check_val_every_n_epoch=1",
+    "trainer.accelerator=cpu",
+    "trainer.enable_progress_bar=false",
+    "trainer.enable_model_summary=false",
+    "callbacks.step_checkpoint.every_n_train_steps=2",
+]
+STEPS_PER_EPOCH = 3
+KILL_AT_STEP = 5  # the run dies before its 6th step (epoch 1, batch 2); last.ckpt is the step-4 one
+
+
+class Killed(RuntimeError):
+    pass
+
+
+class KillAtStep(Callback):
+    """Raises at the start of the batch that would make optimizer step ``step + 1``: the crash of a
+    run that had done ``step`` steps (Hydra instantiates it from ``+callbacks.kill``)."""
+
+    def __init__(self, step: int):
+        self.step = step
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        if trainer.global_step == self.step:
+            raise Killed(f"killed after step {self.step}")
+
+
+def compose_run(data_root: Path, output_dir: Path, overrides: list[str]):
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(data_root)
+        cfg.paths.output_dir = str(output_dir)
+        cfg.hydra.runtime.output_dir = str(output_dir)
+        cfg.hydra.job.num = 0
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def fit(data_root: Path, output_dir: Path, overrides: list[str] = ()):
+    """mtc-train's fit (:func:`mtc.engine.train.train`, no evaluation); returns the trained model and
+    the last validation epoch's full detection figures."""
+    from mtc.engine import build
+    from mtc.engine.train import train
+
+    built = {}
+    original = build.build_model
+
+    def keep_model(cfg, *args, **kwargs):  # train() builds its own model: keep a handle on it
+        built["model"] = original(cfg, *args, **kwargs)
+        return built["model"]
+
+    cfg = compose_run(data_root, output_dir, TINY + list(overrides))
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("mtc.engine.train.build_model", keep_model)
+        train(cfg)
+    model = built["model"]
+    detections = {name: stage.last_validation.to_flat_dict() for name, stage in model.stages.items()}
+    return model, detections
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory):
+    root = tmp_path_factory.mktemp("resume")
+    return root, fit(root, root / "uninterrupted")
+
+
+def kill_and_resume(root: Path, name: str, kill_at_step: int):
+    """Train until the crash before step ``kill_at_step + 1``, then resume with ``ckpt_path=last``;
+    returns the checkpoint the crash left and the resumed run's (model, figures)."""
+    with pytest.raises(Killed):
+        fit(root, root / name, [f"+callbacks.kill._target_={__name__}.KillAtStep", f"+callbacks.kill.step={kill_at_step}"])
+    crash = root / f"{name}_crash.ckpt"  # the resumed run overwrites last.ckpt
+    crash.write_bytes((root / name / "checkpoints" / "last.ckpt").read_bytes())
+    checkpoint = torch.load(crash, weights_only=True)
+    return checkpoint, fit(root, root / name, ["ckpt_path=last"])
+
+
+@pytest.fixture(scope="module")
+def mid_epoch(uninterrupted):
+    root, _ = uninterrupted
+    return kill_and_resume(root, "mid_epoch", KILL_AT_STEP)
+
+
+def test_the_kill_left_a_mid_epoch_checkpoint_with_rng_and_data_position(uninterrupted, mid_epoch):
+    checkpoint, _ = mid_epoch
+    assert checkpoint["global_step"] == 4 and checkpoint["epoch"] == 1  # 1 of epoch 1's 3 batches done
+    states = checkpoint["callbacks"]
+    assert states["DataPosition"] == {"epoch": 1, "batches_done": 1}
+    rng = states["RNGState"]
+    assert rng["torch"].dtype == torch.uint8 and len(rng["python"]["state"]) == 625
+    assert rng["numpy"]["keys"].shape == (624,)
+    assert not any(p.name.endswith(".tmp") for p in (uninterrupted[0] / "mid_epoch" / "checkpoints").iterdir())
+
+
+def assert_same_run(first, second) -> None:
+    (model_a, figures_a), (model_b, figures_b) = first, second
+    weights_a, weights_b = model_a.state_dict(), model_b.state_dict()
+    assert weights_a.keys() == weights_b.keys()
+    for key in weights_a:
+        assert torch.equal(weights_a[key], weights_b[key]), key
+    assert figures_a == figures_b
+
+
+def test_resumed_run_ends_with_the_weights_and_metrics_of_the_uninterrupted_one(uninterrupted, mid_epoch):
+    _, reference = uninterrupted
+    assert_same_run(reference, mid_epoch[1])
+    assert set(reference[1]) == {"proposer", "refiner"} and "mAP" in reference[1]["refiner"]
+
+
+def test_resume_from_an_epoch_end_checkpoint_continues_with_the_next_epochs_data(uninterrupted):
+    root, reference = uninterrupted
+    checkpoint, resumed = kill_and_resume(root, "epoch_end", STEPS_PER_EPOCH)  # dies as epoch 1 starts
+    assert checkpoint["global_step"] == STEPS_PER_EPOCH
+    assert checkpoint["callbacks"]["DataPosition"] == {"epoch": 0, "batches_done": STEPS_PER_EPOCH}
+    assert_same_run(reference, resumed)
+
+
+def resume_again(root: Path, name: str, **patches):
+    """Resume the mid-epoch crash's checkpoint once more, with ``patches`` set on mtc.engine.resume."""
+    from mtc.engine import resume
+
+    run = root / name
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes((root / "mid_epoch_crash.ckpt").read_bytes())
+    with pytest.MonkeyPatch.context() as patch:
+        for attribute, value in patches.items():
+            patch.setattr(resume, attribute, value)
+        return fit(root, run, ["ckpt_path=last"])
+
+
+def test_without_the_rng_state_or_the_data_position_a_resume_would_differ(uninterrupted, mid_epoch):
+    """The guards of the tests above: what each callback stores is needed for the exact resume."""
+    root, (model_a, _) = uninterrupted
+    from mtc.engine.resume import DataPosition
+
+    class Forgetful(DataPosition):
+        @property
+        def state_key(self) -> str:
+            return "DataPosition"
+
+        def load_state_dict(self, state_dict):  # the data restart at the epoch's first batch
+            super().load_state_dict({**state_dict, "batches_done": 0})
+
+    for name, patches in (("no_rng", {"restore_rng_state": lambda state: None}),
+                          ("no_position", {"DataPosition": Forgetful})):
+        model, _ = resume_again(root, name, **patches)
+        assert any(not torch.equal(value, model.state_dict()[key]) for key, value in model_a.state_dict().items()), name
+
+
+def test_same_seed_same_metrics_other_seed_other_metrics(uninterrupted):
+    root, _ = uninterrupted
+    model_a, figures_a = fit(root, root / "seed0_a", ["trainer.max_epochs=1"])
+    model_b, figures_b = fit(root, root / "seed0_b", ["trainer.max_epochs=1"])
+    model_c, figures_c = fit(root, root / "seed1", ["trainer.max_epochs=1", "seed=1"])
+    assert figures_a == figures_b
+    for key, value in model_a.state_dict().items():
+        assert torch.equal(value, model_b.state_dict()[key]), key
+    assert figures_c != figures_a
+    assert any(not torch.equal(value, model_c.state_dict()[key]) for key, value in model_a.state_dict().items())
