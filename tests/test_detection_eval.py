@@ -274,3 +274,38 @@ def test_bad_arguments():
     with pytest.raises(EvaluationInputError, match="list with one dict per scene"):
         evaluate_detections(preds[0], gts)
     assert evaluate_detections(preds, gts, CLASS_NAMES).class_names == CLASS_NAMES
+
+
+# -- precision-recall curves (return_curves=True) ----------------------------------------------
+
+def test_curves_are_the_ranked_precision_and_recall_computed_by_hand():
+    # Class a: 3 GT. Detections (given out of rank order): 0.9 exact; 0.8 shifted 0.4 m on the 2nd GT
+    # (IoU 0.6 / 1.4 = 0.43: a TP at 0.25, an FP at 0.5); 0.7 far away (FP); 0.6 exact on the 3rd GT.
+    # Class b: detections but no GT (no curve); class c: GT but no detection (an empty curve).
+    preds = [scene([box(x=20), box(x=4.4), box(x=8), UNIT, box(y=5)], [0, 0, 0, 0, 1], [0.7, 0.8, 0.6, 0.9, 0.5])]
+    gts = [scene([UNIT, box(x=4), box(x=8), box(y=9)], [0, 0, 0, 2])]
+    result = evaluate_detections(preds, gts, ("a", "b", "c"), iou_thresholds=(0.25, 0.5), return_curves=True)
+    low, high = result.curves[("0.25", "a")], result.curves[("0.50", "a")]
+    np.testing.assert_allclose(low.scores, [0.9, 0.8, 0.7, 0.6])
+    np.testing.assert_allclose(low.recall, [1 / 3, 2 / 3, 2 / 3, 1])
+    np.testing.assert_allclose(low.precision, [1, 1, 2 / 3, 3 / 4])
+    np.testing.assert_allclose(high.recall, [1 / 3, 1 / 3, 1 / 3, 2 / 3])
+    np.testing.assert_allclose(high.precision, [1, 1 / 2, 1 / 3, 1 / 2])
+    assert ("0.25", "b") not in result.curves
+    assert result.curves[("0.50", "c")].recall.size == 0
+    # The curves are the arrays the AP is computed from.
+    assert voc_ap(low.recall, low.precision) == pytest.approx(result.ap[0, 0])
+    assert voc_ap(high.recall, high.precision) == pytest.approx(result.ap[1, 0])
+
+
+def test_curves_do_not_change_the_figures_and_are_off_by_default(seed=3):
+    rng = np.random.default_rng(seed)
+    preds = [scene(np.c_[rng.uniform(0, 4, (6, 3)), rng.uniform(0.5, 1.5, (6, 3)), rng.uniform(-1, 1, 6)],
+                   rng.integers(0, 3, 6), rng.uniform(0, 1, 6)) for _ in range(4)]
+    gts = [scene(np.c_[rng.uniform(0, 4, (3, 3)), rng.uniform(0.5, 1.5, (3, 3)), rng.uniform(-1, 1, 3)],
+                 rng.integers(0, 3, 3)) for _ in range(4)]
+    plain = evaluate_detections(preds, gts, ("a", "b", "c"))
+    curved = evaluate_detections(preds, gts, ("a", "b", "c"), return_curves=True)
+    assert plain.curves is None
+    assert plain.to_flat_dict() == pytest.approx(curved.to_flat_dict(), nan_ok=True)
+    assert len(curved.curves) == len(MAP_IOU_THRESHOLDS) * int((plain.num_gt > 0).sum())

@@ -5,15 +5,19 @@ One pass gives a flat ``{metric: value}``: the 3D detection figures of the casca
 (``mAP``, ``AP@0.25``, ``AP/<class>@0.25``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
 has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
 (heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
+:func:`evaluate_model` also keeps the precision-recall curves of its first pass
+(:class:`EvaluatedResult`), which the report writes to ``pr_curves.npz`` / ``pr_curves.png``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 import torch
 
-from ..evaluation import evaluate_detections
+from ..evaluation import RepeatedResult, evaluate_detections
+from ..evaluation.detection import PRCurve
 from ..models.detector import ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
@@ -26,10 +30,21 @@ def segmentation_stages(model) -> dict[str, SegmentationStage]:
     return {name: stage for name, stage in model.stages.items() if isinstance(stage, SegmentationStage)}
 
 
+@dataclass(frozen=True)
+class EvaluatedResult(RepeatedResult):
+    """A :class:`RepeatedResult` plus the precision-recall curves of the pass with ``curve_seed``
+    (``{(threshold key, class): PRCurve}``, None for a cascade without 3D output)."""
+
+    curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
+    class_names: tuple[str, ...] = ()
+    curve_seed: int | None = None
+
+
 @torch.no_grad()
 def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str = "val",
-                  iou_thresholds: Sequence[float] | None = None) -> dict[str, float]:
-    """Every metric of one pass over ``split`` with point-sampling ``seed``, as a flat dict."""
+                  iou_thresholds: Sequence[float] | None = None, curves: list | None = None) -> dict[str, float]:
+    """Every metric of one pass over ``split`` with point-sampling ``seed``, as a flat dict. With a
+    ``curves`` list, the pass's precision-recall curves are appended to it (3D cascades)."""
     model.eval()
     datamodule.set_sampling_seed(seed)
     loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
@@ -47,7 +62,11 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     flat: dict[str, float] = {}
     if model.makes_detections:
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
-        flat.update(evaluate_detections(predictions, ground_truth, list(model.class_names), **kwargs).to_flat_dict())
+        result = evaluate_detections(predictions, ground_truth, list(model.class_names),
+                                     return_curves=curves is not None, **kwargs)
+        flat.update(result.to_flat_dict())
+        if curves is not None:
+            curves.append(result.curves)
     for name, stage in segmenters.items():
         stage.compute_metrics("val")
         flat.update({f"{name}/{source}/{key}": value for source, values in stage.last_validation.items()
@@ -56,14 +75,21 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
 
 
 def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device, split: str = "val",
-                   iou_thresholds: Sequence[float] | None = None):
-    """The paper's protocol: one evaluation per point-sampling seed, then mean ± std of every metric."""
+                   iou_thresholds: Sequence[float] | None = None) -> EvaluatedResult:
+    """The paper's protocol: one evaluation per point-sampling seed, then mean ± std of every metric;
+    the precision-recall curves are those of the first seed's pass."""
     from ..evaluation import evaluate_repeated
 
     datamodule.setup("validate")
     model = model.to(device)
-    return evaluate_repeated(lambda seed: evaluate_once(model, datamodule, seed, device, split, iou_thresholds),
-                             seeds=tuple(seeds))
+    seeds = tuple(seeds)
+    curves: list = []
+    result = evaluate_repeated(
+        lambda seed: evaluate_once(model, datamodule, seed, device, split, iou_thresholds,
+                                   curves=curves if seeds and seed == seeds[0] else None), seeds=seeds)
+    return EvaluatedResult(seeds=result.seeds, runs=result.runs, mean=result.mean, std=result.std, ddof=result.ddof,
+                           curves=curves[0] if curves else None, class_names=tuple(model.class_names),
+                           curve_seed=seeds[0] if curves else None)
 
 
 def headline(model, result) -> tuple[str, float] | None:

@@ -1,4 +1,5 @@
-"""What a run prints and writes for people: the config tree, and the evaluation table + JSON."""
+"""What a run prints and writes for people: the config tree, the evaluation table + JSON, and the
+precision-recall curves of a 3D cascade (``pr_curves.npz`` / ``pr_curves.png``)."""
 
 from __future__ import annotations
 
@@ -52,7 +53,9 @@ def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, de
                             console: Console | None = None) -> Path:
     """Print the tables (mean ± std over the seeds) and write them: ``table.md`` (all of them),
     ``table.json`` (the 3D table, or the 2D one for a 2D-only cascade), ``segmentation.json`` (the 2D
-    table, if any) and ``metrics.json`` (every metric of every run)."""
+    table, if any) and ``metrics.json`` (every metric of every run); for a result that carries
+    precision-recall curves (:class:`mtc.engine.evaluate.EvaluatedResult`), ``pr_curves.npz`` (IoU 0.25
+    and 0.5) and ``pr_curves.png``."""
     folder = Path(folder)
     tables = evaluation_tables(result, title, detection, segmentation_rows)
     for table in tables:
@@ -63,6 +66,14 @@ def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, de
     if segmentation_rows:
         tables[-1].write_json(folder / "segmentation.json")
     atomic_write_text(folder / "metrics.json", json.dumps(result.to_dict(), indent=2, sort_keys=True))
+    curves = getattr(result, "curves", None)
+    if curves:
+        from ..report.curves import draw_pr_curves, save_pr_curves
+
+        class_names = getattr(result, "class_names", ()) or sorted({name for _, name in curves})
+        if save_pr_curves(folder / "pr_curves.npz", curves, class_names, seed=getattr(result, "curve_seed", None)):
+            draw_pr_curves(curves, class_names, folder / "pr_curves.png",
+                           title=f"seed {getattr(result, 'curve_seed', '')}")
     return folder
 
 

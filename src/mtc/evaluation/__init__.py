@@ -13,6 +13,7 @@ from .detection import (
     PAPER_IOU_THRESHOLDS,
     DetectionResult,
     EvaluationInputError,
+    PRCurve,
     evaluate_detections,
     threshold_key,
     voc_ap,
@@ -31,7 +32,7 @@ from .tables import (
 )
 
 __all__ = [
-    "MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError",
+    "MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError", "PRCurve",
     "evaluate_detections", "threshold_key", "voc_ap", "DetectionAP", "SegmentationIoU",
     "PAPER_EVALUATION_SEEDS", "RepeatedResult", "evaluate_repeated", "summarize_runs",
     "SegmentationResult", "confusion_matrix", "evaluate_segmentation", "segmentation_iou",

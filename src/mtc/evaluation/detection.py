@@ -15,7 +15,9 @@ Definition (per class, per IoU threshold ``t``; VOC "area" AP, ``use_07_metric=F
    (sentinels ``[0, rec, 1]`` / ``[0, prec, 0]``, running max from the right, sum of
    ``Δrecall x precision`` where recall changes).
 
-The reported recall of a class is its final recall (``rec[-1]``, MMDetection3D's ``AR``).
+The reported recall of a class is its final recall (``rec[-1]``, MMDetection3D's ``AR``). With
+``return_curves=True`` the ``rec``/``prec`` arrays themselves are kept (:class:`PRCurve`, one per
+class and threshold): the same arrays the AP is computed from, for precision-recall plots.
 IoUs are computed once (rotated, exact, float64: :func:`mtc.geometry.box3d_iou_aligned`) for the
 same-scene same-class pairs only -- the only pairs the definition looks at -- and reused for
 every threshold (pairs whose cheap upper bound is below the smallest threshold are skipped: that
@@ -42,7 +44,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -52,7 +54,7 @@ from ..data.classes import CLASS_NAMES
 from ..geometry.boxes import BOX_DIM
 from ..geometry.iou import box3d_iou_aligned, box3d_iou_upper_bound
 
-__all__ = ["MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError",
+__all__ = ["MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError", "PRCurve",
            "evaluate_detections", "voc_ap", "threshold_key"]
 
 # 0.25, 0.30, ..., 0.95 (rounded so that 0.7 is the double nearest 0.7, not 0.25 + 9 * 0.05).
@@ -67,6 +69,17 @@ class EvaluationInputError(ValueError):
 def threshold_key(threshold: float) -> str:
     """The name a threshold has in result keys: ``0.25 -> "0.25"``, ``0.5 -> "0.50"``."""
     return f"{threshold:.2f}"
+
+
+@dataclass(frozen=True)
+class PRCurve:
+    """Precision and recall of one class at one IoU threshold, along its detections ranked by
+    descending score (element ``i``: the top ``i + 1`` detections). All (n,) float64; n = 0 for a
+    class with ground truth but no detection. ``voc_ap(recall, precision)`` is the class's AP."""
+
+    scores: np.ndarray
+    recall: np.ndarray
+    precision: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -87,6 +100,8 @@ class DetectionResult:
         mean_recall: (T,) mean recall over the same classes.
         map: mean of ``mean_ap`` over the thresholds: the paper's mAP (AP_.25:.95) with the
             default thresholds.
+        curves: with ``evaluate_detections(..., return_curves=True)``, ``{(threshold_key(t),
+            class_name): PRCurve}`` for every threshold and every class with ground truth; else None.
     """
 
     class_names: tuple[str, ...]
@@ -98,6 +113,7 @@ class DetectionResult:
     mean_ap: np.ndarray
     mean_recall: np.ndarray
     map: float
+    curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
 
     def _threshold_index(self, threshold: float) -> int:
         for index, value in enumerate(self.iou_thresholds):
@@ -351,7 +367,8 @@ def _true_positives(best_index: np.ndarray, best_iou: np.ndarray, thresholds: np
 
 def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]],
                         class_names: Sequence[str] = CLASS_NAMES,
-                        iou_thresholds: Sequence[float] = MAP_IOU_THRESHOLDS) -> DetectionResult:
+                        iou_thresholds: Sequence[float] = MAP_IOU_THRESHOLDS,
+                        return_curves: bool = False) -> DetectionResult:
     """AP and recall of every class at every IoU threshold (the definition is in the module doc).
 
     Args:
@@ -363,6 +380,8 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
         class_names: the class of each label (default: the 10 SUN RGB-D classes, VoteNet order).
         iou_thresholds: thresholds ``t`` (a TP needs IoU > t); default the paper's 15
             (0.25:0.95:0.05).
+        return_curves: also keep every class's precision-recall curve at every threshold
+            (``DetectionResult.curves``); the figures are the same either way.
 
     Returns:
         A :class:`DetectionResult`.
@@ -387,6 +406,8 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
     ranked = np.lexsort((-pred.scores, pred.labels))
     class_start = np.searchsorted(pred.labels[ranked], np.arange(num_classes + 1))
     eps = np.finfo(np.float64).eps
+    curves: dict[tuple[str, str], PRCurve] | None = {} if return_curves else None
+    keys = [threshold_key(t) for t in thresholds]
     for c in range(num_classes):
         if num_gt[c] == 0:
             continue  # no GT: AP undefined (NaN), left out of the means
@@ -394,6 +415,8 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
         if members.size == 0:
             ap[:, c] = 0.0
             recall[:, c] = 0.0
+            if curves is not None:
+                curves.update({(key, names[c]): PRCurve(np.zeros(0), np.zeros(0), np.zeros(0)) for key in keys})
             continue
         tp = _true_positives(best_index[members], best_iou[members], thresholds)   # (T, n)
         tp_cum = np.cumsum(tp, axis=1, dtype=np.float64)
@@ -403,6 +426,9 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
         prec = tp_cum / np.maximum(tp_cum + fp_cum, eps)
         ap[:, c] = voc_ap(rec, prec)
         recall[:, c] = rec[:, -1]
+        if curves is not None:
+            scores = pred.scores[members]
+            curves.update({(key, names[c]): PRCurve(scores, rec[row], prec[row]) for row, key in enumerate(keys)})
 
     evaluated = num_gt > 0
     if evaluated.any():
@@ -415,4 +441,4 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
         overall = float("nan")
     return DetectionResult(class_names=names, iou_thresholds=tuple(float(t) for t in thresholds),
                            ap=ap, recall=recall, num_gt=num_gt, num_predictions=num_pred,
-                           mean_ap=mean_ap, mean_recall=mean_recall, map=overall)
+                           mean_ap=mean_ap, mean_recall=mean_recall, map=overall, curves=curves)

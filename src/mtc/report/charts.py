@@ -1,0 +1,112 @@
+"""Line charts drawn with OpenCV (no matplotlib in the environment): axes, ticks, a legend, one
+polyline per series. Images are RGB uint8, like :mod:`mtc.viz.draw`, and are saved with its
+:func:`~mtc.viz.draw.save_png` (atomic)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+__all__ = ["Series", "line_chart", "grid", "SERIES_COLOURS"]
+
+# tab10, RGB: distinct lines for up to 10 series (then they repeat).
+SERIES_COLOURS = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+                  (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207))
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+@dataclass(frozen=True)
+class Series:
+    """One line: ``x`` and ``y`` (same length; NaN points are skipped) and its legend ``label``."""
+
+    label: str
+    x: Sequence[float]
+    y: Sequence[float]
+
+
+def _ticks(low: float, high: float, count: int = 5, integer: bool = False) -> np.ndarray:
+    """About ``count`` round tick values covering [low, high] (whole numbers only with ``integer``)."""
+    step = (high - low) / max(count, 1)
+    if integer:
+        step = max(step, 1.0)
+    magnitude = 10 ** math.floor(math.log10(step)) if step > 0 else 1.0
+    step = min((m * magnitude for m in (1, 2, 2.5, 5, 10) if m * magnitude >= step), default=magnitude)
+    return np.arange(math.ceil(low / step) * step, high + step * 1e-6, step)
+
+
+def _text(image, text, origin, scale=0.4, colour=(0, 0, 0)) -> None:
+    cv2.putText(image, text, (int(origin[0]), int(origin[1])), FONT, scale, colour, 1, cv2.LINE_AA)
+
+
+def _limits(values: np.ndarray, fixed: tuple[float, float] | None) -> tuple[float, float]:
+    if fixed is not None:
+        return fixed
+    finite = values[np.isfinite(values)]
+    if finite.size == 0:
+        return 0.0, 1.0
+    low, high = float(finite.min()), float(finite.max())
+    pad = (high - low) * 0.05 or max(abs(high) * 0.05, 1e-3)
+    return low - pad, high + pad
+
+
+def line_chart(series: Sequence[Series], title: str, x_label: str, y_label: str,
+               x_range: tuple[float, float] | None = None, y_range: tuple[float, float] | None = None,
+               size: tuple[int, int] = (360, 480), integer_x: bool = False) -> np.ndarray:
+    """An (H, W, 3) uint8 chart of ``series`` (ranges: fixed, or the data's with a 5 % margin;
+    ``integer_x``: x ticks at whole numbers only, e.g. epochs)."""
+    height, width = size
+    image = np.full((height, width, 3), 255, np.uint8)
+    left, right, top, bottom = 58, 12, 28, 44
+    legend_rows = min(len(series), 8)
+    bottom += 14 * ((legend_rows + 1) // 2)
+    xs = np.concatenate([np.asarray(s.x, np.float64) for s in series]) if series else np.zeros(0)
+    ys = np.concatenate([np.asarray(s.y, np.float64) for s in series]) if series else np.zeros(0)
+    (x0, x1), (y0, y1) = _limits(xs, x_range), _limits(ys, y_range)
+    plot_w, plot_h = width - left - right, height - top - bottom
+
+    def to_pixel(x, y):
+        return (left + (np.asarray(x) - x0) / (x1 - x0) * plot_w, top + (1 - (np.asarray(y) - y0) / (y1 - y0)) * plot_h)
+
+    _text(image, title[:70], (left, 18), 0.45)
+    for value in _ticks(y0, y1):
+        _, py = to_pixel(x0, value)
+        cv2.line(image, (left, int(py)), (width - right, int(py)), (230, 230, 230), 1)
+        _text(image, f"{value:.3g}", (4, py + 4), 0.35)
+    for value in _ticks(x0, x1, integer=integer_x):
+        px, _ = to_pixel(value, y0)
+        cv2.line(image, (int(px), top), (int(px), top + plot_h), (230, 230, 230), 1)
+        _text(image, f"{value:.3g}", (px - 10, top + plot_h + 14), 0.35)
+    cv2.rectangle(image, (left, top), (left + plot_w, top + plot_h), (0, 0, 0), 1)
+    _text(image, x_label, (left + plot_w // 2 - 4 * len(x_label), top + plot_h + 30), 0.4)
+    _text(image, y_label[:14], (4, top - 8), 0.35)
+    for index, line in enumerate(series):
+        colour = SERIES_COLOURS[index % len(SERIES_COLOURS)]
+        x, y = np.asarray(line.x, np.float64), np.asarray(line.y, np.float64)
+        keep = np.isfinite(x) & np.isfinite(y)
+        px, py = to_pixel(x[keep], y[keep])
+        points = np.stack([px, py], 1).round().astype(np.int32)
+        if len(points) == 1:
+            cv2.circle(image, tuple(points[0]), 3, colour, -1, cv2.LINE_AA)
+        elif len(points) > 1:
+            cv2.polylines(image, [points], False, colour, 2, cv2.LINE_AA)
+        if index < legend_rows:
+            lx = left + (index % 2) * (plot_w // 2)
+            ly = top + plot_h + 44 + 14 * (index // 2)
+            cv2.line(image, (lx, ly - 4), (lx + 16, ly - 4), colour, 2)
+            _text(image, line.label[:32], (lx + 20, ly), 0.35)
+    return image
+
+
+def grid(panels: Sequence[np.ndarray], columns: int) -> np.ndarray:
+    """Equal-size panels in rows of ``columns`` (the last row padded with white)."""
+    if not panels:
+        raise ValueError("grid needs at least one panel")
+    height, width = panels[0].shape[:2]
+    blank = np.full_like(panels[0], 255)
+    rows = [list(panels[i:i + columns]) for i in range(0, len(panels), columns)]
+    rows[-1] += [blank] * (columns - len(rows[-1]))
+    return np.concatenate([np.concatenate(row, 1) for row in rows], 0)

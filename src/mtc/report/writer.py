@@ -1,0 +1,141 @@
+"""``mtc-report``'s body: a sweep folder in, ``report/`` out.
+
+Writes ``report.md`` (the table, then the failed / broken / unfinished jobs with their errors),
+``report.csv`` (one line per row; figures in percent like the paper, ``<column> mean`` and
+``<column> std``, the published numbers as ``paper <metric>`` alone), ``report.json`` (the table as fractions plus, per row, its jobs, best job and the
+full mean/std of every metric; NaN as null), the training curves ``curves_<metric>.png``, and prints
+the table with rich. Every file is written atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from rich.console import Console
+
+from ..io import atomic_write_text
+from .curves import read_training_curves, write_training_curves
+from .paper import PaperTable, choose_paper_table
+from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
+from .sweep import Sweep, load_sweep
+from .table import report_table, varied_keys
+
+__all__ = ["Report", "make_report", "write_report"]
+
+
+@dataclass(frozen=True)
+class Report:
+    sweep: Sweep
+    rows: list[Row]
+    paper: PaperTable | None
+    folder: Path
+    files: list[Path]
+
+
+def _finite(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+def _problems(sweep: Sweep) -> list[str]:
+    lines = []
+    for status in ("failed", "broken", "incomplete"):
+        for job in sweep.by_status(status):
+            overrides = " ".join(f"{k}={v}" for k, v in job.overrides.items())
+            reason = job.error or "no evaluation and no status.json (still running, killed, or evaluate=false)"
+            lines.append(f"- job {job.name} ({overrides or 'no overrides'}): **{status}** — {reason}")
+    return lines
+
+
+def _csv(table, rows: Sequence[Row]) -> str:
+    stream = io.StringIO()
+    writer = csv.writer(stream, lineterminator="\n")
+    def percent(value) -> str:
+        return "" if value is None or math.isnan(value) else f"{100 * value:.4f}"
+
+    # A column's std only where it has one (the published numbers have none).
+    with_std = [any(row[i].std is not None for row in table.cells) for i in range(len(table.columns))]
+    header = ["setting", "variant", "trainings", "evaluations", "best_job"]
+    for column, std in zip(table.columns, with_std):
+        header += [f"{column} mean", f"{column} std"] if std else [column]
+    writer.writerow(header)
+    for name, row, cells in zip(table.rows, rows, table.cells):
+        line = [name, row.variant or "", len(row.jobs), len(row.all.runs), row.best_job]
+        for cell, std in zip(cells, with_std):
+            line += [percent(cell.mean), percent(cell.std)] if std else [percent(cell.mean)]
+        writer.writerow(line)
+    return stream.getvalue()
+
+
+def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None) -> str:
+    data = {
+        "sweep": str(sweep.path), "paper_table": paper.section if paper else None, "table": table.to_json_dict(),
+        "rows": [{"label": label, "setting": row.setting, "variant": row.variant,
+                  "variant_overrides": list(row.variant_overrides), "jobs": list(row.jobs), "best_job": row.best_job,
+                  "headline": row.headline,
+                  "best": {"mean": row.best.mean, "std": row.best.std, "evaluations": len(row.best.runs)},
+                  "all": {"mean": row.all.mean, "std": row.all.std, "evaluations": len(row.all.runs)}}
+                 for label, row in zip(table.rows, rows)],
+        "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
+                  "seconds": job.seconds} for job in sweep.jobs],
+    }
+    return json.dumps(_finite(data), indent=2, allow_nan=False) + "\n"
+
+
+def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
+                group_by: Sequence[str] | None = None, console: Console | None = None) -> Report:
+    """Read the sweep at ``path`` and write its report to ``out`` (default ``<path>/report``).
+
+    Raises:
+        SweepError: ``path`` is not a multirun folder.
+        ValueError: no job of the sweep completed (the message lists why each did not).
+    """
+    sweep = load_sweep(path)
+    folder = Path(out) if out is not None else sweep.path / "report"
+    rows = build_rows(sweep, ignored_keys, group_by)
+    problems = _problems(sweep)
+    if not rows:
+        raise ValueError(f"{sweep.path}: no job completed an evaluation:\n" + "\n".join(problems))
+    experiments = {job.overrides.get("experiment") for job in sweep.jobs} - {None}
+    paper = choose_paper_table([(row.config, row.variant) for row in rows], varied_keys(rows),
+                               experiment=" ".join(sorted(experiments)) or None)
+    table = report_table(rows, paper, title=f"sweep {sweep.path.name}")
+    table.print(console)   # None: a console wide enough for the table
+    for line in problems:
+        (console or Console()).print(line.replace("**", ""), markup=False)
+
+    details = [f"- {label}: {len(row.jobs)} training(s) (jobs {', '.join(row.jobs)}), {len(row.all.runs)} "
+               f"evaluation(s); best job {row.best_job} by {row.headline}" for label, row in zip(table.rows, rows)]
+    common = sorted(set.intersection(*(set(row.setting.items()) for row in rows)))
+    if common:
+        details.append("- overrides of every row: " + " ".join(f"`{k}={v}`" for k, v in common))
+    markdown = table.to_markdown() + "\n" + "\n".join(details) + "\n"
+    if problems:
+        markdown += "\n**Jobs without results**\n\n" + "\n".join(problems) + "\n"
+    files = [atomic_write_text(folder / "report.md", markdown),
+             atomic_write_text(folder / "report.csv", _csv(table, rows)),
+             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper))]
+
+    curves: dict[str, dict] = {}
+    for label, row in zip(table.rows, rows):
+        if row.variant is None:   # a variant has the training curves of its setting
+            jobs = [job for job in sweep.jobs if job.name in row.jobs]
+            curves[label] = {job.name: read_training_curves(job.path) for job in jobs}
+    files += write_training_curves(curves, folder)
+    return Report(sweep=sweep, rows=rows, paper=paper, folder=folder, files=files)
+
+
+def write_report(path: str | Path, **kwargs) -> Path:
+    """:func:`make_report`, returning the report folder."""
+    return make_report(path, **kwargs).folder

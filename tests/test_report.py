@@ -1,0 +1,380 @@
+"""mtc-report: reading multirun folders, the paper's statistics, paper columns, outputs and plots.
+
+Fake sweeps are written from real ``summarize_runs(...).to_dict()`` results with known numbers; one
+slow test runs a real 2-job multirun through ``python -m mtc.cli.train -m`` and reports it.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from mtc.evaluation.detection import PRCurve, evaluate_detections
+from mtc.evaluation.repeated import summarize_runs
+from mtc.report import (PAPER_TABLES, SweepError, build_rows, choose_paper_table, draw_pr_curves, load_pr_curves,
+                        load_sweep, make_report, read_training_curves, report_table, save_pr_curves)
+
+EVALS = 5
+# Per training (seed 0..4): an offset of every figure; training 1 is the best (mean mAP highest).
+OFFSETS = [0.02, 0.05, 0.01, 0.03, 0.04]
+CONFIG_3D3D = {"cascade": {"name": "3d3d", "stages": ["proposer", "refiner"]}, "trainer": {"max_epochs": 40},
+               "refiner": {"segmentation_stage": None, "eval_points_per_roi": 512, "fusion_train": "aux",
+                           "fusion_test": "dl3+aux"}}
+CONFIG_3D2D3D = {"cascade": {"name": "3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"]},
+                 "trainer": {"max_epochs": 40}, "seg3dto2d": {"output_head": "dl3", "fusion": {"mode": "fuse"}},
+                 "refiner": {"segmentation_stage": "seg3dto2d", "eval_points_per_roi": 512, "fusion_train": "aux",
+                             "fusion_test": "dl3+aux"}}
+
+
+def detection_runs(base: float, offset: float) -> list[dict]:
+    """EVALS evaluations whose mAP is base + offset + 0.001 * evaluation (others derived from it)."""
+    runs = []
+    for e in range(EVALS):
+        value = base + offset + 0.001 * e * (1 + offset * 10)
+        runs.append({"mAP": value, "AP@0.25": 2 * value, "AP@0.50": 1.5 * value, "AP@0.75": value / 4,
+                     "AP@0.25/bed": math.nan})
+    return runs
+
+
+def write_job(root: Path, number: int, overrides: list[str], config: dict | None = None, runs=None,
+              status: dict | None = None, variants: dict | None = None) -> Path:
+    job = root / str(number)
+    (job / ".hydra").mkdir(parents=True)
+    (job / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides))
+    if config is not None:
+        (job / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))   # mtc-train keeps the order
+    if runs is not None:
+        (job / "evaluation").mkdir()
+        result = summarize_runs(runs, seeds=list(range(len(runs))))
+        (job / "evaluation" / "metrics.json").write_text(json.dumps(result.to_dict()))
+    for name, (variant_overrides, variant_runs) in (variants or {}).items():
+        folder = job / "evaluation" / "variants" / name
+        folder.mkdir(parents=True)
+        (folder / "overrides.json").write_text(json.dumps(variant_overrides))
+        (folder / "metrics.json").write_text(json.dumps(summarize_runs(variant_runs).to_dict()))
+    if status is not None:
+        (job / "status.json").write_text(json.dumps(status))
+    return job
+
+
+@pytest.fixture()
+def table1_sweep(tmp_path: Path) -> Path:
+    """Jobs 0-4: cascade=3d3d seeds 0-4; 5-9: cascade=3d2d3d; 10 failed (OOM); 11 corrupt metrics.json."""
+    root = tmp_path / "sweep"
+    for seed, offset in enumerate(OFFSETS):
+        write_job(root, seed, ["cascade=3d3d", f"seed={seed}"], CONFIG_3D3D, detection_runs(0.20, offset),
+                  status={"status": "completed", "error": "", "seconds": 12.5})
+    for seed, offset in enumerate(OFFSETS[::-1]):   # here training 3 is the best (offset 0.05)
+        runs = detection_runs(0.30, offset)
+        for e, run in enumerate(runs):
+            run["seg3dto2d/dl3/mIoU"] = 0.40 + offset
+            run["seg3dto2d/dl3+aux/mIoU"] = 0.45 + offset + 0.002 * e
+        write_job(root, 5 + seed, ["cascade=3d2d3d", f"seed={seed}"], CONFIG_3D2D3D, runs)
+    write_job(root, 10, ["cascade=2d3d2d3d", "seed=0"], status={"status": "failed", "seconds": 3.0,
+                                                                 "error": "torch.OutOfMemoryError: CUDA out of memory"})
+    broken = write_job(root, 11, ["cascade=2d3d_x3", "seed=0"], CONFIG_3D3D, detection_runs(0.1, 0.0))
+    (broken / "evaluation" / "metrics.json").write_text('{"seeds": [0, 1], "mean": {')
+    return root
+
+
+def all_values(offsets, base, key="mAP"):
+    return np.array([run[key] for offset in offsets for run in detection_runs(base, offset)])
+
+
+def test_reads_jobs_statuses_and_errors(table1_sweep):
+    sweep = load_sweep(table1_sweep)
+    assert [job.name for job in sweep.jobs] == [str(n) for n in range(12)]
+    assert len(sweep.by_status("completed")) == 10
+    assert sweep.jobs[0].overrides == {"cascade": "3d3d", "seed": "0"} and sweep.jobs[0].seconds == 12.5
+    failed, broken = sweep.jobs[10], sweep.jobs[11]
+    assert failed.status == "failed" and "out of memory" in failed.error and failed.metrics is None
+    assert broken.status == "broken" and str(broken.path / "evaluation" / "metrics.json") in broken.error
+
+
+def test_failures_json_fills_in_jobs_without_a_record(table1_sweep):
+    (table1_sweep / "12" / ".hydra").mkdir(parents=True)   # started, no status.json, no evaluation
+    (table1_sweep / "failures.json").write_text(json.dumps([
+        {"job": 12, "overrides": ["seed=1"], "error": "RuntimeError: killed"},
+        {"job": 13, "overrides": ["cascade=3d", "seed=2"], "error": "ConfigError: bad override"},
+        {"job": 0, "error": "stale entry"}]))                 # job 0's status.json says completed
+    jobs = {job.name: job for job in load_sweep(table1_sweep).jobs}
+    assert jobs["12"].status == "failed" and jobs["12"].error == "RuntimeError: killed"
+    assert jobs["13"].status == "failed" and jobs["13"].overrides == {"cascade": "3d", "seed": "2"}
+    assert jobs["0"].status == "completed"
+    assert list(jobs)[-2:] == ["12", "13"]
+    (table1_sweep / "failures.json").write_text("[{")       # torn: the per-job records still stand
+    assert len(load_sweep(table1_sweep).by_status("failed")) == 1
+
+
+def test_statistics_are_the_papers_best_of_trainings_and_all_evaluations(table1_sweep):
+    rows = build_rows(load_sweep(table1_sweep))
+    assert [row.setting for row in rows] == [{"cascade": "3d3d"}, {"cascade": "3d2d3d"}]
+    first, second = rows
+    assert first.jobs == ("0", "1", "2", "3", "4") and second.jobs == ("5", "6", "7", "8", "9")
+    # All 25 evaluations, sample std.
+    expected = all_values(OFFSETS, 0.20)
+    assert len(first.all.runs) == 25
+    assert first.all.mean["mAP"] == pytest.approx(expected.mean())
+    assert first.all.std["mAP"] == pytest.approx(expected.std(ddof=1))
+    assert first.all.mean["AP@0.25"] == pytest.approx(2 * expected.mean())
+    assert math.isnan(first.all.mean["AP@0.25/bed"])
+    # The best training: highest mean mAP over its own 5 evaluations, with its own mean ± std.
+    assert first.best_job == "1" and first.headline == "mAP"
+    best = np.array([run["mAP"] for run in detection_runs(0.20, OFFSETS[1])])
+    assert first.best.mean["mAP"] == pytest.approx(best.mean())
+    assert first.best.std["mAP"] == pytest.approx(best.std(ddof=1))
+    assert second.best_job == "8"   # seed 3 of the reversed offsets
+    # The 2D column is the head the Refiner fuses at test time (dl3+aux), not the stage's output head.
+    assert second.segmentation == {"seg3dto2d": "seg3dto2d/dl3+aux/mIoU"}
+
+
+def test_grouping_options(table1_sweep):
+    sweep = load_sweep(table1_sweep)
+    # Ignoring nothing: every training is its own setting.
+    assert len(build_rows(sweep, ignored_keys=())) == 10
+    # Grouping by a config key puts both cascades in one row per max_epochs value.
+    rows = build_rows(sweep, group_by=["trainer.max_epochs"])
+    assert len(rows) == 1 and rows[0].setting == {"trainer.max_epochs": "40"} and len(rows[0].all.runs) == 50
+
+
+def test_report_files_paper_columns_and_failed_jobs(table1_sweep):
+    report = make_report(table1_sweep)
+    assert report.paper is not None and report.paper.section == "table1_sota"
+    folder = table1_sweep / "report"
+    with (folder / "report.csv").open() as stream:
+        lines = list(csv.DictReader(stream))
+    assert [line["setting"] for line in lines] == ["cascade=3d3d", "cascade=3d2d3d"]
+    best = np.array([run["mAP"] for run in detection_runs(0.20, OFFSETS[1])])
+    assert float(lines[0]["best mAP mean"]) == pytest.approx(100 * best.mean(), abs=1e-4)
+    assert float(lines[0]["all mAP std"]) == pytest.approx(100 * all_values(OFFSETS, 0.20).std(ddof=1), abs=1e-4)
+    assert lines[0]["paper best mAP"] == "29.8000" and lines[0]["paper mAP"] == "29.4000"
+    assert lines[1]["paper best AP@0.25"] == "64.6000" and "paper mAP std" not in lines[0]
+    assert lines[0]["best seg3dto2d mIoU mean"] == "" and lines[1]["best seg3dto2d mIoU mean"] != ""
+    assert lines[0]["trainings"] == "5" and lines[0]["evaluations"] == "25" and lines[0]["best_job"] == "1"
+
+    markdown = (folder / "report.md").read_text()
+    assert f"{100 * best.mean():.1f} ± {100 * best.std(ddof=1):.1f}" in markdown
+    assert "| cascade=3d3d |" in markdown and "paper best mAP" in markdown
+    assert "job 10" in markdown and "CUDA out of memory" in markdown and "**failed**" in markdown
+    assert "job 11" in markdown and "**broken**" in markdown
+
+    data = json.loads((folder / "report.json").read_text(),
+                      parse_constant=lambda name: pytest.fail(f"{name} in strict JSON"))
+    assert data["paper_table"] == "table1_sota"
+    assert data["rows"][0]["best_job"] == "1" and data["rows"][0]["all"]["mean"]["AP@0.25/bed"] is None
+    assert {job["name"]: job["status"] for job in data["jobs"]}["10"] == "failed"
+
+
+def test_variants_make_rows_and_match_table_4(tmp_path):
+    root = tmp_path / "sweep"
+    for seed, offset in enumerate(OFFSETS[:2]):
+        runs = [{**run, "seg3dto2d/dl3+aux/mIoU": 0.5} for run in detection_runs(0.3, offset)]
+        more = [{**run, "seg3dto2d/dl3+aux/mIoU": 0.6} for run in detection_runs(0.4, offset)]
+        write_job(root, seed, ["cascade=3d2d3d", f"seed={seed}"], CONFIG_3D2D3D, runs,
+                  variants={"points_1024": (["refiner.eval_points_per_roi=1024"], more)})
+    report = make_report(root)
+    assert report.paper is not None and report.paper.section == "table4_points_per_roi"
+    table = report_table(report.rows, report.paper)
+    assert table.rows == ("all jobs", "all jobs · points_1024")   # nothing but the variant varies
+    paper_map = table.columns.index("paper mAP")
+    assert [row[paper_map].mean for row in table.cells] == pytest.approx([0.3109, 0.3135])
+    assert table.cells[1][table.columns.index("paper 2D mIoU")].mean == pytest.approx(0.5135)
+    variant = report.rows[1]
+    assert variant.all.mean["mAP"] == pytest.approx(all_values(OFFSETS[:2], 0.4).mean())
+    assert variant.config["refiner"]["eval_points_per_roi"] == 1024
+
+
+def test_the_experiment_name_picks_its_table_and_unknown_settings_get_none():
+    painted = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True,
+                           "recursions": 2}}
+    assert choose_paper_table([(painted, None)], ["cascade.recursions"]).section == "table6_recursion"
+    one = {**painted, "cascade": {**painted["cascade"], "recursions": 1}}
+    assert choose_paper_table([(one, None)]).section == "table1_sota"
+    assert choose_paper_table([(one, None)], experiment="table6_recursion_synthetic").section == "table6_recursion"
+    assert choose_paper_table([({"cascade": {"name": "mine", "stages": ["proposer"]}}, None)]) is None
+    assert {table.section for table in PAPER_TABLES} >= {"table1_sota", "table4_points_per_roi", "table8_first_2d_backbone"}
+
+
+def test_preset_labels_name_the_table_and_its_rows(tmp_path):
+    # As conf/experiment/synthetic_table2 writes them: table.row = the training fusion, table.base the
+    # base evaluation's test fusion, the variant "dl3+aux" the other test fusion.
+    for number, (row, cascade) in enumerate([("none", CONFIG_3D3D), ("aux", CONFIG_3D2D3D)]):
+        config = {**cascade, "table": {"name": "table2", "row": row, "base": "none" if row == "none" else "dl3"}}
+        variants = {} if row == "none" else {"dl3+aux": (["refiner.fusion_test=dl3+aux"], detection_runs(0.3, 0.0))}
+        write_job(tmp_path, number, [f"+experiment/rows/table2@_global_={row}", "seed=0"], config,
+                  detection_runs(0.2, 0.0), variants=variants)
+    report = make_report(tmp_path)
+    assert report.paper.section == "table2_head_fusion"
+    table = report_table(report.rows, report.paper)
+    assert table.rows == ("none", "aux · dl3", "aux · dl3+aux")
+    assert [row[table.columns.index("paper mAP")].mean for row in table.cells] == pytest.approx([0.2931, 0.30, 0.3109])
+    # Synthetic Table 3 rows train fewer epochs than the paper's: the labels still match.
+    config = {**CONFIG_3D3D, "trainer": {"max_epochs": 40}, "table": {"name": "table3", "row": "3d3d_240ep"}}
+    assert [t for t in PAPER_TABLES if t.aliases[0] == "table3"][0].lookup(config)["mAP"].mean == 29.31
+
+
+def test_variant_rows_follow_the_configured_order(tmp_path):
+    config = {**CONFIG_3D3D, "eval": {"variants": {"512": [], "4096": [], "1024": []}}}
+    names = ["1024", "4096", "512", "extra_2", "extra_10"]
+    write_job(tmp_path, 0, ["seed=0"], config, detection_runs(0.2, 0.0),
+              variants={name: ([], detection_runs(0.2, 0.0)) for name in names})
+    assert [row.variant for row in build_rows(load_sweep(tmp_path))] == [None, "512", "4096", "1024", "extra_2",
+                                                                          "extra_10"]
+
+
+PRESETS = Path(__file__).resolve().parents[1] / "conf" / "experiment"
+
+
+@pytest.mark.parametrize("preset", sorted(p.stem for p in PRESETS.glob("synthetic_table*.yaml")))
+def test_every_synthetic_preset_row_finds_its_paper_row(tmp_path, preset):
+    """Compose each row of each synthetic preset (its sweeper params) and each variant: every one but a
+    base evaluation that is not a paper row (Table 4's "train") gets published numbers."""
+    from omegaconf import OmegaConf
+    from test_train_eval import compose_train
+
+    from mtc.report.stats import apply_overrides
+
+    params = yaml.safe_load((PRESETS / f"{preset}.yaml").read_text())["hydra"]["sweeper"]["params"]
+    assert len(params) == 1, params
+    (key, values), = params.items()
+    tables = {table.aliases[0]: table for table in PAPER_TABLES}
+    matched = 0
+    for value in str(values).split(","):
+        cfg = compose_train(tmp_path, [f"experiment={preset}", f"{key}={value}"])
+        config = OmegaConf.to_container(cfg, resolve=True)
+        config.pop("hydra", None)
+        table = tables[config["table"]["name"]]
+        evaluations = [(None, config)] + [(name, apply_overrides(config, overrides))
+                                          for name, overrides in config["eval"]["variants"].items()]
+        for variant, variant_config in evaluations:
+            found = table.lookup(variant_config, variant)
+            if found is None:
+                assert (table.aliases[0], variant, config["table"]["base"]) == ("table4", None, "train")
+            matched += found is not None
+        assert choose_paper_table([(c, v) for v, c in evaluations]) is table
+    assert matched >= 2
+
+
+def test_a_2d_only_sweep_ranks_trainings_by_the_output_heads_miou(tmp_path):
+    config = {"cascade": {"name": "2d", "stages": ["painter"]}, "painter": {"output_head": "aux",
+                                                                            "network": {"backbone": {"depth": 50}}}}
+    for seed, miou in enumerate([0.3, 0.5, 0.4]):
+        runs = [{"painter/dl3/mIoU": 0.9 - miou, "painter/aux/mIoU": miou + 0.01 * e} for e in range(3)]
+        write_job(tmp_path, seed, [f"seed={seed}"], config, runs)
+    report = make_report(tmp_path)
+    (row,) = report.rows
+    assert row.headline == "painter/aux/mIoU" and row.best_job == "1"
+    assert report.paper.section == "table8_first_2d_backbone"   # the 2D-only ResNet50 baseline: 50.22
+    table = report_table(report.rows, report.paper)
+    assert table.cells[0][table.columns.index("paper 2D mIoU")].mean == pytest.approx(0.5022)
+    assert table.rows == ("all jobs",)
+
+
+def test_training_curves_resume_versions_and_pngs(table1_sweep):
+    job = table1_sweep / "0"
+    for version, rows in ((0, [(0, 0, "1.0", "", ""), (0, 1, "3.0", "", ""), (0, 1, "", "2.0", ""),
+                               (0, 1, "", "", "0.1"), (1, 3, "", "9.0", "")]),
+                          (1, [(1, 3, "", "1.5", ""), (1, 3, "", "", "0.2")])):
+        folder = job / "csv" / f"version_{version}"
+        folder.mkdir(parents=True)
+        with (folder / "metrics.csv").open("w", newline="") as stream:
+            writer = csv.writer(stream)
+            writer.writerow(["epoch", "step", "train/loss_step", "train/loss_epoch", "val/mAP"])
+            writer.writerows(rows)
+    curves = read_training_curves(job)
+    # Epoch 1 of version 0 is replaced by the resumed version 1; step values are not plotted.
+    assert curves == {"train/loss": {0: 2.0, 1: 1.5}, "val/mAP": {0: 0.1, 1: 0.2}}
+    make_report(table1_sweep)
+    for name in ("curves_train_loss.png", "curves_val_mAP.png"):
+        image = cv2.imread(str(table1_sweep / "report" / name))
+        assert image is not None and image.shape[0] > 100 and (image < 250).any()
+    (job / "csv" / "version_1" / "metrics.csv").write_text("epoch,step,train/loss_epoch\nx,1,2\n")
+    with pytest.raises(ValueError, match="version_1/metrics.csv"):
+        read_training_curves(job)
+
+
+def test_pr_curves_round_trip_and_are_drawn(tmp_path):
+    unit = [0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0]
+    preds = [{"boxes": np.array([unit, [4.4, 0, 0.5, 1, 1, 1, 0]]), "scores": np.array([0.9, 0.8]),
+              "labels": np.array([0, 0])}]
+    gts = [{"boxes": np.array([unit, [4.0, 0, 0.5, 1, 1, 1, 0]]), "labels": np.array([0, 0])}]
+    result = evaluate_detections(preds, gts, ("a", "b"), iou_thresholds=(0.25, 0.5, 0.75), return_curves=True)
+    path = save_pr_curves(tmp_path / "pr_curves.npz", result.curves, ("a", "b"), seed=3)
+    loaded = load_pr_curves(path)
+    assert sorted(loaded) == [("0.25", "a"), ("0.50", "a")]   # only the plotted thresholds are kept
+    np.testing.assert_allclose(loaded[("0.50", "a")].precision, [1.0, 0.5])
+    np.testing.assert_allclose(loaded[("0.25", "a")].recall, [0.5, 1.0])
+    png = draw_pr_curves(loaded, ("a", "b"), tmp_path / "pr_curves.png")
+    image = cv2.imread(str(png))
+    assert image is not None and (image < 250).any()
+    (tmp_path / "bad.npz").write_bytes(b"nope")
+    with pytest.raises(ValueError, match="bad.npz"):
+        load_pr_curves(tmp_path / "bad.npz")
+    assert isinstance(loaded[("0.25", "a")], PRCurve)
+
+
+def test_the_engine_writes_pr_curves_next_to_the_tables(tmp_path):
+    from mtc.engine.evaluate import EvaluatedResult
+    from mtc.engine.report import write_evaluation_report
+
+    curve = PRCurve(np.array([0.9, 0.5]), np.array([0.5, 1.0]), np.array([1.0, 1.0]))
+    runs = summarize_runs([{"mAP": 0.5}, {"mAP": 0.7}])
+    result = EvaluatedResult(seeds=runs.seeds, runs=runs.runs, mean=runs.mean, std=runs.std,
+                             curves={("0.25", "bed"): curve, ("0.50", "bed"): curve}, class_names=("bed",),
+                             curve_seed=0)
+    write_evaluation_report(result, tmp_path, "test")
+    assert json.loads((tmp_path / "metrics.json").read_text())["mean"]["mAP"] == pytest.approx(0.6)
+    assert ("0.50", "bed") in load_pr_curves(tmp_path / "pr_curves.npz")
+    assert (tmp_path / "pr_curves.png").stat().st_size > 0
+
+
+def test_bad_folders_and_the_cli(tmp_path, table1_sweep, capsys):
+    from mtc.cli.report import main
+
+    with pytest.raises(SweepError, match=str(tmp_path / "missing")):
+        load_sweep(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    assert main([str(tmp_path / "empty")]) == 2
+    assert "is not a multirun folder" in capsys.readouterr().err
+    failed_only = tmp_path / "failed"
+    write_job(failed_only, 0, ["seed=0"], status={"status": "failed", "error": "boom"})
+    assert main([str(failed_only)]) == 2
+    assert "boom" in capsys.readouterr().err
+    out = tmp_path / "elsewhere"
+    assert main([str(table1_sweep), "--out", str(out), "--ignore-key", "seed"]) == 0
+    assert (out / "report.md").is_file() and "report written to" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["--help"])
+
+
+@pytest.mark.slow
+def test_a_real_multirun_is_reported(tmp_path):
+    from test_train_eval import TINY
+
+    overrides = [o for o in TINY if not o.startswith("logger=")] + ["logger=csv", "eval.pictures=0", "seed=0,1",
+                                                                     f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    env = {**os.environ, "MTC_ROOT": str(tmp_path), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    done = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", *overrides], cwd=tmp_path, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    from mtc.cli.report import main
+
+    assert main([str(tmp_path / "sweep")]) == 0
+    data = json.loads((tmp_path / "sweep" / "report" / "report.json").read_text())
+    (row,) = data["rows"]
+    assert row["jobs"] == ["0", "1"] and row["all"]["evaluations"] == 4
+    maps = [json.loads((tmp_path / "sweep" / job / "evaluation" / "metrics.json").read_text())["mean"]["mAP"]
+            for job in ("0", "1")]
+    assert row["best"]["mean"]["mAP"] == pytest.approx(max(maps))
+    assert (tmp_path / "sweep" / "report" / "curves_train_loss.png").is_file()
+    assert (tmp_path / "sweep" / "0" / "evaluation" / "pr_curves.npz").is_file()
