@@ -5,8 +5,12 @@
 # Every stage group is composed; the cascade builds the stages it lists (cascade.stages) and, coming
 # after them, sets how they connect.
 # recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch).
+# _self_ comes early so that the groups after it (protocol, experiment) can change this file's keys
+# (eval.seeds, eval.variants, table); protocol comes before experiment so a preset can refine it.
+#   mtc-train -m experiment=synthetic_table1 protocol=paper   (conf/experiment/README.md)
 defaults:
   - train_schema
+  - _self_
   - data: synthetic
   - painter: deeplab
   - proposer: votenet_small
@@ -19,8 +23,8 @@ defaults:
   - paths: default
   - hydra: default
   - recipe: synthetic_small
+  - protocol: quick
   - experiment: null
-  - _self_
 
 task_name: train
 seed: 0
@@ -29,6 +33,27 @@ ckpt_path: null
 # Evaluate the final model with the paper's protocol (K point-sampling seeds) after training.
 evaluate: true
 eval:
-  seeds: [0, 1, 2]
+  seeds: [0, 1, 2]       # point-sampling seeds (the protocol group sets them: quick 3, paper 5)
   iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)
   pictures: 4            # validation scenes drawn with every 2D head next to the GT (evaluation/pictures/)
+  # Inference-time ablations on the trained weights, after the base evaluation, no retraining:
+  # name -> overrides, e.g. {points_1024: [refiner.eval_points_per_roi=1024]}; each writes its
+  # report to evaluation/variants/<name>/ (+ overrides.json).
+  variants: {}
+# The paper's Fig. 4 after training (mtc-eval takes the same keys): per validation scene one PNG,
+# every stage's prediction in cascade order then the GT, and a PLY of the points coloured by the
+# predicted boxes with their wireframes (evaluation/figures/).
+viz:
+  num_scenes: 4
+  score_threshold: 0.5   # detections drawn: score >= this
+# The paper-table row this run is (set by the conf/experiment presets; read by reports).
+table:
+  name: null
+  row: null
+  base: null             # label of the base evaluation; null: the row itself
+# Every job writes <output_dir>/status.json (running / completed / failed); a multirun logs each
+# failed job and lists them in <sweep dir>/failures.json, and the other jobs still run.
+hydra:
+  callbacks:
+    sweep_failures:
+      _target_: mtc.engine.job_status.SweepFailures

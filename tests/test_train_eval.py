@@ -225,6 +225,9 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     assert (f"{stage} dl3+aux" in table) == (stage is not None)
     pictures = sorted((tmp_path / "run" / "evaluation" / "pictures").glob("*_seg.png"))
     assert len(pictures) == (2 if stage else 0)  # eval.pictures=4, but the tiny val split has 2 scenes
+    figures = tmp_path / "run" / "evaluation" / "figures"  # the paper's Fig. 4: viz.num_scenes=4, 2 scenes here
+    assert len(list(figures.glob("*_cascade.png"))) == 2
+    assert len(list(figures.glob("*.ply"))) == 2
     out = tmp_path / "eval"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
                  "eval.device=cpu"]) == 0

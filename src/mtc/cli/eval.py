@@ -10,6 +10,13 @@ the evaluation itself:
     eval.device=cpu|cuda       default: cuda when available
     eval.pictures=N            validation scenes drawn with every 2D head next to the GT (default 4;
                                cascades with 2D stages), in <output_dir>/pictures/
+
+and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/:
+
+    viz.num_scenes=N           validation scenes drawn (default 0: none), each as <scene>_cascade.png
+                               (every stage's prediction in cascade order | GT 2D | GT 3D) and
+                               <scene>.ply (points coloured by the final boxes, edges sampled as points)
+    viz.score_threshold=S      detections drawn: score >= S (default 0.5)
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ from datetime import datetime
 from pathlib import Path
 
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures"}
+VIZ_KEYS = {"num_scenes", "score_threshold"}
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
@@ -36,11 +44,29 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
             checkpoint = Path(argument.split("=", 1)[1])
         elif key.startswith("eval.") and key[5:] in EVAL_KEYS:
             settings[key[5:]] = argument.split("=", 1)[1]
+        elif key.startswith("viz."):
+            if key[4:] not in VIZ_KEYS:
+                raise SystemExit(f"mtc-eval: error: unknown key {key!r}: the viz keys are "
+                                 f"{', '.join('viz.' + k for k in sorted(VIZ_KEYS))}")
+            settings[key] = argument.split("=", 1)[1]
         else:
             overrides.append(argument)
     if checkpoint is None:
         raise SystemExit("mtc-eval: error: give a checkpoint: mtc-eval path/to/last.ckpt [key=value ...]")
     return checkpoint, settings, overrides
+
+
+def _number(settings: dict, key: str, kind: type, default, low: float, high: float = float("inf")):
+    """``settings[key]`` as a ``kind`` in [low, high]; ValueError naming the key otherwise."""
+    text = settings.get(key)
+    try:
+        value = default if text is None else kind(text)
+    except ValueError:
+        value = None
+    if value is None or not low <= value <= high:
+        bounds = f">= {low:g}" if high == float("inf") else f"in [{low:g}, {high:g}]"
+        raise ValueError(f"{key} must be {'an integer' if kind is int else 'a number'} {bounds}, got {text!r}")
+    return value
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -50,13 +76,21 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import evaluate_model, write_pictures
+    from ..engine.figures import cascade_painter, write_cascade_figures
     from ..engine.report import report_model_evaluation
+    from ..viz.cascade_figure import DEFAULT_SCORE_THRESHOLD
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     try:
         num_pictures = int(settings.get("pictures", 4))
     except ValueError:
         print(f"mtc-eval: error: eval.pictures must be an integer, got {settings['pictures']!r}", file=sys.stderr)
+        return 2
+    try:
+        num_figures = _number(settings, "viz.num_scenes", int, 0, 0)
+        score_threshold = _number(settings, "viz.score_threshold", float, DEFAULT_SCORE_THRESHOLD, 0.0, 1.0)
+    except ValueError as error:
+        print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
     try:
         model, cfg = load_model(checkpoint, overrides)
@@ -74,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
                             iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"))
     report_model_evaluation(model, result, output_dir, title=f"{checkpoint} (cascade {cfg.cascade.name})")
     write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)
+    if num_figures:
+        write_cascade_figures(model, datamodule, output_dir / "figures", num_figures, device=device,
+                              score_threshold=score_threshold, painter=cascade_painter(cfg))
     print(f"report written to {output_dir}")
     return 0
 

@@ -104,6 +104,24 @@ class EvalSchema:
     seeds: list[int] = field(default_factory=lambda: [0])
     iou_thresholds: Optional[list[float]] = None
     pictures: int = 4
+    # name -> override strings ("refiner.eval_points_per_roi=1024"), each evaluated on the trained
+    # weights after the base evaluation (inference-time ablations: no retraining per row).
+    variants: dict[str, list[str]] = field(default_factory=dict)
+
+
+@dataclasses.dataclass
+class VizSchema:
+    num_scenes: int = 4
+    score_threshold: float = 0.5
+
+
+@dataclasses.dataclass
+class TableSchema:
+    """Which row of which paper table a run is (set by the conf/experiment presets, read by reports)."""
+
+    name: Optional[str] = None  # table1, table2, ...
+    row: Optional[str] = None   # the trained model's row, e.g. 3d2d3d
+    base: Optional[str] = None  # the label of the base evaluation (e.g. points_512); null: the row itself
 
 
 @dataclasses.dataclass
@@ -126,6 +144,8 @@ class TrainSchema:
     ckpt_path: Optional[str] = None
     evaluate: bool = True
     eval: EvalSchema = field(default_factory=EvalSchema)
+    table: TableSchema = field(default_factory=TableSchema)
+    viz: VizSchema = field(default_factory=VizSchema)
 
 
 _REGISTERED = False

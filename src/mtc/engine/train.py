@@ -1,25 +1,54 @@
-"""``mtc-train``'s body: build everything from the composed configuration, fit, evaluate, report."""
+"""``mtc-train``'s body: build everything from the composed configuration, fit, evaluate, report.
+
+After the base evaluation, each of ``eval.variants`` (name -> override strings) is evaluated on the
+same trained weights, the model rebuilt from its stored configuration with the overrides applied --
+what ``mtc-eval CKPT key=value`` does -- into ``evaluation/variants/<name>/`` (the report and
+``overrides.json``). Inference-time ablations (points per RoI, recursions, test-time fusion) are
+variants, not retrainings. The variants are checked before training, so that a bad override fails
+in seconds, not after the fit.
+
+The run's ``status.json`` (:mod:`mtc.engine.job_status`) says running / completed (with the headline
+figures of the base evaluation and of every variant) / failed.
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytorch_lightning as pl
-from omegaconf import DictConfig, OmegaConf
+import torch
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..io import atomic_write_text
-from .build import build_datamodule, build_model, build_trainer
+from .build import ConfigError, build_datamodule, build_model, build_trainer
+from .checkpoint import config_from_checkpoint
 from .evaluate import evaluate_model, headline, write_pictures
+from .figures import cascade_painter, write_cascade_figures
+from .job_status import job_status
+from .logging import finish_loggers, log_pictures
 from .pointpainting import needs_painting, prepare_painted_data
 from .report import print_config, report_model_evaluation
+
+VARIANTS_DIR = "variants"
 
 
 def train(cfg: DictConfig) -> float | None:
     """Train the configured cascade; returns what a sweep optimises (3D mAP, or the last 2D stage's
     mIoU for a 2D-only cascade), if evaluated. A painted cascade without a painter cache trains and
     runs its Painter first (:mod:`mtc.engine.pointpainting`)."""
+    with job_status(cfg.paths.output_dir) as status:
+        status["headline"] = fit_and_evaluate(cfg)
+    base = {k: v for k, v in status["headline"].items() if k != VARIANTS_DIR}
+    return next(iter(base.values()), None)
+
+
+def fit_and_evaluate(cfg: DictConfig) -> dict:
+    """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
+    ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
+    variants = check_variants(cfg)
     if needs_painting(cfg):
-        cfg = prepare_painted_data(cfg, train)
+        cfg = prepare_painted_data(cfg, train_painter)
     print_config(cfg)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
@@ -29,14 +58,99 @@ def train(cfg: DictConfig) -> float | None:
     datamodule = build_datamodule(cfg)
     model = build_model(cfg)
     trainer = build_trainer(cfg)
-    trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+    for logger in trainer.loggers:
+        logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
+    try:
+        trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
+            # and the evaluation sampler yields every scene once the group is gone.
+            torch.distributed.destroy_process_group()
+        figures = evaluate_trained(cfg, model, datamodule, trainer, variants)
+    except BaseException:
+        finish_loggers(trainer.loggers, exit_code=1)  # a failed job shows as failed in wandb
+        raise
+    finish_loggers(trainer.loggers)
+    return figures
 
+
+def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:
+    """The paper's evaluation of the fitted model, its pictures (also sent to the loggers that take
+    images) and the variants; the headline figures (empty when not evaluated or not global rank 0)."""
     if not cfg.get("evaluate", True) or not trainer.is_global_zero:
-        return None
-    result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=trainer.strategy.root_device,
+        return {}
+    output_dir = Path(cfg.paths.output_dir)
+    device = trainer.strategy.root_device
+    result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=device,
                             iou_thresholds=cfg.eval.get("iou_thresholds"))
     report_model_evaluation(model, result, output_dir / "evaluation", title=f"cascade {cfg.cascade.name}")
-    write_pictures(model, datamodule, output_dir / "evaluation" / "pictures", cfg.eval.get("pictures", 0),
-                   device=trainer.strategy.root_device)
+    pictures = write_pictures(model, datamodule, output_dir / "evaluation" / "pictures", cfg.eval.get("pictures", 0),
+                              device=device)
+    drawn = write_cascade_figures(model, datamodule, output_dir / "evaluation" / "figures", cfg.viz.num_scenes,
+                                  device=device, score_threshold=cfg.viz.score_threshold, painter=cascade_painter(cfg))
+    log_pictures(trainer.loggers, pictures, "pictures", step=trainer.global_step)
+    log_pictures(trainer.loggers, [path for path in drawn if path.suffix == ".png"], "figures",
+                 step=trainer.global_step)
     figure = headline(model, result)
-    return None if figure is None else figure[1]
+    figures = dict([figure]) if figure else {}
+    if variants:
+        figures[VARIANTS_DIR] = {name: evaluate_variant(model, datamodule, name, overrides,
+                                                        output_dir / "evaluation" / VARIANTS_DIR / name, device)
+                                 for name, overrides in variants.items()}
+    return figures
+
+
+def train_painter(cfg: DictConfig) -> float | None:
+    """The Painter's own run inside a painted cascade's: the cascade's variants are not its own."""
+    with open_dict(cfg):
+        cfg.eval.variants = {}
+    return train(cfg)
+
+
+def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
+    """``eval.variants`` as plain lists, after checking that every name is a folder name and every
+    override applies to this run's configuration; a :class:`ConfigError` names the variant."""
+    node = cfg.eval.get("variants")
+    variants = {} if node is None else OmegaConf.to_container(node, resolve=True)
+    stored = OmegaConf.to_container(cfg, resolve=True)
+    for name, overrides in variants.items():
+        if not name or name in (".", "..") or "/" in name or "\\" in name:
+            raise ConfigError(f"eval.variants: {name!r} is not a usable folder name for evaluation/variants/")
+        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+            raise ConfigError(f"eval.variants.{name}: expected a list of key=value strings, got {overrides!r}")
+        try:
+            config_from_checkpoint({"mtc_config": stored}, overrides)
+        except ConfigError as error:
+            raise ConfigError(f"eval.variants.{name}: {error}") from error
+    return variants
+
+
+def rebuild_with_overrides(model, overrides: list[str]):
+    """(a new model with ``model``'s weights, built from its stored configuration with ``overrides``
+    applied; that configuration) -- :func:`mtc.engine.checkpoint.load_model` without the file."""
+    cfg = config_from_checkpoint({"mtc_config": model.mtc_config}, overrides)
+    variant = build_model(cfg, load_init_weights=False)
+    refused = f"overrides {overrides} change the network's shape, which only a retraining can; a variant may " \
+              f"only change inference settings"
+    try:
+        missing, unexpected = variant.load_state_dict(model.state_dict(), strict=False)
+    except RuntimeError as error:  # a tensor of another size
+        raise ConfigError(f"{refused} ({error})") from error
+    if missing or unexpected:
+        raise ConfigError(f"{refused} (missing {missing[:5]}, unexpected {unexpected[:5]})")
+    variant.eval()
+    return variant, cfg
+
+
+def evaluate_variant(model, datamodule, name: str, overrides: list[str], folder: Path, device) -> dict:
+    """Evaluate one of ``eval.variants`` on ``model``'s weights; write its report and overrides.json."""
+    variant, cfg = rebuild_with_overrides(model, overrides)
+    if any(o.lstrip("+~").startswith("data.") for o in overrides):  # the variant reads other data
+        datamodule = build_datamodule(cfg)
+        datamodule.prepare_data()
+    result = evaluate_model(variant, datamodule, seeds=list(cfg.eval.seeds), device=device,
+                            iou_thresholds=cfg.eval.get("iou_thresholds"))
+    report_model_evaluation(variant, result, folder, title=f"cascade {cfg.cascade.name}, variant {name}")
+    atomic_write_text(folder / "overrides.json", json.dumps(overrides, indent=2))
+    figure = headline(variant, result)
+    return dict([figure]) if figure else {}

@@ -28,7 +28,8 @@ from ..evaluation.segmentation import confusion_matrix, segmentation_iou
 from ..models.segmenter import PROBABILITY_SOURCES, head_probabilities, segmentation_keys
 from .draw import colorize_segmentation, draw_legend, hstack_panels, save_png
 
-__all__ = ["ERROR_COLOUR", "HEAD_TITLES", "denormalize_rgb", "scene_miou", "prediction_title",
+__all__ = ["ERROR_COLOUR", "HEAD_TITLES", "denormalize_rgb", "scene_miou", "prediction_title", "check_label_map",
+           "labels_present", "argmax_labels",
            "segmentation_panels", "batch_segmentation_pictures", "write_segmentation_pictures"]
 
 WHITE = (255, 255, 255)
@@ -83,7 +84,9 @@ def prediction_title(name: str, miou: float | None) -> str:
 
 
 # -- one scene -------------------------------------------------------------------------------
-def _label_map(name: str, labels, shape: tuple[int, int] | None, allow_ignore: bool) -> np.ndarray:
+def check_label_map(name: str, labels, shape: tuple[int, int] | None, allow_ignore: bool) -> np.ndarray:
+    """``labels`` as an (H, W) int64 map of segmentation labels (255 too with ``allow_ignore``);
+    ValueError naming ``name`` for a wrong shape, dtype or label."""
     if isinstance(labels, torch.Tensor):
         labels = labels.detach().cpu().numpy()
     labels = np.asarray(labels)
@@ -102,9 +105,14 @@ def _label_map(name: str, labels, shape: tuple[int, int] | None, allow_ignore: b
     return labels
 
 
-def _labels_present(labels: np.ndarray) -> set[int]:
+def labels_present(labels: np.ndarray) -> set[int]:
+    """The labels in [0, 11) that occur in an int64 label map (no 255)."""
     # A bincount over the 11 labels is ~10x quicker than np.unique on a whole image.
     return set(np.flatnonzero(np.bincount(labels.ravel(), minlength=NUM_SEG_CLASSES)).tolist())
+
+
+# The names these helpers had before they became public.
+_label_map, _labels_present = check_label_map, labels_present
 
 
 def _crop_size(valid_hw, full_hw: tuple[int, int]) -> tuple[int, int]:
@@ -211,11 +219,14 @@ def _check_batch(batch: Mapping, stage_names: Sequence[str], heads: Sequence[str
         raise ValueError(f"batch has {len(batch[keys.SCENE_ID])} scene ids for {gt_shape[0]} scenes")
 
 
-def _argmax_labels(probabilities: torch.Tensor) -> np.ndarray:
+def argmax_labels(probabilities: torch.Tensor) -> np.ndarray:
     """(C, H, W) -> (H, W) int64 index of the largest value (the first on ties, as ``argmax(0)``)."""
     # torch's CPU argmax over a strided channel axis is ~4x slower than over the innermost one
     # (0.16 s vs 0.04 s at 530 x 730, 2-core CPU), so the channels go last first.
     return probabilities.permute(1, 2, 0).contiguous().argmax(-1).cpu().numpy()
+
+
+_argmax_labels = argmax_labels  # its name before it became public
 
 
 @torch.no_grad()

@@ -1,0 +1,9 @@
+# @package _global_
+# What every paper_table* preset shares: real SUN RGB-D with the paper's settings (full-size VoteNet
+# and Refiner, the paper's recipe of 240 epochs, one GPU per job). Give the data with data.root=PATH.
+defaults:
+  - override /data: sunrgbd
+  - override /proposer: votenet
+  - override /refiner: pointnet
+  - override /recipe: paper
+  - override /trainer: gpu

@@ -1,0 +1,15 @@
+# @package _global_
+# Table 1: the four cascades 3d3d, 3d2d3d, 2d3d2d3d, 2d3d_x3 (AP@0.25/0.50/0.75, mAP).
+# Three trainings: 2d3d_x3 trains exactly as 2d3d2d3d, so it is that job's variant 2d3d_x3
+# (3 recursive passes on the same weights) - rows/table1/2d3d2d3d.yaml.
+# On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
+#   mtc-train -m experiment=paper_table1            (protocol=paper: x 5 training seeds)
+defaults:
+  - base/paper
+  - _self_
+table:
+  name: table1
+hydra:
+  sweeper:
+    params:
+      +experiment/rows/table1@_global_: 3d3d,3d2d3d,2d3d2d3d

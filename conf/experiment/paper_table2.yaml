@@ -1,0 +1,15 @@
+# @package _global_
+# Table 2: head-fusion policies (refiner.fusion_train x fusion_test). Four trainings, one per
+# training fusion (none = 3d3d, dl3_features, dl3, aux); each job's base evaluation is its first
+# test fusion and the variant dl3+aux the second, on the same weights - rows/table2/.
+# On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
+#   mtc-train -m experiment=paper_table2            (protocol=paper: x 5 training seeds)
+defaults:
+  - base/paper
+  - _self_
+table:
+  name: table2
+hydra:
+  sweeper:
+    params:
+      +experiment/rows/table2@_global_: none,dl3_features,dl3,aux

@@ -1,0 +1,13 @@
+# @package _global_
+# Table 3: VoteNet's short and long schedule vs the two-stage 3d3d - rows/table3_paper/.
+# On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
+#   mtc-train -m experiment=paper_table3            (protocol=paper: x 5 training seeds)
+defaults:
+  - base/paper
+  - _self_
+table:
+  name: table3
+hydra:
+  sweeper:
+    params:
+      +experiment/rows/table3_paper@_global_: votenet_180ep,votenet_240ep,3d3d_240ep

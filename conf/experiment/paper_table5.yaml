@@ -1,0 +1,16 @@
+# @package _global_
+# Table 5: 3D-to-2D fusion on (fuse) / off (drop: Seg3Dto2D on RGB-D alone, 4 input
+# channels) in 3D->2D->3D; rows named by seg3dto2d.fusion.mode (fuse = "with", drop = "without").
+# On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
+#   mtc-train -m experiment=paper_table5            (protocol=paper: x 5 training seeds)
+defaults:
+  - base/paper
+  - override /cascade: 3d2d3d
+  - _self_
+table:
+  name: table5
+  row: ${seg3dto2d.fusion.mode}
+hydra:
+  sweeper:
+    params:
+      seg3dto2d.fusion.mode: fuse,drop

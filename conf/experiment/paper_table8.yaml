@@ -1,0 +1,23 @@
+# @package _global_
+# Table 8: the first 2D network's backbone (painter/backbone=resnet18|50|101) in 2D->3D->2D->3D,
+# each evaluated with 1, 2 and 3 passes (base recursions_1; variants recursions_2, recursions_3).
+# Deviation: the paper trains the cascade on ResNet18 paint and swaps the Painter at inference;
+# here each job trains its cascade on its own Painter's paint (README.md, "Table 8").
+# On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
+#   mtc-train -m experiment=paper_table8            (protocol=paper: x 5 training seeds)
+defaults:
+  - base/paper
+  - override /cascade: 2d3d2d3d
+  - _self_
+table:
+  name: table8
+  row: resnet${painter.network.backbone.depth}
+  base: recursions_1
+eval:
+  variants:
+    recursions_2: [cascade.recursions=2]
+    recursions_3: [cascade.recursions=3]
+hydra:
+  sweeper:
+    params:
+      painter/backbone: resnet18,resnet50,resnet101

@@ -1,0 +1,143 @@
+"""How each job of a run or a sweep ended, and which jobs a sweep is made of.
+
+Every ``mtc-train`` run writes ``<output_dir>/status.json`` (atomically, so that a reader never sees
+half a file), and only on the global rank 0 of a multi-process run:
+
+* ``{"status": "running", "started": "<ISO time>"}`` when the run starts;
+* ``{"status": "completed", "started", "seconds", "headline": {...}}`` when it ends;
+* ``{"status": "failed", "started", "seconds", "error": "<type>: <message>", "traceback": "..."}``
+  when it raises -- the exception then goes on up, unchanged.
+
+In a multirun, Hydra's basic launcher catches a job's exception, runs the remaining jobs, and at the
+end raises the first failure (the command exits 1 with "Error executing job with overrides: [...]").
+:class:`SweepFailures`, a Hydra callback (``hydra.callbacks`` in conf/train.yaml), logs each failed
+job as it ends, naming its number, overrides and folder, and keeps ``<sweep dir>/failures.json``: the
+failed jobs so far, as ``[{"job", "overrides", "output_dir", "error"}]``. (Under a parallel launcher,
+submitit, the per-job ``status.json`` files are the record to trust: two jobs failing at the same
+moment can each rewrite failures.json without the other.)
+
+:func:`list_jobs` lists the jobs ``mtc-train -m OVERRIDES`` would run, without running them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import time
+import traceback
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Iterator
+
+from hydra.experimental.callback import Callback
+
+from ..io import atomic_write_text
+
+log = logging.getLogger(__name__)
+
+STATUS_FILE = "status.json"
+FAILURES_FILE = "failures.json"
+
+
+def _is_global_zero() -> bool:
+    from pytorch_lightning.utilities import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
+
+
+def write_status(output_dir: str | Path, status: dict[str, Any]) -> Path | None:
+    """Write ``<output_dir>/status.json`` atomically (global rank 0 only; other ranks return None)."""
+    if not _is_global_zero():
+        return None
+    return atomic_write_text(Path(output_dir) / STATUS_FILE, json.dumps(status, indent=2, sort_keys=True))
+
+
+def read_status(output_dir: str | Path) -> dict[str, Any]:
+    """The status of the run in ``output_dir``; a clear error naming the file if it is missing or corrupt."""
+    path = Path(output_dir) / STATUS_FILE
+    try:
+        status = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError as error:
+        raise FileNotFoundError(f"{path}: no status file (the run never started here)") from error
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from error
+    if not isinstance(status, dict) or "status" not in status:
+        raise ValueError(f"{path}: not a run status (no 'status' key)")
+    return status
+
+
+@contextlib.contextmanager
+def job_status(output_dir: str | Path) -> Iterator[dict[str, Any]]:
+    """``with job_status(dir) as record: ...; record["headline"] = {...}`` -- status.json says
+    running while the body runs, then completed (with what the body put in ``record``) or failed."""
+    started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    start = time.monotonic()
+    write_status(output_dir, {"status": "running", "started": started_at})
+    record: dict[str, Any] = {}
+    try:
+        yield record
+    except BaseException as error:  # KeyboardInterrupt too: the status must not stay "running"
+        write_status(output_dir, {"status": "failed", "started": started_at,
+                                  "seconds": round(time.monotonic() - start, 3),
+                                  "error": f"{type(error).__name__}: {error}",
+                                  "traceback": traceback.format_exc()})
+        raise
+    write_status(output_dir, {"status": "completed", "started": started_at,
+                              "seconds": round(time.monotonic() - start, 3), **record})
+
+
+class SweepFailures(Callback):
+    """Log every failed multirun job when it ends and list it in ``<sweep dir>/failures.json``."""
+
+    def on_job_end(self, config, job_return, **kwargs: Any) -> None:
+        from hydra.core.utils import JobStatus
+        from hydra.types import RunMode
+
+        if job_return.status != JobStatus.FAILED or config.hydra.mode != RunMode.MULTIRUN:
+            return
+        error = job_return._return_value  # the exception; .return_value would re-raise it
+        output_dir = str(config.hydra.runtime.output_dir)
+        entry = {"job": int(config.hydra.job.num), "overrides": list(job_return.overrides or []),
+                 "output_dir": output_dir, "error": f"{type(error).__name__}: {error}"}
+        path = Path(config.hydra.sweep.dir) / FAILURES_FILE
+        failures = [f for f in self._read(path) if f.get("job") != entry["job"]] + [entry]
+        atomic_write_text(path, json.dumps(sorted(failures, key=lambda f: f["job"]), indent=2))
+        log.error("job #%d (%s) failed: %s -- the sweep goes on; %s, %s",
+                  entry["job"], " ".join(entry["overrides"]), entry["error"], Path(output_dir) / STATUS_FILE, path)
+        log.error("failed jobs so far: %s", ", ".join(f"#{f['job']}" for f in failures))
+
+    @staticmethod
+    def _read(path: Path) -> list[dict]:
+        if not path.is_file():
+            return []
+        try:
+            failures = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError:
+            log.warning("%s is not valid JSON; starting it again", path)
+            return []
+        return failures if isinstance(failures, list) else []
+
+
+def list_jobs(overrides: list[str], config_module: str = "mtc.conf", config_name: str = "train") -> list[list[str]]:
+    """The jobs ``mtc-train -m *overrides`` runs with Hydra's basic sweeper, each as its override list
+    (``hydra.*`` overrides left out, as in the job's .hydra/overrides.yaml), in launch order: the
+    composed ``hydra.sweeper.params`` (presets, protocol) followed by the command-line overrides,
+    where a command-line key replaces the same key of the config -- the
+    expansion :meth:`BasicSweeper.sweep` does, with its own code. Nothing is run or written.
+
+    The configuration is composed with the non-sweep overrides (a sweep over a group whose options
+    set different ``hydra.sweeper.params``, e.g. ``experiment=a,b``, is not supported here)."""
+    from hydra import compose, initialize_config_module
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    parsed = parser.parse_overrides(overrides)
+    fixed = [o.input_line for o in parsed if not o.is_sweep_override()]
+    task = [o.input_line for o in parsed if not o.is_hydra_override()]  # hydra.* overrides are not a job's
+    with initialize_config_module(config_module=config_module, version_base="1.3"):
+        cfg = compose(config_name, overrides=fixed, return_hydra_config=True)
+    params = [f"{key}={value}" for key, value in (cfg.hydra.sweeper.get("params") or {}).items()]
+    batches = BasicSweeper.split_arguments(parser.parse_overrides(params + task), max_batch_size=None)
+    return [list(job) for batch in batches for job in batch]

@@ -1,0 +1,328 @@
+"""The paper-table presets (conf/experiment/), the protocol switch, eval.variants, job status files,
+a sweep with a failing job, and the SLURM launcher config."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf, open_dict
+
+from mtc.engine.build import ConfigError
+from mtc.engine.job_status import job_status, list_jobs, read_status
+from mtc.engine.train import check_variants
+
+from test_train_eval import TINY  # the tiny sizes of the training tests (tests/ is on sys.path)
+
+CONF = Path(__file__).resolve().parents[1] / "conf"
+VARIANTS = ("paper", "synthetic")
+TABLES = ("table1", "table2", "table3", "table4", "table5", "table6", "table8")
+ROW_KEY = "+experiment/rows/{}@_global_"
+
+
+def compose_job(tmp_path: Path, overrides: list[str]):
+    """One job's configuration, with its interpolations resolvable (paths, hydra:)."""
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=overrides, return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(tmp_path)
+        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
+        cfg.hydra.job.num = 0
+    HydraConfig.instance().set_config(cfg)
+    return cfg
+
+
+def jobs_of(tmp_path: Path, overrides: list[str]) -> list:
+    """Every job of ``mtc-train -m *overrides``, composed."""
+    return [compose_job(tmp_path, job) for job in list_jobs(overrides)]
+
+
+# Tables whose paper rows differ from the synthetic ones (schedules, points); the others share their
+# rows (conf/experiment/rows/, a swept key), so a paper preset composes only its first job here.
+PAPER_OWN_ROWS = ("table3", "table4")
+
+
+@pytest.fixture(scope="module")
+def job_lists() -> dict[tuple[str, str], list[list[str]]]:
+    """(variant, table) -> the override lists of ``mtc-train -m experiment=<variant>_<table>``'s jobs."""
+    return {(v, t): list_jobs([f"experiment={v}_{t}"]) for v in VARIANTS for t in TABLES}
+
+
+@pytest.fixture(scope="module")
+def presets(tmp_path_factory, job_lists) -> dict[tuple[str, str], list]:
+    """(variant, table) -> the composed jobs (Hydra takes ~0.3-0.8 s a composition, hence not all paper ones)."""
+    tmp_path = tmp_path_factory.mktemp("presets")
+    return {(v, t): [compose_job(tmp_path, job) for job in
+                     (jobs if v == "synthetic" or t in PAPER_OWN_ROWS else jobs[:1])]
+            for (v, t), jobs in job_lists.items()}
+
+
+def test_paper_presets_sweep_the_same_rows_as_the_synthetic_ones(job_lists):
+    for table in TABLES:
+        paper, synthetic = job_lists["paper", table], job_lists["synthetic", table]
+        assert [job[:-1] for job in paper] == [[o.replace("table3_synthetic", "table3_paper") for o in job[:-1]]
+                                                for job in synthetic], table
+        assert {job[-1] for job in paper} == {f"experiment=paper_{table}"}
+
+
+def by_row(jobs) -> dict[str, object]:
+    rows = {job.table.row: job for job in jobs}
+    assert len(rows) == len(jobs), f"two jobs claim the same row: {[j.table.row for j in jobs]}"
+    return rows
+
+
+def test_every_table_has_both_presets_and_nothing_else():
+    names = {p.stem for p in CONF.glob("experiment/*.yaml")} - {"sunrgbd_paper_3d"}
+    assert names == {f"{v}_{t}" for v in VARIANTS for t in TABLES}
+    assert (CONF / "experiment" / "README.md").is_file()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_presets_set_their_variants_settings(presets, variant):
+    for table in TABLES:
+        for job in presets[variant, table]:
+            assert job.table.name == table
+            check_variants(job)  # every variant's override applies to the job's configuration
+            if variant == "paper":
+                assert job.data._target_.endswith("SUNRGBDDataModule")
+                assert job.recipe.name == "paper" and job.trainer.accelerator == "gpu"
+                assert job.proposer.network.backbone.num_points[0] == 2048
+                assert job.refiner.network.point_mlp == [128, 128, 1024] and job.refiner.points_per_roi == 512
+            else:
+                assert job.data._target_.endswith("SyntheticDataModule")
+                assert job.recipe.name == "synthetic_small" and job.trainer.accelerator == "cpu"
+                assert job.proposer.network.backbone.num_points[0] == 512
+                assert job.refiner.points_per_roi == 128
+
+
+def test_table1_trains_three_cascades_and_evaluates_2d3d_x3_as_a_variant(presets, variant="synthetic"):
+    rows = by_row(presets[variant, "table1"])
+    assert {r: j.cascade.name for r, j in rows.items()} == {"3d3d": "3d3d", "3d2d3d": "3d2d3d", "2d3d2d3d": "2d3d2d3d"}
+    assert dict(rows["2d3d2d3d"].eval.variants) == {"2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+    assert not rows["3d3d"].eval.variants and not rows["3d2d3d"].eval.variants
+
+
+def test_table2_rows_are_the_papers_train_and_test_fusions(presets, variant="synthetic"):
+    evaluated = set()
+    for row, job in by_row(presets[variant, "table2"]).items():
+        fused = job.refiner.segmentation_stage is not None
+        assert job.cascade.name == ("3d2d3d" if fused else "3d3d")
+        train = job.refiner.fusion_train if fused else "none"
+        assert row == train
+        tests = [job.table.base] + [o.split("=")[1] for v in job.eval.variants.values() for o in v]
+        assert job.table.base == (job.refiner.fusion_test if fused else "none")
+        evaluated |= {(train, test) for test in tests}
+    assert evaluated == {(r["train"], r["test"]) for r in paper_rows("table2_head_fusion")}
+
+
+@pytest.mark.parametrize("variant, short, long", [("paper", 180, 240), ("synthetic", 30, 40)])
+def test_table3_schedules(presets, variant, short, long):
+    rows = by_row(presets[variant, "table3"])
+    assert set(rows) == set(paper_rows("table3_3d_baseline"))
+    assert [rows[r].cascade.name for r in ("votenet_180ep", "votenet_240ep", "3d3d_240ep")] == ["3d", "3d", "3d3d"]
+    assert [rows[r].trainer.max_epochs for r in ("votenet_180ep", "votenet_240ep", "3d3d_240ep")] == [short, long, long]
+    for job in rows.values():  # the learning-rate steps at the recipe's fractions of training
+        fractions = [m / job.trainer.max_epochs for m in job.recipe.scheduler.milestones]
+        assert fractions == pytest.approx([160 / 240, 210 / 240], abs=0.02)
+
+
+@pytest.mark.parametrize("variant, base, points", [("paper", "512", [1024, 2048, 4096]),
+                                                   ("synthetic", "train", [512, 1024, 2048, 4096])])
+def test_table4_evaluates_points_per_roi_without_retraining(presets, variant, base, points):
+    rows = by_row(presets[variant, "table4"])
+    assert set(rows) == set(paper_rows("table4_points_per_roi")) == {"3d3d", "3d2d3d"}
+    for job in rows.values():
+        assert job.table.base == base
+        assert {name: list(o) for name, o in job.eval.variants.items()} == {
+            str(n): [f"refiner.eval_points_per_roi={n}", f"seg3dto2d.fusion.points_per_proposal={n}"] for n in points}
+    if variant == "paper":
+        assert rows["3d2d3d"].refiner.eval_points_per_roi == 512 == rows["3d2d3d"].seg3dto2d.fusion.points_per_proposal
+
+
+def test_table5_fusion_on_and_off(presets, variant="synthetic"):
+    rows = by_row(presets[variant, "table5"])
+    assert set(rows) == {"fuse", "drop"}
+    assert all(job.cascade.name == "3d2d3d" and job.seg3dto2d.fusion.mode == row for row, job in rows.items())
+
+
+def test_table6_recursions_are_variants_of_one_training(presets, variant="synthetic"):
+    rows = by_row(presets[variant, "table6"])
+    assert {r: j.cascade.name for r, j in rows.items()} == {"3d2d3d": "3d2d3d", "2d3d2d3d": "2d3d2d3d"}
+    variants = {name: list(o) for name, o in rows["2d3d2d3d"].eval.variants.items()}
+    assert variants == {"2d3d2d3d2d3d": ["cascade.recursions=2"], "2d3d2d3d2d3d2d3d": ["cascade.recursions=3"]}
+    assert {"2d3d2d3d", *variants} | {"3d2d3d"} == set(paper_rows("table6_recursion"))
+
+
+def test_table8_first_2d_backbones(presets, variant="synthetic"):
+    rows = by_row(presets[variant, "table8"])
+    assert set(rows) == set(paper_rows("table8_first_2d_backbone"))
+    for row, job in rows.items():
+        assert job.cascade.name == "2d3d2d3d" and job.cascade.painter
+        assert f"resnet{job.painter.network.backbone.depth}" == row
+        assert dict(job.eval.variants) == {"recursions_2": ["cascade.recursions=2"],
+                                           "recursions_3": ["cascade.recursions=3"]}
+
+
+def paper_rows(key: str):
+    reference = Path(__file__).resolve().parents[2] / "shared" / "reference" / "paper_results.yaml"
+    if not reference.is_file():
+        raise FileNotFoundError(f"{reference} is missing: tests need ../shared beside the checkout")
+    return OmegaConf.to_container(OmegaConf.load(reference))[key]
+
+
+def test_protocol_paper_is_five_trainings_of_five_evaluations(tmp_path):
+    quick = list_jobs(["experiment=synthetic_table1"])
+    assert len(quick) == 3 and not any(o.startswith("seed=") for job in quick for o in job)
+    assert list(compose_job(tmp_path, quick[0]).eval.seeds) == [0, 1, 2]
+    paper = list_jobs(["experiment=synthetic_table1", "protocol=paper"])
+    assert len(paper) == 15  # 3 trainings (2d3d_x3 is a variant) x 5 seeds
+    pairs = {(next(o for o in job if o.startswith("seed=")), next(o for o in job if o.startswith("+experiment")))
+             for job in paper}
+    assert pairs == {(f"seed={s}", f"{ROW_KEY.format('table1')}={r}") for s in range(5)
+                     for r in ("3d3d", "3d2d3d", "2d3d2d3d")}
+    job = compose_job(tmp_path, paper[-1])
+    assert list(job.eval.seeds) == [0, 1, 2, 3, 4] and job.seed == 4 and job.table.row == "2d3d2d3d"
+
+
+def test_command_line_sweeps_compose_with_the_presets_params():
+    # a new key multiplies the rows; a key the config sweeps is replaced by the command line's values
+    assert len(list_jobs(["experiment=synthetic_table4", "seed=0,1"])) == 4
+    assert len(list_jobs(["experiment=synthetic_table4", "protocol=paper", "seed=3"])) == 2
+    assert [j[0] for j in list_jobs(["experiment=synthetic_table4", "cascade=3d3d"])] == ["cascade=3d3d"]
+    assert len(list_jobs(["cascade=3d,3d3d", "seed=0,1,2"])) == 6  # no preset: the command line alone
+
+
+def test_sunrgbd_paper_3d_keeps_its_five_evaluations(tmp_path):
+    cfg = compose_job(tmp_path, ["experiment=sunrgbd_paper_3d"])
+    assert list(cfg.eval.seeds) == [0, 1, 2, 3, 4] and cfg.proposer.network.backbone.num_points[0] == 2048
+
+
+def test_bad_variants_are_refused_before_training(tmp_path):
+    cfg = compose_job(tmp_path, ["+eval.variants.typo=['refiner.eval_points_per_rio=64']"])
+    with pytest.raises(ConfigError, match=r"eval.variants.typo: .*eval_points_per_rio"):
+        check_variants(cfg)
+    with open_dict(cfg):
+        cfg.eval.variants = {"a/b": ["refiner.eval_points_per_roi=64"]}
+    with pytest.raises(ConfigError, match="'a/b' is not a usable folder name"):
+        check_variants(cfg)
+
+
+def test_job_status_records_success_and_failure(tmp_path):
+    with job_status(tmp_path / "ok") as record:
+        assert read_status(tmp_path / "ok")["status"] == "running"
+        record["headline"] = {"mAP": 0.5}
+    done = read_status(tmp_path / "ok")
+    assert done["status"] == "completed" and done["headline"] == {"mAP": 0.5} and done["seconds"] >= 0
+    with pytest.raises(MemoryError, match="out of memory"):
+        with job_status(tmp_path / "oom"):
+            raise MemoryError("out of memory")
+    failed = read_status(tmp_path / "oom")
+    assert failed["status"] == "failed" and failed["error"] == "MemoryError: out of memory"
+    assert "raise MemoryError" in failed["traceback"]
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "status.json").write_text("{trunc")
+    with pytest.raises(ValueError, match=r"bad/status.json: not valid JSON"):
+        read_status(tmp_path / "bad")
+    with pytest.raises(FileNotFoundError, match="no status file"):
+        read_status(tmp_path / "nowhere")
+
+
+def test_slurm_launcher_composes_with_overridable_keys():
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        slurm = compose("train", overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
+                                            "hydra.launcher.gpus_per_node=4"], return_hydra_config=True)
+        local = compose("train", overrides=["hydra/launcher=submitit_local"], return_hydra_config=True)
+    launcher = slurm.hydra.launcher
+    assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+    assert launcher.partition == "gpu" and launcher.gpus_per_node == 4 and launcher.tasks_per_node == 4
+    assert launcher.timeout_min > 0 and launcher.nodes == 1
+    assert local.hydra.launcher._target_.endswith("submitit_launcher.LocalLauncher")
+
+
+# --- real runs -------------------------------------------------------------------------------------
+
+TINY_3D3D = [o for o in TINY if not o.startswith("cascade=")] + [
+    "cascade=3d3d", "eval.seeds=[0]", "eval.pictures=0", "trainer.max_epochs=1",
+    "+eval.variants.same=['refiner.eval_points_per_roi=128']",
+    "+eval.variants.points_32=['refiner.eval_points_per_roi=32']"]
+
+
+@pytest.fixture(scope="module")
+def variant_run(tmp_path_factory):
+    from mtc.engine.train import train
+
+    tmp_path = tmp_path_factory.mktemp("variants")
+    cfg = compose_job(tmp_path, TINY_3D3D)
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(tmp_path / "run")
+    return tmp_path / "run", train(cfg)
+
+
+def test_variants_write_their_reports_on_the_same_weights(variant_run):
+    run, returned = variant_run
+    base = json.loads((run / "evaluation" / "metrics.json").read_text())
+    variants = run / "evaluation" / "variants"
+    assert sorted(p.name for p in variants.iterdir()) == ["points_32", "same"]
+    assert json.loads((variants / "points_32" / "overrides.json").read_text()) == ["refiner.eval_points_per_roi=32"]
+    same = json.loads((variants / "same" / "metrics.json").read_text())
+    assert same["runs"] == base["runs"]  # the rebuilt model with the training's own settings: identical figures
+    assert (variants / "points_32" / "table.md").is_file()
+    status = read_status(run)
+    assert status["status"] == "completed" and status["headline"]["mAP"] == pytest.approx(returned)
+    assert set(status["headline"]["variants"]) == {"same", "points_32"}
+
+
+def test_a_variant_changes_what_the_refiner_sees(variant_run):
+    from mtc.engine.build import build_datamodule
+    from mtc.engine.checkpoint import load_model
+    from mtc.engine.train import rebuild_with_overrides
+    from mtc.models.refiner import REFINED_BOXES, REFINED_CONFIDENCE
+
+    run, _ = variant_run
+    model, cfg = load_model(run / "checkpoints" / "last.ckpt")
+    variant, variant_cfg = rebuild_with_overrides(model, ["refiner.eval_points_per_roi=32"])
+    assert model.stages["refiner"].eval_points_per_roi == 128 and variant.stages["refiner"].eval_points_per_roi == 32
+    assert variant_cfg.refiner.eval_points_per_roi == 32 and not variant.training
+    for key, value in model.state_dict().items():
+        assert torch.equal(variant.state_dict()[key], value)
+    datamodule = build_datamodule(cfg)
+    datamodule.setup("validate")
+    batch = next(iter(datamodule.val_dataloader()))
+    with torch.no_grad():
+        before, after = model(dict(batch)), variant(dict(batch))
+    assert not torch.equal(before[REFINED_CONFIDENCE], after[REFINED_CONFIDENCE])
+    assert not torch.equal(before[REFINED_BOXES], after[REFINED_BOXES])
+    with pytest.raises(ConfigError, match="change the network's shape"):
+        rebuild_with_overrides(model, ["refiner.network.fc=[64,64]"])
+
+
+def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
+    """Three jobs; the middle one names a missing Proposer checkpoint, which fails inside train()."""
+    overrides = [o for o in TINY if not o.startswith(("eval.seeds", "trainer.max_epochs"))] + [
+        "eval.seeds=[0]", "eval.pictures=0", "trainer.max_epochs=1", "proposer.ckpt=null,missing.ckpt,null",
+        f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+    env = dict(os.environ, HYDRA_FULL_ERROR="0", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", *overrides], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode != 0
+    assert "Error executing job with overrides" in result.stderr and "missing.ckpt" in result.stderr
+    sweep = tmp_path / "sweep"
+    for job in ("0", "2"):
+        assert json.loads((sweep / job / "evaluation" / "metrics.json").read_text())["seeds"] == [0]
+        assert read_status(sweep / job)["status"] == "completed"
+    failed = read_status(sweep / "1")
+    assert failed["status"] == "failed"
+    assert failed["error"] == "CheckpointError: missing.ckpt: checkpoint file does not exist"
+    assert not (sweep / "1" / "evaluation").exists()
+    launched = [OmegaConf.to_container(OmegaConf.load(sweep / str(n) / ".hydra" / "overrides.yaml")) for n in range(3)]
+    assert launched == list_jobs(overrides)  # the listing is what Hydra's sweeper really runs
+    failures = json.loads((sweep / "failures.json").read_text())
+    assert [(f["job"], f["overrides"][-1]) for f in failures] == [(1, "proposer.ckpt=missing.ckpt")]
+    assert "job #1" in result.stdout + result.stderr
