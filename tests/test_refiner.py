@@ -256,9 +256,17 @@ def test_outputs_have_the_documented_shapes_and_ranges():
     for key in ("refined_iou", "refined_confidence"):
         assert ((out[key] >= 0) & (out[key] <= 1)).all()
     assert (out["refined_boxes"][..., 3:6] > 0).all()
-    # score_mode=class_iou: P(foreground) x IoU estimate.
-    foreground = 1 - out[RAW]["class_logits"].softmax(-1)[..., -1]
-    torch.testing.assert_close(out["refined_confidence"], foreground * out["refined_iou"])
+    # The default score_mode, objectness_iou: the Proposer's objectness x the IoU estimate.
+    torch.testing.assert_close(out["refined_confidence"], batch["proposal_objectness"] * out["refined_iou"])
+    # class_iou: P(foreground) x IoU estimate.
+    class_iou = refiner(score_mode="class_iou").train()
+    class_iou.load_state_dict(stage.state_dict())
+    torch.manual_seed(0)
+    out = stage(batch)
+    torch.manual_seed(0)
+    with_class = class_iou(batch)
+    foreground = 1 - with_class[RAW]["class_logits"].softmax(-1)[..., -1]
+    torch.testing.assert_close(with_class["refined_confidence"], foreground * with_class["refined_iou"])
     stage.eval()
     assert stage.roi_features(batch).features.shape[2] == 48  # eval_points_per_roi
 

@@ -30,7 +30,7 @@ fusion_test: dl3+aux            # fused in evaluation: aux | dl3 | dl3+aux | dl3
 fusion_dropout: 0.5             # share of each training batch's scenes fused with zeros (sample-level dropout)
 num_seg_classes: 11             # channels of the fused probabilities (background + 10 classes)
 dl3_feature_channels: 128       # channels of the fused DL3 features
-score_mode: class_iou           # detection score: class_iou (P(fg) x IoU estimate) | class | iou | objectness_iou
+score_mode: objectness_iou      # detection score: objectness_iou (Proposer objectness x IoU estimate) | class_iou (P(fg) x IoU) | class | iou
 box_weight: 1.0                 # Eq. 4: box_weight L_box + cls_weight L_cls + iou_weight L_iou
 cls_weight: 1.0
 iou_weight: 1.0

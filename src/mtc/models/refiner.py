@@ -47,11 +47,14 @@ not run on them (their zeros would skew BatchNorm) and they take no part in the 
 are the proposal unchanged (``refined_boxes`` = ``proposal_boxes``, ``refined_class_probs`` =
 ``proposal_class_probs``), ``refined_iou`` 0 and confidence 0, so post-processing drops them.
 
-**Detection score** (``score_mode``): ``class_iou`` (default) = P(foreground) x IoU estimate, where
-P(foreground) = 1 - P(background) of the C + 1 class head; with VoteNet's per-class proposals the score
-of class c is then P(c) x IoU estimate, the class probability re-weighted by the predicted box quality
-as the IoU branch is meant to (§3.4). ``class`` = P(foreground), ``iou`` = the IoU estimate alone,
-``objectness_iou`` = the Proposer's objectness x IoU estimate.
+**Detection score** (``score_mode``): ``objectness_iou`` (default) = the Proposer's objectness x the
+IoU estimate: the box quality the IoU branch predicts (§3.4) re-weights the Proposer's confidence that
+there is an object, and the class (the label and, with VoteNet's per-class proposals, the per-class
+scores) comes from the Refiner's class head. ``class_iou`` = P(foreground) x IoU estimate, where
+P(foreground) = 1 - P(background) of the C + 1 class head; ``class`` = P(foreground); ``iou`` = the IoU
+estimate alone. objectness_iou is the default because it measured best on every cascade we trained
+(synthetic, CPU recipe; mAP): 3d3d 17.1 vs 16.6 (class_iou), 16.0 (class), 16.6 (iou); 3d2d3d 16.8 vs
+15.3, 14.7, 15.3 (docs/results.md).
 
 **Loss** (Eq. 4): ``box_weight * L_box + cls_weight * L_cls + iou_weight * L_iou`` over the non-empty
 RoIs: ``L_box`` the sum over the 7 residuals of smooth-L1 (Eq. 5), averaged over the positive RoIs
@@ -148,7 +151,7 @@ class Refiner(DetectionStage):
                  enlarge_margin: float = 0.0, positive_iou: float = 0.25, segmentation_stage: str | None = None,
                  fusion_train: str = "aux", fusion_test: str = "dl3+aux", fusion_dropout: float = 0.5,
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
-                 score_mode: str = "class_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
+                 score_mode: str = "objectness_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
                  iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
                  class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None):
         super().__init__(postprocess, class_names, eval_iou_thresholds)
