@@ -58,13 +58,21 @@ def load_model(path: str | Path, overrides: list[str] | None = None):
     """(model in eval mode with the checkpoint's weights, its configuration)."""
     checkpoint = read_checkpoint(path)
     cfg = config_from_checkpoint(checkpoint, overrides)
+    return model_with_weights(cfg, checkpoint["state_dict"], str(path)), cfg
+
+
+def model_with_weights(cfg: DictConfig, state_dict: dict, source: str):
+    """The model ``cfg`` describes (no ``<stage>.ckpt`` initialisation) holding exactly ``state_dict``,
+    in eval mode; a :class:`CheckpointError` starting with ``source`` when the weights do not fit."""
     model = build_model(cfg, load_init_weights=False)
-    missing, unexpected = model.load_state_dict(checkpoint["state_dict"], strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(state_dict, strict=False)
+    except RuntimeError as error:  # a tensor of another size
+        raise CheckpointError(f"{source}: weights do not fit the configured model ({error})") from error
     if missing or unexpected:
-        raise CheckpointError(f"{path}: weights do not fit the configured model "
+        raise CheckpointError(f"{source}: weights do not fit the configured model "
                               f"(missing {missing[:5]}, unexpected {unexpected[:5]})")
-    model.eval()
-    return model, cfg
+    return model.eval()
 
 
 def load_stage_weights(stage, name: str, path: str | Path) -> None:

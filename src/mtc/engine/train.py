@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..io import atomic_write_text
 from .build import ConfigError, build_datamodule, build_model, build_trainer
-from .checkpoint import config_from_checkpoint
+from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
 from .evaluate import evaluate_model, headline, write_pictures
 from .figures import cascade_painter, write_cascade_figures
 from .job_status import job_status
@@ -129,17 +129,11 @@ def rebuild_with_overrides(model, overrides: list[str]):
     """(a new model with ``model``'s weights, built from its stored configuration with ``overrides``
     applied; that configuration) -- :func:`mtc.engine.checkpoint.load_model` without the file."""
     cfg = config_from_checkpoint({"mtc_config": model.mtc_config}, overrides)
-    variant = build_model(cfg, load_init_weights=False)
-    refused = f"overrides {overrides} change the network's shape, which only a retraining can; a variant may " \
-              f"only change inference settings"
     try:
-        missing, unexpected = variant.load_state_dict(model.state_dict(), strict=False)
-    except RuntimeError as error:  # a tensor of another size
-        raise ConfigError(f"{refused} ({error})") from error
-    if missing or unexpected:
-        raise ConfigError(f"{refused} (missing {missing[:5]}, unexpected {unexpected[:5]})")
-    variant.eval()
-    return variant, cfg
+        return model_with_weights(cfg, model.state_dict(), f"overrides {overrides}"), cfg
+    except CheckpointError as error:
+        raise ConfigError(f"{error}: they change the network's shape, which only a retraining can; a variant "
+                          f"may only change inference settings") from error
 
 
 def evaluate_variant(model, datamodule, name: str, overrides: list[str], folder: Path, device) -> dict:
