@@ -13,7 +13,7 @@ the evaluation itself:
 
 and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/:
 
-    viz.num_scenes=N           validation scenes drawn (default 0: none), each as <scene>_cascade.png
+    viz.num_scenes=N           validation scenes drawn (default 4, as after training; 0: none), each as <scene>_cascade.png
                                (every stage's prediction in cascade order | GT 2D | GT 3D) and
                                <scene>.ply (points coloured by the final boxes, edges sampled as points)
     viz.score_threshold=S      detections drawn: score >= S (default 0.5)
@@ -87,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mtc-eval: error: eval.pictures must be an integer, got {settings['pictures']!r}", file=sys.stderr)
         return 2
     try:
-        num_figures = _number(settings, "viz.num_scenes", int, 0, 0)
+        num_figures = _number(settings, "viz.num_scenes", int, 4, 0)
         score_threshold = _number(settings, "viz.score_threshold", float, DEFAULT_SCORE_THRESHOLD, 0.0, 1.0)
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
