@@ -11,7 +11,7 @@ has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stag
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import torch
@@ -113,8 +113,15 @@ def write_pictures(model, datamodule, folder, num_scenes: int, device: torch.dev
     stages = list(segmentation_stages(model))
     if not stages or num_scenes <= 0:
         return []
-    model.eval()
+    return write_segmentation_pictures(validation_outputs(model, datamodule, device, seed), stages, folder,
+                                       max_scenes=num_scenes)
+
+
+def validation_outputs(model, datamodule, device: torch.device, seed: int = 0) -> Iterator[dict]:
+    """The cascade's output batch dictionaries over the validation split, in order, point sampling
+    seeded by ``seed`` -- what the pictures and figures draw (run it under ``torch.no_grad``)."""
+    model.eval().to(device)
     datamodule.setup("validate")
     datamodule.set_sampling_seed(seed)
-    outputs = (model(move_batch(batch, device)) for batch in datamodule.val_dataloader())
-    return write_segmentation_pictures(outputs, stages, folder, max_scenes=num_scenes)
+    for batch in datamodule.val_dataloader():
+        yield model(move_batch(batch, device))

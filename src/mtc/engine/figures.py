@@ -34,7 +34,7 @@ from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, 
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
 from ..viz.segmentation import argmax_labels
-from .evaluate import move_batch
+from .evaluate import validation_outputs
 
 log = logging.getLogger(__name__)
 
@@ -111,14 +111,10 @@ def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: to
     written: list[Path] = []
     if num_scenes == 0:
         return written
-    model.eval().to(device)
     if painter is not None:
         painter.eval().to(device)
-    datamodule.setup("validate")
-    datamodule.set_sampling_seed(seed)
     done = 0
-    for batch in datamodule.val_dataloader():
-        outputs = model(move_batch(batch, device))
+    for outputs in validation_outputs(model, datamodule, device, seed):
         predictions = stage_predictions(model, outputs, painter)
         for index, scene in enumerate(predictions[:num_scenes - done]):
             stem = _file_stem(outputs[keys.SCENE_ID][index])
