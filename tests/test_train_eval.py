@@ -13,22 +13,17 @@ import torch
 from hydra import compose, initialize_config_module
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import open_dict
+from tiny_runs import TINY_IMAGES, TINY_PROPOSER
 
 TINY = [
     "cascade=3d",
-    "proposer=votenet_small",
+    *TINY_PROPOSER,
     "logger=none",
-    "data.num_points=1024",
-    "data.batch_size=2",
-    "data.num_workers=0",
     "data.synthesize.train=4",
     "data.synthesize.val=2",
     "data.synthesize.height=96",
     "data.synthesize.width=128",
     "data.augmentation.short_side_range=[88,104]",
-    "proposer.network.backbone.num_points=[128,64,32,16]",
-    "proposer.network.backbone.num_neighbours=[8,8,8,8]",
-    "proposer.network.proposal_head.num_proposals=16",
     "trainer.max_epochs=2",
     "trainer.accelerator=cpu",
     "trainer.enable_progress_bar=false",
@@ -167,9 +162,8 @@ def test_configs_ship_in_a_non_editable_install(tmp_path):
 # The 2D stages in cascades: cascade=2d (Painter alone) and cascade=3d2d (Proposer + Seg3Dto2D)
 # ------------------------------------------------------------------------------------------
 
-TINY_2D = [o for o in TINY if not o.startswith("cascade=")] + [
-    "data.synthesize.height=64", "data.synthesize.width=80", "data.augmentation.short_side_range=[56,72]",
-    "data.eval_short_side=64", "seg3dto2d.fusion.points_per_proposal=64", "trainer.max_epochs=1",
+TINY_2D = [o for o in TINY if not o.startswith("cascade=")] + TINY_IMAGES + [
+    "seg3dto2d.fusion.points_per_proposal=64", "trainer.max_epochs=1",
     "refiner.points_per_roi=32", "refiner.eval_points_per_roi=32"]
 
 
