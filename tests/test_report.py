@@ -136,6 +136,12 @@ def test_statistics_are_the_papers_best_of_trainings_and_all_evaluations(table1_
     assert second.best_job == "8"   # seed 3 of the reversed offsets
     # The 2D column is the head the Refiner fuses at test time (dl3+aux), not the stage's output head.
     assert second.segmentation == {"seg3dto2d": "seg3dto2d/dl3+aux/mIoU"}
+    # The spread between trainings: one value per training, its own mean.
+    means = np.array([np.mean([run["mAP"] for run in detection_runs(0.20, offset)]) for offset in OFFSETS])
+    assert first.trainings.seeds == first.jobs
+    assert first.trainings.mean["mAP"] == pytest.approx(means.mean())
+    assert first.trainings.std["mAP"] == pytest.approx(means.std(ddof=1))
+    assert first.trainings.std["mAP"] > first.best.std["mAP"]   # the offsets differ more than the evaluations
 
 
 def test_grouping_options(table1_sweep):
@@ -173,6 +179,62 @@ def test_report_files_paper_columns_and_failed_jobs(table1_sweep):
     assert data["paper_table"] == "table1_sota"
     assert data["rows"][0]["best_job"] == "1" and data["rows"][0]["all"]["mean"]["AP@0.25/bed"] is None
     assert {job["name"]: job["status"] for job in data["jobs"]}["10"] == "failed"
+
+
+def write_training_log(job: Path, rows: list[dict], folder: str = "") -> None:
+    path = job / folder / "csv" / "version_0" / "metrics.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    columns = sorted({key for row in rows for key in row})
+    with path.open("w", newline="") as stream:
+        writer = csv.DictWriter(stream, columns)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def test_the_report_has_the_spread_between_trainings_and_the_2d_train_val_gap(table1_sweep):
+    train_miou = {}
+    for number, offset in zip(range(5, 10), OFFSETS[::-1]):
+        train_miou[number] = 0.60 + offset
+        write_training_log(table1_sweep / str(number), [
+            {"epoch": 0, "step": 9, "train/seg3dto2d/dl3/mIoU": 0.1},          # an earlier epoch: not the one read
+            {"epoch": 1, "step": 19, "train/seg3dto2d/dl3/mIoU": train_miou[number]},
+            {"epoch": 1, "step": 19, "val/seg3dto2d/dl3/mIoU": 0.3}])
+    (table1_sweep / "12" / ".hydra").mkdir(parents=True)   # a job still running, half evaluated
+    write_job(table1_sweep, 13, ["cascade=3d", "seed=0"], CONFIG_3D3D, detection_runs(0.1, 0.0),
+              status={"status": "running", "started": "2026-12-13T22:00:00"})
+    report = make_report(table1_sweep)
+    assert "13" not in {job for row in report.rows for job in row.jobs}
+    markdown = (table1_sweep / "report" / "report.md").read_text()
+    assert "trainings mAP" in markdown and "the trainings' means" in markdown
+    assert "job 13" in markdown and "running since 2026-12-13T22:00:00" in markdown
+
+    train = np.array([train_miou[n] for n in range(5, 10)])
+    val = np.array([np.mean([0.40 + offset] * EVALS) for offset in OFFSETS[::-1]])
+    gap = train - val
+    assert (f"| cascade=3d2d3d | seg3dto2d | dl3 | 5 | {100 * train.mean():.1f} ± {100 * train.std(ddof=1):.1f} | "
+            f"{100 * val.mean():.1f} ± {100 * val.std(ddof=1):.1f} | {100 * gap.mean():.1f} ± "
+            f"{100 * gap.std(ddof=1):.1f} |") in markdown
+    gaps = json.loads((table1_sweep / "report" / "report.json").read_text())["train_val_gaps"]
+    assert [(g["setting"], g["stage"], g["head"]) for g in gaps] == [("cascade=3d2d3d", "seg3dto2d", "dl3")]
+    assert gaps[0]["gap"][0] == pytest.approx(gap.mean())
+
+
+def test_the_painter_gap_reads_the_painter_runs_log(tmp_path):
+    root = tmp_path / "sweep"
+    config = {"cascade": {"name": "2d3d2d3d", "stages": ["painter", "proposer", "seg3dto2d", "refiner"]}}
+    for seed in range(2):
+        runs = [dict(run, **{"painter/dl3/mIoU": 0.3, "painter/aux/mIoU": 0.2}) for run in detection_runs(0.2, 0.0)]
+        job = write_job(root, seed, ["cascade=2d3d2d3d", f"seed={seed}"], config, runs,
+                        status={"status": "completed", "seconds": 60.0 * (seed + 1)})
+        write_training_log(job, [{"epoch": 3, "step": 9, "train/painter/dl3/mIoU": 0.9}])   # not the Painter's run
+        write_training_log(job, [{"epoch": 3, "step": 9, "train/painter/dl3/mIoU": 0.4 + 0.1 * seed,
+                                  "train/painter/aux/mIoU": 0.25}], folder="painter")
+    make_report(root)
+    markdown = (root / "report" / "report.md").read_text()
+    # One setting: its label is "all jobs" (nothing varies but the seed).
+    assert "| all jobs | painter | dl3 | 2 | 45.0 ± 7.1 | 30.0 ± 0.0 | 15.0 ± 7.1 |" in markdown
+    assert "| all jobs | painter | aux | 2 | 25.0 ± 0.0 | 20.0 ± 0.0 | 5.0 ± 0.0 |" in markdown
+    assert "1.5 min per job" in markdown
 
 
 def test_variants_make_rows_and_match_table_4(tmp_path):

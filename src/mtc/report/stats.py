@@ -10,6 +10,8 @@ training was evaluated K times (point-sampling seeds). Per row (§4.1 of the pap
 * ``best``: the training with the highest mean headline figure over its own evaluations (3D mAP;
   for a cascade without 3D output the mIoU of its last 2D stage's output head), with that
   training's mean ± std (the paper's main number). NaN headlines never win.
+* ``trainings``: mean ± std over the trainings' own means -- the spread between training seeds,
+  which ``all`` mixes with the spread between evaluations of one model.
 
 Inference-time variants of the trained models (evaluation/variants/<name>/) make extra rows of the
 same setting (in the order of the configuration's ``eval.variants``), computed the same way from the variants' evaluations (the best training of a variant
@@ -50,6 +52,7 @@ class Row:
         best: the best training's evaluations; ``best_job`` its job name.
         segmentation: ``{stage: metric key}`` of each 2D stage's output-head mIoU.
         variant_overrides: the variant's ``key=value`` overrides (empty for no variant).
+        trainings: one "run" per training, its mean over its evaluations (seeds are the job names).
     """
 
     setting: dict[str, str]
@@ -62,6 +65,7 @@ class Row:
     best_job: str
     segmentation: dict[str, str] = field(default_factory=dict)
     variant_overrides: tuple[str, ...] = ()
+    trainings: RepeatedResult | None = None
 
 
 def setting_of(job: Job, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
@@ -134,6 +138,13 @@ def _pool(results: Sequence[tuple[str, RepeatedResult]]) -> RepeatedResult:
     return summarize_runs(runs, seeds, ddof=results[0][1].ddof)
 
 
+def _per_training(results: Sequence[tuple[str, RepeatedResult]]) -> RepeatedResult:
+    """Each training's mean as one run (metrics all of them report)."""
+    common = set.intersection(*(set(result.mean) for _, result in results))
+    runs = [{key: value for key, value in result.mean.items() if key in common} for _, result in results]
+    return summarize_runs(runs, [job for job, _ in results], ddof=results[0][1].ddof)
+
+
 def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, RepeatedResult]],
          variant_overrides: Sequence[str] = ()) -> Row:
     def score(item) -> float:
@@ -146,7 +157,8 @@ def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, Re
     return Row(setting=setting, variant=variant, jobs=tuple(job.name for job, _, _ in trainings),
                config=best_config, headline=headline_key(best_config, best.mean),
                all=_pool([(job.name, result) for job, _, result in trainings]), best=best, best_job=best_job.name,
-               segmentation=segmentation_keys(best_config, best.mean), variant_overrides=tuple(variant_overrides))
+               segmentation=segmentation_keys(best_config, best.mean), variant_overrides=tuple(variant_overrides),
+               trainings=_per_training([(job.name, result) for job, _, result in trainings]))
 
 
 def build_rows(sweep: Sweep, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,

@@ -176,6 +176,9 @@ def load_job(path: Path) -> Job:
         metrics = job.path / "evaluation" / "metrics.json"
         if status.get("status") == "failed":
             job.status, job.error = "failed", str(status.get("error") or "failed (no error recorded)")
+        elif status.get("status") == "running":
+            # Its evaluation may be half done (metrics.json written, the variants not yet).
+            job.error = f"status.json says running since {status.get('started', '?')}: still running, or killed"
         elif metrics.is_file():
             job.metrics = read_metrics(metrics)
             job.variants = _read_variants(job.path / "evaluation" / "variants")
@@ -225,7 +228,9 @@ def load_sweep(path: str | Path) -> Sweep:
     if not path.is_dir():
         raise SweepError(f"{path} is not a folder: give the sweep folder of a multirun "
                          f"(outputs/<task>/multiruns/<time>)")
-    folders = [child for child in path.iterdir() if _is_job_folder(child) and child.name != "report"]
+    # Hidden folders are not jobs (scripts/benchmark_cpu.sh prepares the data in .prepare/).
+    folders = [child for child in path.iterdir()
+               if _is_job_folder(child) and child.name != "report" and not child.name.startswith(".")]
     jobs = _merge_failures(path, [load_job(folder) for folder in folders])
     if not jobs:
         raise SweepError(f"{path} is not a multirun folder: no job folder in it (a job folder has .hydra/, "

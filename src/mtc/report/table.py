@@ -4,6 +4,8 @@ Column groups, each with AP@0.25, AP@0.50, AP@0.75 (when evaluated), mAP and eac
 
 * ``best``  -- the best training, mean ± std over its evaluations (the paper's main number);
 * ``all``   -- every evaluation of every training, mean ± std (the paper's number in parentheses);
+* ``trainings`` -- the trainings' means, mean ± std: the spread between training seeds (shown when
+  a row has two trainings or more);
 * ``paper best`` / ``paper``  -- the published numbers of the matched table
   (:mod:`mtc.report.paper`), where it has them; the paper's 2D figure is the last 2D stage's mIoU.
 
@@ -90,7 +92,10 @@ def report_table(rows: Sequence[Row], paper: PaperTable | None = None, title: st
         raise ValueError("a report needs at least one completed job")
     metrics = metric_columns(rows)
     columns, cells = [], [[] for _ in rows]
-    for group, result_of in (("best", lambda row: row.best), ("all", lambda row: row.all)):
+    groups = [("best", lambda row: row.best), ("all", lambda row: row.all)]
+    if any(len(row.jobs) > 1 for row in rows):
+        groups.append(("trainings", lambda row: row.trainings))
+    for group, result_of in groups:
         columns += [f"{group} {metric}" for metric in metrics]
         for index, row in enumerate(rows):
             cells[index] += [_cell(result_of(row), _key(row, metric)) for metric in metrics]
@@ -105,7 +110,8 @@ def report_table(rows: Sequence[Row], paper: PaperTable | None = None, title: st
                 for index, cell in enumerate(column):
                     cells[index].append(cell)
     counts = {len(row.jobs) for row in rows}
-    title = f"{title}: best of {'/'.join(map(str, sorted(counts)))} training(s) and all evaluations, mean ± std" + \
+    spread = ", the trainings' means" if len(groups) > 2 else ""
+    title = f"{title}: best of {'/'.join(map(str, sorted(counts)))} training(s), all evaluations{spread}, mean ± std" + \
         (f"; paper: {paper.title}" if paper else "")
     return ResultTable(title=title, row_header="setting", rows=tuple(row_labels(rows)),
                        columns=tuple(columns), cells=tuple(tuple(row) for row in cells))

@@ -1,6 +1,7 @@
 """``mtc-report``'s body: a sweep folder in, ``report/`` out.
 
-Writes ``report.md`` (the table, then the failed / broken / unfinished jobs with their errors),
+Writes ``report.md`` (the table, the 2D train / val gaps of :mod:`mtc.report.gap`, then the failed /
+broken / unfinished jobs with their errors),
 ``report.csv`` (one line per row; figures in percent like the paper, ``<column> mean`` and
 ``<column> std``, the published numbers as ``paper <metric>`` alone), ``report.json`` (the table as fractions plus, per row, its jobs, best job and the
 full mean/std of every metric; NaN as null), the training curves ``curves_<metric>.png``, and prints
@@ -21,6 +22,7 @@ from rich.console import Console
 
 from ..io import atomic_write_text
 from .curves import read_training_curves, write_training_curves
+from .gap import Gap, gaps_markdown, train_val_gaps
 from .paper import PaperTable, choose_paper_table
 from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
 from .sweep import Sweep, load_sweep
@@ -78,15 +80,18 @@ def _csv(table, rows: Sequence[Row]) -> str:
     return stream.getvalue()
 
 
-def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None) -> str:
+def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Gap] = ()) -> str:
     data = {
         "sweep": str(sweep.path), "paper_table": paper.section if paper else None, "table": table.to_json_dict(),
         "rows": [{"label": label, "setting": row.setting, "variant": row.variant,
                   "variant_overrides": list(row.variant_overrides), "jobs": list(row.jobs), "best_job": row.best_job,
                   "headline": row.headline,
                   "best": {"mean": row.best.mean, "std": row.best.std, "evaluations": len(row.best.runs)},
-                  "all": {"mean": row.all.mean, "std": row.all.std, "evaluations": len(row.all.runs)}}
+                  "all": {"mean": row.all.mean, "std": row.all.std, "evaluations": len(row.all.runs)},
+                  "trainings": {"mean": row.trainings.mean, "std": row.trainings.std} if row.trainings else None}
                  for label, row in zip(table.rows, rows)],
+        "train_val_gaps": [{"setting": g.label, "stage": g.stage, "head": g.head, "trainings": g.trainings,
+                            "train": g.train, "val": g.val, "gap": g.gap} for g in gaps],
         "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
                   "seconds": job.seconds} for job in sweep.jobs],
     }
@@ -115,17 +120,27 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     for line in problems:
         (console or Console()).print(line.replace("**", ""), markup=False)
 
+    seconds = {job.name: job.seconds for job in sweep.jobs if job.seconds is not None}
+
+    def wall_time(row: Row) -> str:
+        times = [seconds[name] for name in row.jobs if name in seconds]
+        return f"; {sum(times) / len(times) / 60:.1f} min per job" if times and row.variant is None else ""
+
     details = [f"- {label}: {len(row.jobs)} training(s) (jobs {', '.join(row.jobs)}), {len(row.all.runs)} "
-               f"evaluation(s); best job {row.best_job} by {row.headline}" for label, row in zip(table.rows, rows)]
+               f"evaluation(s); best job {row.best_job} by {row.headline}{wall_time(row)}"
+               for label, row in zip(table.rows, rows)]
     common = sorted(set.intersection(*(set(row.setting.items()) for row in rows)))
     if common:
         details.append("- overrides of every row: " + " ".join(f"`{k}={v}`" for k, v in common))
     markdown = table.to_markdown() + "\n" + "\n".join(details) + "\n"
+    gaps = train_val_gaps(sweep, rows, table.rows)
+    if gaps:
+        markdown += "\n" + gaps_markdown(gaps)
     if problems:
         markdown += "\n**Jobs without results**\n\n" + "\n".join(problems) + "\n"
     files = [atomic_write_text(folder / "report.md", markdown),
              atomic_write_text(folder / "report.csv", _csv(table, rows)),
-             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper))]
+             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps))]
 
     curves: dict[str, dict] = {}
     for label, row in zip(table.rows, rows):

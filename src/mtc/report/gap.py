@@ -1,0 +1,98 @@
+"""The 2D train / val gap of the paper's Table 2, per setting of a sweep.
+
+For each trained setting (not its inference-time variants) and each 2D stage with a probability
+head: the head's mIoU on the training batches of the last logged epoch (``train/<stage>/<head>/mIoU``
+in the job's CSV log: augmented scenes, training mode, as the stage saw them) against its mIoU in the
+job's evaluation (``<stage>/<head>/mIoU`` of ``evaluation/metrics.json``: the validation split, eval
+mode), and their difference. Mean ± std over the setting's trainings (sample std, ddof 1). A Painter
+trained as a run of its own (``<job>/painter/``, PointPainting cascades) has its log there.
+
+Table 2's claim is about this gap: a Refiner trained on the auxiliary head's probabilities sees
+inputs whose train / test quality differs less than the DL3 head's.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .curves import read_training_curves
+from .stats import SEGMENTATION_STAGES, Row
+from .sweep import Sweep
+
+__all__ = ["GAP_HEADS", "Gap", "train_val_gaps", "gaps_markdown"]
+
+GAP_HEADS = ("dl3", "aux")
+
+
+@dataclass(frozen=True)
+class Gap:
+    """One setting's one head: ``train``, ``val`` and ``gap`` (train - val) as (mean, std) fractions."""
+
+    label: str
+    stage: str
+    head: str
+    trainings: int
+    train: tuple[float, float]
+    val: tuple[float, float]
+    gap: tuple[float, float]
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    array = np.asarray(values, dtype=np.float64)
+    return float(array.mean()), float(array.std(ddof=1)) if len(array) > 1 else math.nan
+
+
+def _log_folder(job_path: Path, stage: str) -> Path:
+    painter_run = job_path / "painter"
+    return painter_run if stage == "painter" and painter_run.is_dir() else job_path
+
+
+def _last_epoch(curve: dict[int, float]) -> float:
+    return curve[max(curve)]
+
+
+def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Gap]:
+    """Every (setting, 2D stage, head) whose trainings all logged a train mIoU and were evaluated."""
+    jobs = {job.name: job for job in sweep.jobs}
+    gaps = []
+    for label, row in zip(labels, rows):
+        if row.variant is not None or row.trainings is None:
+            continue
+        for stage in SEGMENTATION_STAGES:
+            for head in GAP_HEADS:
+                key = f"{stage}/{head}/mIoU"
+                if key not in row.trainings.mean:
+                    continue
+                train, val = [], []
+                for name in row.jobs:
+                    curve = read_training_curves(_log_folder(jobs[name].path, stage)).get(f"train/{key}")
+                    if not curve:
+                        break
+                    train.append(_last_epoch(curve))
+                    val.append(jobs[name].metrics.mean[key])
+                else:
+                    gaps.append(Gap(label, stage, head, len(train), _mean_std(train), _mean_std(val),
+                                    _mean_std([t - v for t, v in zip(train, val)])))
+    return gaps
+
+
+def _percent(value: tuple[float, float]) -> str:
+    mean, std = value
+    return f"{100 * mean:.1f}" + ("" if math.isnan(std) else f" ± {100 * std:.1f}")
+
+
+def gaps_markdown(gaps: Sequence[Gap]) -> str:
+    """The gaps as a Markdown table ('' when there are none)."""
+    if not gaps:
+        return ""
+    lines = ["**2D mIoU, train (last epoch) vs evaluation (Table 2's gap), mean ± std over trainings**", "",
+             "| setting | stage | head | trainings | train mIoU | evaluation mIoU | gap |",
+             "|:---|:---|:---|---:|---:|---:|---:|"]
+    lines += [f"| {g.label} | {g.stage} | {g.head} | {g.trainings} | {_percent(g.train)} | {_percent(g.val)} | "
+              f"{_percent(g.gap)} |" for g in gaps]
+    return "\n".join(lines) + "\n"
