@@ -401,3 +401,12 @@ def test_samples_are_identical_with_and_without_the_scene_cache(tmp_path, sunrgb
             assert torch.equal(value, after[key]), key
         else:
             assert value == after[key], key
+
+
+def test_a_data_error_keeps_its_scene_and_file_across_processes():
+    """The mtc-data pools pickle errors back to the parent: what they name must survive the trip."""
+    import pickle
+
+    error = pickle.loads(pickle.dumps(DataError("image file is missing", scene_id="000099", path="a/b.jpg")))
+    assert (error.scene_id, error.path, error.reason) == ("000099", Path("a/b.jpg"), "image file is missing")
+    assert str(error) == "scene 000099: a/b.jpg: image file is missing"

@@ -19,3 +19,8 @@ class DataError(ValueError):
             parts.append(str(path))
         parts.append(message)
         super().__init__(": ".join(parts))
+
+    def __reduce__(self):
+        # Pickled by the process pools of mtc-data (cache, convert, check): the default would rebuild
+        # the error from its formatted message alone, losing scene_id and path.
+        return (type(self), (self.reason, self.scene_id, self.path))
