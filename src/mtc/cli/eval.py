@@ -79,8 +79,11 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, write_cascade_figures
+    from ..engine.logging import quiet_library_notices
     from ..engine.report import report_model_evaluation
     from ..viz.cascade_figure import DEFAULT_SCORE_THRESHOLD
+
+    quiet_library_notices()
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     try:

@@ -157,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     from ..data.errors import DataError
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
+    from ..engine.logging import quiet_library_notices
     from ..engine.paint import checkpoint_source, default_output_dir, find_painter, paint
+
+    quiet_library_notices()
 
     try:
         model, cfg = load_model(checkpoint, settings.overrides)
