@@ -103,6 +103,37 @@ def test_the_synthetic_benchmark_trains_every_cascade_over_three_seeds(tmp_path)
                             if job.cascade.name == "2d3d2d3d" else {})
 
 
+def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
+    jobs = jobs_of(tmp_path, ["experiment=synthetic_benchmark_cpu"])
+    assert sorted((job.cascade.name, job.seed) for job in jobs) == sorted(
+        (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d", "2d3d2d3d") for seed in (0, 1, 2))
+    for job in jobs:
+        assert "synthetic_benchmark_cpu" in job.data.root
+        assert (job.data.synthesize.train, job.data.synthesize.val) == (400, 200)
+        assert job.trainer.max_epochs == 6 and list(job.recipe.scheduler.milestones) == [4, 5]
+        assert job.data.eval_short_side == 96
+        for stage in ("painter", "seg3dto2d"):  # the main job's 2D networks, not the paper's output stride 8
+            assert job[stage].network.backbone.output_stride == 16
+    assert {job.cascade.name: dict(job.eval.variants) for job in jobs}["2d3d2d3d"] == {
+        "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+
+
+def test_the_cpu_benchmark_lanes_together_run_every_job_once():
+    """scripts/benchmark_cpu.sh splits the sweep into two lanes by hand: they must cover it exactly."""
+    script = (CONF.parent / "scripts" / "benchmark_cpu.sh").read_text()
+    lanes = [line for line in script.splitlines() if line.lstrip().startswith("( run ")]
+    assert len(lanes) == 2
+    launched = []
+    for lane in lanes:
+        for call in lane.split(") >")[0].strip("( ").split("&&"):
+            words = call.split()
+            rows = words[2].split("=", 1)[1].split(",")
+            seeds = words[3].split("=", 1)[1].split(",")
+            launched += [(row.strip('"'), int(seed)) for row in rows for seed in seeds]
+    assert sorted(launched) == sorted((cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d", "2d3d2d3d")
+                                      for seed in (0, 1, 2))
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_presets_set_their_variants_settings(presets, variant):
     for table in TABLES:
@@ -114,11 +145,14 @@ def test_presets_set_their_variants_settings(presets, variant):
                 assert job.recipe.name == "paper" and job.trainer.accelerator == "gpu"
                 assert job.proposer.network.backbone.num_points[0] == 2048
                 assert job.refiner.network.point_mlp == [128, 128, 1024] and job.refiner.points_per_roi == 512
+                for stage in ("painter", "seg3dto2d"):   # §4.0: ImageNet-pretrained ResNets
+                    assert job[stage].network.backbone.pretrained == "imagenet", (table, stage)
             else:
                 assert job.data._target_.endswith("SyntheticDataModule")
                 assert job.recipe.name == "synthetic_small" and job.trainer.accelerator == "cpu"
                 assert job.proposer.network.backbone.num_points[0] == 512
                 assert job.refiner.points_per_roi == 128
+                assert job.seg3dto2d.network.backbone.pretrained is None   # nothing is downloaded on a CPU preset
 
 
 def test_table1_trains_three_cascades_and_evaluates_2d3d_x3_as_a_variant(presets, variant="synthetic"):

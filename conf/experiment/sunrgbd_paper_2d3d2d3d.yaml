@@ -10,13 +10,5 @@ defaults:
   - base/paper
   - rows/table1/2d3d2d3d      # cascade=2d3d2d3d + the eval variant 2d3d_x3
   - override /protocol: paper
-painter:
-  network:
-    backbone:
-      pretrained: imagenet
-seg3dto2d:
-  network:
-    backbone:
-      pretrained: imagenet
 table:
   name: table1

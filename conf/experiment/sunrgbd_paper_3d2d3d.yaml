@@ -7,9 +7,5 @@ defaults:
   - base/paper
   - rows/table1/3d2d3d        # cascade=3d2d3d: the Refiner fuses Seg3Dto2D (aux in training, dl3+aux at test)
   - override /protocol: paper
-seg3dto2d:
-  network:
-    backbone:
-      pretrained: imagenet
 table:
   name: table1
