@@ -64,15 +64,13 @@ import warnings
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_module
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, open_dict
 
 from cascade_timing import (OTHER_INFERENCE, OTHER_TRAIN, PAINTER_ROW, ROI_SAMPLING_ROW, FUSION_ROW, STAGE_LABELS,
                             InferencePasses, Measurement, TrainingSteps, profile_cascade, run_compared, run_steps,
                             same_outputs)
 from mtc.data.dataset import SampleKey
-from mtc.engine.build import build_datamodule, build_model, build_stage
+from mtc.engine.build import build_datamodule, build_model, build_stage, compose_run
 from mtc.engine.pointpainting import needs_painting
 from mtc.io import atomic_write_text
 
@@ -108,15 +106,7 @@ def compose_config(cascade: str, preset: str, scratch: Path, extra: list[str] = 
         overrides.append(f"data.root={scratch / 'synthetic' / 'sunrgbd_trainval'}")
     else:
         overrides.append(f"data.point_cache_dir={scratch / 'point_cache'}")
-    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
-        cfg = compose("train", overrides=overrides, return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(REPO)
-        cfg.paths.output_dir = str(scratch / "run")
-        cfg.hydra.runtime.output_dir = str(scratch / "run")
-        cfg.hydra.job.num = 0
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return compose_run(overrides, root_dir=REPO, output_dir=scratch / "run")
 
 
 def prepared_datamodule(cfg: DictConfig, scratch: Path, device: torch.device):

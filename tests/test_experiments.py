@@ -12,10 +12,9 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_module
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf, open_dict
 
-from mtc.engine.build import ConfigError
+from mtc.engine.build import ConfigError, compose_run
 from mtc.engine.job_status import job_status, list_jobs, read_status
 from mtc.engine.train import check_variants
 
@@ -29,14 +28,7 @@ ROW_KEY = "+experiment/rows/{}@_global_"
 
 def compose_job(tmp_path: Path, overrides: list[str]):
     """One job's configuration, with its interpolations resolvable (paths, hydra:)."""
-    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
-        cfg = compose("train", overrides=overrides, return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(tmp_path)
-        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
-        cfg.hydra.job.num = 0
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return compose_run(overrides, root_dir=tmp_path, output_dir=tmp_path / "run")
 
 
 def jobs_of(tmp_path: Path, overrides: list[str]) -> list:

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
-from hydra.core.hydra_config import HydraConfig
 from omegaconf import open_dict
 from tiny_runs import TINY_IMAGES, TINY_PROPOSER
+
+from mtc.engine.build import compose_run
 
 TINY = [
     "cascade=3d",
@@ -33,15 +33,7 @@ TINY = [
 
 
 def compose_train(tmp_path: Path, overrides: list[str]):
-    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
-        cfg = compose("train", overrides=overrides, return_hydra_config=True)
-    with open_dict(cfg):
-        cfg.paths.root_dir = str(tmp_path)
-        cfg.paths.output_dir = str(tmp_path / "run")
-        cfg.hydra.runtime.output_dir = str(tmp_path / "run")
-        cfg.hydra.job.num = 0
-    HydraConfig.instance().set_config(cfg)
-    return cfg
+    return compose_run(overrides, root_dir=tmp_path, output_dir=tmp_path / "run")
 
 
 def test_every_experiment_and_group_composes(tmp_path):

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..models.cascade import CascadeModule
 
@@ -76,6 +78,31 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
 
         load_stage_weights(stage, name, init_checkpoint)
     return stage
+
+
+def compose_run(overrides: list[str], root_dir: str | Path, output_dir: str | Path) -> DictConfig:
+    """``conf/train.yaml`` composed with ``overrides`` as ``mtc-train`` would, outside a Hydra run (for
+    scripts, notebooks and tests): ``paths.root_dir`` is ``root_dir`` (data and outputs resolve under
+    it), the run's folder is ``output_dir``, and Hydra's config singleton is installed so that the
+    ``${hydra:...}`` interpolations resolve.
+
+    Example::
+
+        cfg = compose_run(["cascade=3d2d3d", "trainer.max_steps=5"], root_dir=".", output_dir="outputs/try")
+        model, datamodule = build_model(cfg), build_datamodule(cfg)
+    """
+    from hydra import compose, initialize_config_module
+    from hydra.core.hydra_config import HydraConfig
+
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=list(overrides), return_hydra_config=True)
+    with open_dict(cfg):
+        cfg.paths.root_dir = str(root_dir)
+        cfg.paths.output_dir = str(output_dir)   # not via ${hydra:}: a later composition re-installs that
+        cfg.hydra.runtime.output_dir = str(output_dir)
+        cfg.hydra.job.num = 0
+    HydraConfig.instance().set_config(cfg)
+    return cfg
 
 
 def build_model(cfg: DictConfig, load_init_weights: bool = True) -> CascadeModule:
