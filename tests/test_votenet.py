@@ -130,8 +130,11 @@ def test_scenes_without_gt_and_padding_do_not_break_the_loss():
 
 
 def test_training_steps_lower_the_loss():
-    """The vote loss is the term every seed contributes to, so it falls steadily from the first steps
-    (the box terms only count positive proposals and jump while there are few)."""
+    """The vote loss is the term every seed contributes to, so it falls from the first steps (the box
+    terms only count positive proposals and jump while there are few). It does not fall monotonically,
+    and how it wanders depends on the thread count (reductions round differently), so the test
+    compares the first 3 steps with the last 5 of 30: 0.65 with 1 thread, 0.61 with 2 (20 steps and the
+    last 3 gave 0.83 with 1 thread, a failure)."""
     torch.manual_seed(3)
     generator = torch.Generator().manual_seed(3)
     net = tiny_votenet()
@@ -139,12 +142,12 @@ def test_training_steps_lower_the_loss():
     points, gt, labels, valid = room_with_boxes(generator, batch=4, points=1024)
     optimizer = torch.optim.AdamW(net.parameters(), lr=1e-3)
     votes, objectness = [], []
-    for _ in range(20):
+    for _ in range(30):
         optimizer.zero_grad()
         out = loss_fn(net(points), gt, labels, valid)
         out["loss"].backward()
         optimizer.step()
         votes.append(float(out["vote"].detach()))
         objectness.append(float(out["objectness"].detach()))
-    assert sum(votes[-3:]) / 3 < 0.75 * sum(votes[:3]) / 3, votes
+    assert sum(votes[-5:]) / 5 < 0.75 * sum(votes[:3]) / 3, votes
     assert sum(objectness[-3:]) / 3 < 0.75 * sum(objectness[:3]) / 3, objectness
