@@ -191,7 +191,7 @@ def write_training_log(job: Path, rows: list[dict], folder: str = "") -> None:
         writer.writerows(rows)
 
 
-def test_the_report_has_the_spread_between_trainings_and_the_2d_train_val_gap(table1_sweep):
+def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_refinement(table1_sweep):
     train_miou = {}
     for number, offset in zip(range(5, 10), OFFSETS[::-1]):
         train_miou[number] = 0.60 + offset
@@ -199,6 +199,10 @@ def test_the_report_has_the_spread_between_trainings_and_the_2d_train_val_gap(ta
             {"epoch": 0, "step": 9, "train/seg3dto2d/dl3/mIoU": 0.1},          # an earlier epoch: not the one read
             {"epoch": 1, "step": 19, "train/seg3dto2d/dl3/mIoU": train_miou[number]},
             {"epoch": 1, "step": 19, "val/seg3dto2d/dl3/mIoU": 0.3}])
+    for number in range(5):   # 3d3d: the Refiner gains 0.01 + 0.01 * number over its proposals
+        write_training_log(table1_sweep / str(number), [
+            {"epoch": 0, "step": 9, "val/proposer/mAP": 0.5, "val/refiner/mAP": 0.1},   # an earlier epoch
+            {"epoch": 1, "step": 19, "val/proposer/mAP": 0.20, "val/refiner/mAP": 0.21 + 0.01 * number}])
     (table1_sweep / "12" / ".hydra").mkdir(parents=True)   # a job still running, half evaluated
     write_job(table1_sweep, 13, ["cascade=3d", "seed=0"], CONFIG_3D3D, detection_runs(0.1, 0.0),
               status={"status": "running", "started": "2026-12-13T22:00:00"})
@@ -217,6 +221,11 @@ def test_the_report_has_the_spread_between_trainings_and_the_2d_train_val_gap(ta
     gaps = json.loads((table1_sweep / "report" / "report.json").read_text())["train_val_gaps"]
     assert [(g["setting"], g["stage"], g["head"]) for g in gaps] == [("cascade=3d2d3d", "seg3dto2d", "dl3")]
     assert gaps[0]["gap"][0] == pytest.approx(gap.mean())
+    refiner = 0.21 + 0.01 * np.arange(5)
+    assert (f"| cascade=3d3d | mAP | 5 | 20.0 ± 0.0 | {100 * refiner.mean():.1f} ± {100 * refiner.std(ddof=1):.1f} | "
+            f"{100 * (refiner - 0.2).mean():.1f} ± {100 * refiner.std(ddof=1):.1f} |") in markdown
+    refinement = json.loads((table1_sweep / "report" / "report.json").read_text())["refinement"]
+    assert [(r["setting"], r["metric"]) for r in refinement] == [("cascade=3d3d", "mAP")]   # 3d2d3d logged none
 
 
 def test_the_painter_gap_reads_the_painter_runs_log(tmp_path):

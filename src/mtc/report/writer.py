@@ -1,7 +1,7 @@
 """``mtc-report``'s body: a sweep folder in, ``report/`` out.
 
-Writes ``report.md`` (the table, the 2D train / val gaps of :mod:`mtc.report.gap`, then the failed /
-broken / unfinished jobs with their errors),
+Writes ``report.md`` (the table, the 2D train / val gaps and the refinement gains of
+:mod:`mtc.report.stage_logs`, then the failed / broken / unfinished jobs with their errors),
 ``report.csv`` (one line per row; figures in percent like the paper, ``<column> mean`` and
 ``<column> std``, the published numbers as ``paper <metric>`` alone), ``report.json`` (the table as fractions plus, per row, its jobs, best job and the
 full mean/std of every metric; NaN as null), the training curves ``curves_<metric>.png``, and prints
@@ -22,7 +22,7 @@ from rich.console import Console
 
 from ..io import atomic_write_text
 from .curves import read_training_curves, write_training_curves
-from .gap import Gap, gaps_markdown, train_val_gaps
+from .stage_logs import Gap, Refinement, gaps_markdown, refinement_gains, refinements_markdown, train_val_gaps
 from .paper import PaperTable, choose_paper_table
 from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
 from .sweep import Sweep, load_sweep
@@ -80,7 +80,8 @@ def _csv(table, rows: Sequence[Row]) -> str:
     return stream.getvalue()
 
 
-def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Gap] = ()) -> str:
+def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Gap] = (),
+          refinements: Sequence[Refinement] = ()) -> str:
     data = {
         "sweep": str(sweep.path), "paper_table": paper.section if paper else None, "table": table.to_json_dict(),
         "rows": [{"label": label, "setting": row.setting, "variant": row.variant,
@@ -92,6 +93,8 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                  for label, row in zip(table.rows, rows)],
         "train_val_gaps": [{"setting": g.label, "stage": g.stage, "head": g.head, "trainings": g.trainings,
                             "train": g.train, "val": g.val, "gap": g.gap} for g in gaps],
+        "refinement": [{"setting": r.label, "metric": r.metric, "trainings": r.trainings, "proposer": r.proposer,
+                        "refiner": r.refiner, "gain": r.gain} for r in refinements],
         "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
                   "seconds": job.seconds} for job in sweep.jobs],
     }
@@ -134,13 +137,15 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
         details.append("- overrides of every row: " + " ".join(f"`{k}={v}`" for k, v in common))
     markdown = table.to_markdown() + "\n" + "\n".join(details) + "\n"
     gaps = train_val_gaps(sweep, rows, table.rows)
-    if gaps:
-        markdown += "\n" + gaps_markdown(gaps)
+    refinements = refinement_gains(sweep, rows, table.rows)
+    for section in (gaps_markdown(gaps), refinements_markdown(refinements)):
+        if section:
+            markdown += "\n" + section
     if problems:
         markdown += "\n**Jobs without results**\n\n" + "\n".join(problems) + "\n"
     files = [atomic_write_text(folder / "report.md", markdown),
              atomic_write_text(folder / "report.csv", _csv(table, rows)),
-             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps))]
+             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps, refinements))]
 
     curves: dict[str, dict] = {}
     for label, row in zip(table.rows, rows):

@@ -1,6 +1,7 @@
-"""The 2D train / val gap of the paper's Table 2, per setting of a sweep.
+"""Per-stage figures a sweep's jobs logged while training, per setting: the 2D train / val gap of the
+paper's Table 2, and 3D AP before and after refinement.
 
-For each trained setting (not its inference-time variants) and each 2D stage with a probability
+**The 2D gap.** For each trained setting (not its inference-time variants) and each 2D stage with a probability
 head: the head's mIoU on the training batches of the last logged epoch (``train/<stage>/<head>/mIoU``
 in the job's CSV log: augmented scenes, training mode, as the stage saw them) against its mIoU in the
 job's evaluation (``<stage>/<head>/mIoU`` of ``evaluation/metrics.json``: the validation split, eval
@@ -9,6 +10,12 @@ trained as a run of its own (``<job>/painter/``, PointPainting cascades) has its
 
 Table 2's claim is about this gap: a Refiner trained on the auxiliary head's probabilities sees
 inputs whose train / test quality differs less than the DL3 head's.
+
+**Refinement.** For each trained setting whose cascade has a Proposer and a Refiner: the last
+validation epoch's ``val/proposer/<metric>`` and ``val/refiner/<metric>`` (one point-sampling pass
+each, on the same proposals), and the Refiner's gain over the proposals it was given. This separates
+what the Refiner adds from how well the cascade's Proposer itself trained (the Proposer of a joint
+cascade gets the Refiner's gradients too, so it is not the Proposer of the ``3d`` row).
 """
 
 from __future__ import annotations
@@ -24,7 +31,8 @@ from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
 from .sweep import Sweep
 
-__all__ = ["GAP_HEADS", "Gap", "train_val_gaps", "gaps_markdown"]
+__all__ = ["GAP_HEADS", "Gap", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "Refinement",
+           "refinement_gains", "refinements_markdown"]
 
 GAP_HEADS = ("dl3", "aux")
 
@@ -81,6 +89,41 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> 
     return gaps
 
 
+REFINEMENT_METRICS = ("AP@0.25", "AP@0.50", "mAP")
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """One setting's one metric at the last validation: ``proposer``, ``refiner`` and ``gain``
+    (refiner - proposer) as (mean, std) fractions over the trainings."""
+
+    label: str
+    metric: str
+    trainings: int
+    proposer: tuple[float, float]
+    refiner: tuple[float, float]
+    gain: tuple[float, float]
+
+
+def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Refinement]:
+    """Every (setting, metric) whose trainings all logged both the Proposer's and the Refiner's figure."""
+    jobs = {job.name: job for job in sweep.jobs}
+    found = []
+    for label, row in zip(labels, rows):
+        if row.variant is not None:
+            continue
+        curves = [read_training_curves(jobs[name].path) for name in row.jobs]
+        for metric in REFINEMENT_METRICS:
+            pairs = [(c.get(f"val/proposer/{metric}"), c.get(f"val/refiner/{metric}")) for c in curves]
+            if not pairs or any(not proposer or not refiner for proposer, refiner in pairs):
+                continue
+            proposer = [_last_epoch(p) for p, _ in pairs]
+            refiner = [_last_epoch(r) for _, r in pairs]
+            found.append(Refinement(label, metric, len(pairs), _mean_std(proposer), _mean_std(refiner),
+                                    _mean_std([r - p for p, r in zip(proposer, refiner)])))
+    return found
+
+
 def _percent(value: tuple[float, float]) -> str:
     mean, std = value
     return f"{100 * mean:.1f}" + ("" if math.isnan(std) else f" ± {100 * std:.1f}")
@@ -95,4 +138,15 @@ def gaps_markdown(gaps: Sequence[Gap]) -> str:
              "|:---|:---|:---|---:|---:|---:|---:|"]
     lines += [f"| {g.label} | {g.stage} | {g.head} | {g.trainings} | {_percent(g.train)} | {_percent(g.val)} | "
               f"{_percent(g.gap)} |" for g in gaps]
+    return "\n".join(lines) + "\n"
+
+
+def refinements_markdown(refinements: Sequence[Refinement]) -> str:
+    """The refinement gains as a Markdown table ('' when there are none)."""
+    if not refinements:
+        return ""
+    lines = ["**3D AP before and after refinement, last validation epoch (one pass), mean ± std over trainings**",
+             "", "| setting | metric | trainings | Proposer | Refiner | gain |", "|:---|:---|---:|---:|---:|---:|"]
+    lines += [f"| {r.label} | {r.metric} | {r.trainings} | {_percent(r.proposer)} | {_percent(r.refiner)} | "
+              f"{_percent(r.gain)} |" for r in refinements]
     return "\n".join(lines) + "\n"
