@@ -31,23 +31,28 @@ from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
 from .sweep import Sweep
 
-__all__ = ["GAP_HEADS", "Gap", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "Refinement",
-           "refinement_gains", "refinements_markdown"]
+__all__ = ["Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
+           "refinements_markdown"]
 
 GAP_HEADS = ("dl3", "aux")
 
 
 @dataclass(frozen=True)
-class Gap:
-    """One setting's one head: ``train``, ``val`` and ``gap`` (train - val) as (mean, std) fractions."""
+class Comparison:
+    """Two figures of one setting, per training: ``a``, ``b`` and ``difference`` (a - b), each as
+    (mean, std) fractions over the trainings. A gap: a = train, b = evaluation, of ``subject``
+    ("seg3dto2d", "dl3"); a refinement: a = Refiner, b = Proposer, of ``subject`` ("mAP",)."""
 
     label: str
-    stage: str
-    head: str
+    subject: tuple[str, ...]
     trainings: int
-    train: tuple[float, float]
-    val: tuple[float, float]
-    gap: tuple[float, float]
+    a: tuple[float, float]
+    b: tuple[float, float]
+    difference: tuple[float, float]
+
+    @classmethod
+    def of(cls, label: str, subject: tuple[str, ...], a: Sequence[float], b: Sequence[float]) -> Comparison:
+        return cls(label, subject, len(a), _mean_std(a), _mean_std(b), _mean_std([x - y for x, y in zip(a, b)]))
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -64,7 +69,7 @@ def _last_epoch(curve: dict[int, float]) -> float:
     return curve[max(curve)]
 
 
-def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Gap]:
+def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Comparison]:
     """Every (setting, 2D stage, head) whose trainings all logged a train mIoU and were evaluated."""
     jobs = {job.name: job for job in sweep.jobs}
     gaps = []
@@ -84,28 +89,14 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> 
                     train.append(_last_epoch(curve))
                     val.append(jobs[name].metrics.mean[key])
                 else:
-                    gaps.append(Gap(label, stage, head, len(train), _mean_std(train), _mean_std(val),
-                                    _mean_std([t - v for t, v in zip(train, val)])))
+                    gaps.append(Comparison.of(label, (stage, head), train, val))
     return gaps
 
 
 REFINEMENT_METRICS = ("AP@0.25", "AP@0.50", "mAP")
 
 
-@dataclass(frozen=True)
-class Refinement:
-    """One setting's one metric at the last validation: ``proposer``, ``refiner`` and ``gain``
-    (refiner - proposer) as (mean, std) fractions over the trainings."""
-
-    label: str
-    metric: str
-    trainings: int
-    proposer: tuple[float, float]
-    refiner: tuple[float, float]
-    gain: tuple[float, float]
-
-
-def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Refinement]:
+def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Comparison]:
     """Every (setting, metric) whose trainings all logged both the Proposer's and the Refiner's figure."""
     jobs = {job.name: job for job in sweep.jobs}
     found = []
@@ -119,8 +110,7 @@ def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -
                 continue
             proposer = [_last_epoch(p) for p, _ in pairs]
             refiner = [_last_epoch(r) for _, r in pairs]
-            found.append(Refinement(label, metric, len(pairs), _mean_std(proposer), _mean_std(refiner),
-                                    _mean_std([r - p for p, r in zip(proposer, refiner)])))
+            found.append(Comparison.of(label, (metric,), refiner, proposer))
     return found
 
 
@@ -129,24 +119,24 @@ def _percent(value: tuple[float, float]) -> str:
     return f"{100 * mean:.1f}" + ("" if math.isnan(std) else f" ± {100 * std:.1f}")
 
 
-def gaps_markdown(gaps: Sequence[Gap]) -> str:
+def gaps_markdown(gaps: Sequence[Comparison]) -> str:
     """The gaps as a Markdown table ('' when there are none)."""
     if not gaps:
         return ""
     lines = ["**2D mIoU, train (last epoch) vs evaluation (Table 2's gap), mean ± std over trainings**", "",
              "| setting | stage | head | trainings | train mIoU | evaluation mIoU | gap |",
              "|:---|:---|:---|---:|---:|---:|---:|"]
-    lines += [f"| {g.label} | {g.stage} | {g.head} | {g.trainings} | {_percent(g.train)} | {_percent(g.val)} | "
-              f"{_percent(g.gap)} |" for g in gaps]
+    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {_percent(g.a)} | {_percent(g.b)} | "
+              f"{_percent(g.difference)} |" for g in gaps]
     return "\n".join(lines) + "\n"
 
 
-def refinements_markdown(refinements: Sequence[Refinement]) -> str:
+def refinements_markdown(refinements: Sequence[Comparison]) -> str:
     """The refinement gains as a Markdown table ('' when there are none)."""
     if not refinements:
         return ""
     lines = ["**3D AP before and after refinement, last validation epoch (one pass), mean ± std over trainings**",
              "", "| setting | metric | trainings | Proposer | Refiner | gain |", "|:---|:---|---:|---:|---:|---:|"]
-    lines += [f"| {r.label} | {r.metric} | {r.trainings} | {_percent(r.proposer)} | {_percent(r.refiner)} | "
-              f"{_percent(r.gain)} |" for r in refinements]
+    lines += [f"| {r.label} | {r.subject[0]} | {r.trainings} | {_percent(r.b)} | {_percent(r.a)} | "
+              f"{_percent(r.difference)} |" for r in refinements]
     return "\n".join(lines) + "\n"

@@ -22,7 +22,7 @@ from rich.console import Console
 
 from ..io import atomic_write_text
 from .curves import read_training_curves, write_training_curves
-from .stage_logs import Gap, Refinement, gaps_markdown, refinement_gains, refinements_markdown, train_val_gaps
+from .stage_logs import Comparison, gaps_markdown, refinement_gains, refinements_markdown, train_val_gaps
 from .paper import PaperTable, choose_paper_table
 from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
 from .sweep import Sweep, load_sweep
@@ -80,8 +80,8 @@ def _csv(table, rows: Sequence[Row]) -> str:
     return stream.getvalue()
 
 
-def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Gap] = (),
-          refinements: Sequence[Refinement] = ()) -> str:
+def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Comparison] = (),
+          refinements: Sequence[Comparison] = ()) -> str:
     data = {
         "sweep": str(sweep.path), "paper_table": paper.section if paper else None, "table": table.to_json_dict(),
         "rows": [{"label": label, "setting": row.setting, "variant": row.variant,
@@ -91,10 +91,10 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                   "all": {"mean": row.all.mean, "std": row.all.std, "evaluations": len(row.all.runs)},
                   "trainings": {"mean": row.trainings.mean, "std": row.trainings.std} if row.trainings else None}
                  for label, row in zip(table.rows, rows)],
-        "train_val_gaps": [{"setting": g.label, "stage": g.stage, "head": g.head, "trainings": g.trainings,
-                            "train": g.train, "val": g.val, "gap": g.gap} for g in gaps],
-        "refinement": [{"setting": r.label, "metric": r.metric, "trainings": r.trainings, "proposer": r.proposer,
-                        "refiner": r.refiner, "gain": r.gain} for r in refinements],
+        "train_val_gaps": [{"setting": g.label, "stage": g.subject[0], "head": g.subject[1], "trainings": g.trainings,
+                            "train": g.a, "val": g.b, "gap": g.difference} for g in gaps],
+        "refinement": [{"setting": r.label, "metric": r.subject[0], "trainings": r.trainings, "proposer": r.b,
+                        "refiner": r.a, "gain": r.difference} for r in refinements],
         "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
                   "seconds": job.seconds} for job in sweep.jobs],
     }
