@@ -228,18 +228,26 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
     assert [(r["setting"], r["metric"]) for r in refinement] == [("cascade=3d3d", "mAP")]   # 3d2d3d logged none
 
 
-def test_the_painter_gap_reads_the_painter_runs_log(tmp_path):
+def test_a_painted_cascade_reports_its_painter_runs_figures_and_gap(tmp_path):
     root = tmp_path / "sweep"
     config = {"cascade": {"name": "2d3d2d3d", "stages": ["painter", "proposer", "seg3dto2d", "refiner"]}}
     for seed in range(2):
-        runs = [dict(run, **{"painter/dl3/mIoU": 0.3, "painter/aux/mIoU": 0.2}) for run in detection_runs(0.2, 0.0)]
-        job = write_job(root, seed, ["cascade=2d3d2d3d", f"seed={seed}"], config, runs,
+        job = write_job(root, seed, ["cascade=2d3d2d3d", f"seed={seed}"], config, detection_runs(0.2, 0.0),
                         status={"status": "completed", "seconds": 60.0 * (seed + 1)})
+        # The Painter's own run was evaluated once, by itself (mtc.engine.pointpainting).
+        (job / "painter" / "evaluation").mkdir(parents=True)
+        (job / "painter" / "evaluation" / "metrics.json").write_text(json.dumps(summarize_runs(
+            [{"painter/dl3/mIoU": 0.3, "painter/aux/mIoU": 0.2, "mAP": 0.9}]).to_dict()))
         write_training_log(job, [{"epoch": 3, "step": 9, "train/painter/dl3/mIoU": 0.9}])   # not the Painter's run
         write_training_log(job, [{"epoch": 3, "step": 9, "train/painter/dl3/mIoU": 0.4 + 0.1 * seed,
                                   "train/painter/aux/mIoU": 0.25}], folder="painter")
-    make_report(root)
+    report = make_report(root)
+    (row,) = report.rows
+    assert row.all.mean["painter/dl3/mIoU"] == pytest.approx(0.3) and len(row.all.runs) == 2 * EVALS
+    assert row.all.mean["mAP"] == pytest.approx(np.mean([r["mAP"] for r in detection_runs(0.2, 0.0)]))  # the cascade's
+    assert row.segmentation == {"painter": "painter/dl3/mIoU"}
     markdown = (root / "report" / "report.md").read_text()
+    assert "best painter mIoU" in markdown
     # One setting: its label is "all jobs" (nothing varies but the seed).
     assert "| all jobs | painter | dl3 | 2 | 45.0 ± 7.1 | 30.0 ± 0.0 | 15.0 ± 7.1 |" in markdown
     assert "| all jobs | painter | aux | 2 | 25.0 ± 0.0 | 20.0 ± 0.0 | 5.0 ± 0.0 |" in markdown

@@ -29,7 +29,7 @@ import numpy as np
 
 from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
-from .sweep import Sweep
+from .sweep import PAINTER_RUN, Sweep
 
 __all__ = ["Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
            "refinements_markdown"]
@@ -61,7 +61,7 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float]:
 
 
 def _log_folder(job_path: Path, stage: str) -> Path:
-    painter_run = job_path / "painter"
+    painter_run = job_path / PAINTER_RUN
     return painter_run if stage == "painter" and painter_run.is_dir() else job_path
 
 

@@ -31,7 +31,8 @@ from typing import Any
 
 import yaml
 
-from ..evaluation.repeated import RepeatedResult
+from ..engine.pointpainting import PAINTER_RUN
+from ..evaluation.repeated import RepeatedResult, summarize_runs
 
 __all__ = ["SweepError", "Variant", "Job", "Sweep", "load_sweep", "load_job", "read_metrics", "natural_key"]
 
@@ -129,6 +130,22 @@ def read_metrics(path: Path) -> RepeatedResult:
     return RepeatedResult(seeds=seeds, runs=runs, mean=mean, std=std, ddof=ddof)
 
 
+def with_painter_run(job_path: Path, result: RepeatedResult) -> RepeatedResult:
+    """``result`` plus the ``painter/*`` figures of the job's Painter run, if it has one.
+
+    A painted cascade trains and evaluates its Painter as a run of its own (``<job>/painter/``,
+    :mod:`mtc.engine.pointpainting`); the Painter's 2D figures do not depend on the cascade's
+    point-sampling seed, so its mean joins every run."""
+    path = job_path / PAINTER_RUN / "evaluation" / "metrics.json"
+    if not path.is_file():
+        return result
+    painter = read_metrics(path)
+    extra = {key: value for key, value in painter.mean.items() if key.startswith("painter/") and key not in result.mean}
+    if not extra:
+        return result
+    return summarize_runs([dict(run, **extra) for run in result.runs], result.seeds, ddof=result.ddof)
+
+
 def _read_overrides(path: Path) -> dict[str, str]:
     """``key=value`` strings (Hydra's overrides.yaml) as a dict; ``+key``/``++key`` lose their prefix."""
     items = _read_yaml(path) if path.is_file() else []
@@ -150,7 +167,8 @@ def _read_variants(folder: Path) -> dict[str, Variant]:
         overrides = _read_json(overrides_path) if overrides_path.is_file() else []
         if not isinstance(overrides, list) or not all(isinstance(item, str) for item in overrides):
             raise _Unreadable(f"{overrides_path}: must be a JSON list of 'key=value' strings")
-        variants[path.name] = Variant(path.name, tuple(overrides), read_metrics(path / "metrics.json"))
+        variants[path.name] = Variant(path.name, tuple(overrides),
+                                      with_painter_run(folder.parent.parent, read_metrics(path / "metrics.json")))
     return variants
 
 
@@ -180,7 +198,7 @@ def load_job(path: Path) -> Job:
             # Its evaluation may be half done (metrics.json written, the variants not yet).
             job.error = f"status.json says running since {status.get('started', '?')}: still running, or killed"
         elif metrics.is_file():
-            job.metrics = read_metrics(metrics)
+            job.metrics = with_painter_run(job.path, read_metrics(metrics))
             job.variants = _read_variants(job.path / "evaluation" / "variants")
             job.status = "completed"
         elif status.get("status") == "completed":
