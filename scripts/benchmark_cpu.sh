@@ -1,0 +1,33 @@
+#!/usr/bin/env bash
+# The CPU-sized synthetic benchmark (conf/experiment/synthetic_benchmark_cpu.yaml) as two 1-thread
+# lanes side by side, which keeps both cores busy also through the single-threaded parts of a step
+# (collation, NMS, AP; not measured against one 2-thread run), then its report.
+#   scripts/benchmark_cpu.sh [SWEEP_DIR]      (default outputs/train/multiruns/benchmark_cpu_<time>)
+# The lanes are balanced by measured cost, 1 thread each on the idle 2-core CPU of the development
+# machines: a training of 3d ~5.5 min, 3d3d ~9.5, 3d2d3d ~20, 2d3d2d3d ~37 (its Painter, the painting,
+# the cascade, and the evaluation of its 2d3d_x3 variant included):
+#   lane a: 3d and 3d3d over seeds 0-2, 3d2d3d seeds 0, 1, then 2d3d2d3d seed 2      (~2 h)
+#   lane b: 3d2d3d seed 2, then 2d3d2d3d (+ its 2d3d_x3 variant) seeds 0, 1         (~1 h 35 min)
+# Both lanes write their jobs into the one SWEEP_DIR (a0.., a2_0.., a3_0.., b0.., b2_0..), which
+# mtc-report reads.
+set -euo pipefail
+sweep_dir=${1:-outputs/train/multiruns/benchmark_cpu_$(date +%Y-%m-%d_%H-%M-%S)}
+rows="+experiment/rows/benchmark@_global_"
+run() {  # run SUBDIR_PREFIX OVERRIDES...
+    local prefix=$1; shift
+    OMP_NUM_THREADS=1 mtc-train -m experiment=synthetic_benchmark_cpu "$@" \
+        hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=${prefix}\${hydra.job.num}"
+}
+mkdir -p "$sweep_dir"
+# Synthesise and cache the rooms once, before two lanes would race to do it.
+mtc-train experiment=synthetic_benchmark_cpu "$rows=3d" trainer.max_steps=0 evaluate=false \
+    hydra.run.dir="$sweep_dir/.prepare" > "$sweep_dir/prepare.log" 2>&1
+( run a "$rows=3d,3d3d" seed=0,1,2 && run a2_ "$rows=3d2d3d" seed=0,1 && run a3_ "$rows=2d3d2d3d" seed=2 ) > "$sweep_dir/lane_a.log" 2>&1 &
+lane_a=$!
+( run b "$rows=3d2d3d" seed=2 && run b2_ "$rows=2d3d2d3d" seed=0,1 ) > "$sweep_dir/lane_b.log" 2>&1 &
+lane_b=$!
+status=0
+wait $lane_a || status=1
+wait $lane_b || status=1
+mtc-report "$sweep_dir"
+exit $status
