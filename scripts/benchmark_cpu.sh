@@ -8,8 +8,9 @@
 # the cascade, and the evaluation of its 2d3d_x3 variant included):
 #   lane a: 3d and 3d3d over seeds 0-2, 3d2d3d seeds 0, 1, then 2d3d2d3d seed 2      (~2 h)
 #   lane b: 3d2d3d seed 2, then 2d3d2d3d (+ its 2d3d_x3 variant) seeds 0, 1         (~1 h 35 min)
-# Both lanes write their jobs into the one SWEEP_DIR (a0.., a2_0.., a3_0.., b0.., b2_0..), which
-# mtc-report reads.
+# Both lanes write their jobs into the one SWEEP_DIR, which mtc-report reads. The job folders' prefixes
+# (a: 3d, 3d3d; b, c: 3d2d3d; d, e: 2d3d2d3d) sort in cascade order, and the report's rows follow
+# that order.
 set -euo pipefail
 sweep_dir=${1:-outputs/train/multiruns/benchmark_cpu_$(date +%Y-%m-%d_%H-%M-%S)}
 rows="+experiment/rows/benchmark@_global_"
@@ -22,9 +23,9 @@ mkdir -p "$sweep_dir"
 # Synthesise and cache the rooms once, before two lanes would race to do it.
 mtc-train experiment=synthetic_benchmark_cpu "$rows=3d" trainer.max_steps=0 evaluate=false \
     hydra.run.dir="$sweep_dir/.prepare" > "$sweep_dir/prepare.log" 2>&1
-( run a "$rows=3d,3d3d" seed=0,1,2 && run a2_ "$rows=3d2d3d" seed=0,1 && run a3_ "$rows=2d3d2d3d" seed=2 ) > "$sweep_dir/lane_a.log" 2>&1 &
+( run a "$rows=3d,3d3d" seed=0,1,2 && run b "$rows=3d2d3d" seed=0,1 && run d "$rows=2d3d2d3d" seed=2 ) > "$sweep_dir/lane_a.log" 2>&1 &
 lane_a=$!
-( run b "$rows=3d2d3d" seed=2 && run b2_ "$rows=2d3d2d3d" seed=0,1 ) > "$sweep_dir/lane_b.log" 2>&1 &
+( run c "$rows=3d2d3d" seed=2 && run e "$rows=2d3d2d3d" seed=0,1 ) > "$sweep_dir/lane_b.log" 2>&1 &
 lane_b=$!
 status=0
 wait $lane_a || status=1
