@@ -230,7 +230,7 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
 
 def test_a_painted_cascade_reports_its_painter_runs_figures_and_gap(tmp_path):
     root = tmp_path / "sweep"
-    config = {"cascade": {"name": "2d3d2d3d", "stages": ["painter", "proposer", "seg3dto2d", "refiner"]}}
+    config = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True}}
     for seed in range(2):
         job = write_job(root, seed, ["cascade=2d3d2d3d", f"seed={seed}"], config, detection_runs(0.2, 0.0),
                         status={"status": "completed", "seconds": 60.0 * (seed + 1)})

@@ -106,7 +106,9 @@ def segmentation_keys(config: Mapping, metrics: Mapping[str, float]) -> dict[str
     head is the one handed on: the Refiner's ``fusion_test`` for the stage it fuses (when that is a
     probability head), else the stage's ``output_head``. Without a config, every stage found in the
     metrics with its ``dl3`` head."""
-    stages = [s for s in cascade_stages(config) if s in SEGMENTATION_STAGES] or \
+    # A painted cascade's Painter is not one of its stages (it ran before, as its own run) but is its first 2D network.
+    painter = ["painter"] if config_value(config, "cascade.painter", False) else []
+    stages = [s for s in painter + cascade_stages(config) if s in SEGMENTATION_STAGES] or \
         [s for s in SEGMENTATION_STAGES if f"{s}/dl3/mIoU" in metrics]
     keys = {}
     for stage in stages:
