@@ -31,10 +31,22 @@ from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
 from .sweep import PAINTER_RUN, Sweep
 
-__all__ = ["Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
+__all__ = ["TrainingLogs", "Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
            "refinements_markdown"]
 
 GAP_HEADS = ("dl3", "aux")
+
+
+class TrainingLogs:
+    """Each job folder's training curves (:func:`read_training_curves`), read once per report."""
+
+    def __init__(self) -> None:
+        self._curves: dict[Path, dict[str, dict[int, float]]] = {}
+
+    def __call__(self, folder: Path) -> dict[str, dict[int, float]]:
+        if folder not in self._curves:
+            self._curves[folder] = read_training_curves(folder)
+        return self._curves[folder]
 
 
 @dataclass(frozen=True)
@@ -69,8 +81,10 @@ def _last_epoch(curve: dict[int, float]) -> float:
     return curve[max(curve)]
 
 
-def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Comparison]:
+def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
+                   logs: TrainingLogs | None = None) -> list[Comparison]:
     """Every (setting, 2D stage, head) whose trainings all logged a train mIoU and were evaluated."""
+    logs = logs or TrainingLogs()
     jobs = {job.name: job for job in sweep.jobs}
     gaps = []
     for label, row in zip(labels, rows):
@@ -83,7 +97,7 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> 
                     continue
                 train, val = [], []
                 for name in row.jobs:
-                    curve = read_training_curves(_log_folder(jobs[name].path, stage)).get(f"train/{key}")
+                    curve = logs(_log_folder(jobs[name].path, stage)).get(f"train/{key}")
                     if not curve:
                         break
                     train.append(_last_epoch(curve))
@@ -96,14 +110,16 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> 
 REFINEMENT_METRICS = ("AP@0.25", "AP@0.50", "mAP")
 
 
-def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> list[Comparison]:
+def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
+                     logs: TrainingLogs | None = None) -> list[Comparison]:
     """Every (setting, metric) whose trainings all logged both the Proposer's and the Refiner's figure."""
+    logs = logs or TrainingLogs()
     jobs = {job.name: job for job in sweep.jobs}
     found = []
     for label, row in zip(labels, rows):
         if row.variant is not None:
             continue
-        curves = [read_training_curves(jobs[name].path) for name in row.jobs]
+        curves = [logs(jobs[name].path) for name in row.jobs]
         for metric in REFINEMENT_METRICS:
             pairs = [(c.get(f"val/proposer/{metric}"), c.get(f"val/refiner/{metric}")) for c in curves]
             if not pairs or any(not proposer or not refiner for proposer, refiner in pairs):

@@ -21,8 +21,9 @@ from typing import Sequence
 from rich.console import Console
 
 from ..io import atomic_write_text
-from .curves import read_training_curves, write_training_curves
-from .stage_logs import Comparison, gaps_markdown, refinement_gains, refinements_markdown, train_val_gaps
+from .curves import write_training_curves
+from .stage_logs import (Comparison, TrainingLogs, gaps_markdown, refinement_gains, refinements_markdown,
+                         train_val_gaps)
 from .paper import PaperTable, choose_paper_table
 from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
 from .sweep import Sweep, load_sweep
@@ -136,8 +137,9 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     if common:
         details.append("- overrides of every row: " + " ".join(f"`{k}={v}`" for k, v in common))
     markdown = table.to_markdown() + "\n" + "\n".join(details) + "\n"
-    gaps = train_val_gaps(sweep, rows, table.rows)
-    refinements = refinement_gains(sweep, rows, table.rows)
+    logs = TrainingLogs()   # each job's CSV read once, for the sections and the curves
+    gaps = train_val_gaps(sweep, rows, table.rows, logs)
+    refinements = refinement_gains(sweep, rows, table.rows, logs)
     for section in (gaps_markdown(gaps), refinements_markdown(refinements)):
         if section:
             markdown += "\n" + section
@@ -151,7 +153,7 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     for label, row in zip(table.rows, rows):
         if row.variant is None:   # a variant has the training curves of its setting
             jobs = [job for job in sweep.jobs if job.name in row.jobs]
-            curves[label] = {job.name: read_training_curves(job.path) for job in jobs}
+            curves[label] = {job.name: logs(job.path) for job in jobs}
     files += write_training_curves(curves, folder)
     return Report(sweep=sweep, rows=rows, paper=paper, folder=folder, files=files)
 
