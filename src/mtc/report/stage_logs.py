@@ -23,13 +23,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 
 from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
-from .sweep import PAINTER_RUN, Sweep
+from .sweep import PAINTER_RUN, Job, Sweep
 
 __all__ = ["TrainingLogs", "Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
            "refinements_markdown"]
@@ -81,27 +81,32 @@ def _last_epoch(curve: dict[int, float]) -> float:
     return curve[max(curve)]
 
 
+def _trained_settings(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) -> Iterator[tuple[str, Row, list[Job]]]:
+    """``(label, row, its trainings' jobs)`` of every row that is a trained setting, not a variant."""
+    jobs = {job.name: job for job in sweep.jobs}
+    for label, row in zip(labels, rows):
+        if row.variant is None and row.trainings is not None:
+            yield label, row, [jobs[name] for name in row.jobs]
+
+
 def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                    logs: TrainingLogs | None = None) -> list[Comparison]:
     """Every (setting, 2D stage, head) whose trainings all logged a train mIoU and were evaluated."""
     logs = logs or TrainingLogs()
-    jobs = {job.name: job for job in sweep.jobs}
     gaps = []
-    for label, row in zip(labels, rows):
-        if row.variant is not None or row.trainings is None:
-            continue
+    for label, row, jobs in _trained_settings(sweep, rows, labels):
         for stage in SEGMENTATION_STAGES:
             for head in GAP_HEADS:
                 key = f"{stage}/{head}/mIoU"
                 if key not in row.trainings.mean:
                     continue
                 train, val = [], []
-                for name in row.jobs:
-                    curve = logs(_log_folder(jobs[name].path, stage)).get(f"train/{key}")
+                for job in jobs:
+                    curve = logs(_log_folder(job.path, stage)).get(f"train/{key}")
                     if not curve:
                         break
                     train.append(_last_epoch(curve))
-                    val.append(jobs[name].metrics.mean[key])
+                    val.append(job.metrics.mean[key])
                 else:
                     gaps.append(Comparison.of(label, (stage, head), train, val))
     return gaps
@@ -114,12 +119,9 @@ def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                      logs: TrainingLogs | None = None) -> list[Comparison]:
     """Every (setting, metric) whose trainings all logged both the Proposer's and the Refiner's figure."""
     logs = logs or TrainingLogs()
-    jobs = {job.name: job for job in sweep.jobs}
     found = []
-    for label, row in zip(labels, rows):
-        if row.variant is not None:
-            continue
-        curves = [logs(jobs[name].path) for name in row.jobs]
+    for label, _, jobs in _trained_settings(sweep, rows, labels):
+        curves = [logs(job.path) for job in jobs]
         for metric in REFINEMENT_METRICS:
             pairs = [(c.get(f"val/proposer/{metric}"), c.get(f"val/refiner/{metric}")) for c in curves]
             if not pairs or any(not proposer or not refiner for proposer, refiner in pairs):
