@@ -8,9 +8,8 @@
 # the cascade, and the evaluation of its 2d3d_x3 variant included):
 #   lane a: 3d and 3d3d over seeds 0-2, 3d2d3d seeds 0, 1, then 2d3d2d3d seed 2      (~2 h)
 #   lane b: 3d2d3d seed 2, then 2d3d2d3d (+ its 2d3d_x3 variant) seeds 0, 1         (~1 h 35 min)
-# Both lanes write their jobs into the one SWEEP_DIR, which mtc-report reads. The job folders' prefixes
-# (a: 3d, 3d3d; b, c: 3d2d3d; d, e: 2d3d2d3d) sort in cascade order, and the report's rows follow
-# that order.
+# Both lanes write their jobs into the one SWEEP_DIR, which mtc-report reads (its rows follow the
+# preset's row order; the job folders' prefixes a-e only keep the lanes' job numbers apart).
 set -euo pipefail
 sweep_dir=${1:-outputs/train/multiruns/benchmark_cpu_$(date +%Y-%m-%d_%H-%M-%S)}
 rows="+experiment/rows/benchmark@_global_"

@@ -311,6 +311,31 @@ def test_variant_rows_follow_the_configured_order(tmp_path):
                                                                           "extra_10"]
 
 
+def test_rows_follow_the_presets_listed_order_not_the_folder_names(tmp_path):
+    """Job folders named after their row (3d2d3d_s0 sorts before 3d3d_s0) report in the order of the
+    preset's hydra.sweeper.params; a job whose hydra.yaml is unreadable still reports."""
+    rows_key = "+experiment/rows/benchmark@_global_"
+    params = {"hydra": {"sweeper": {"params": {rows_key: "3d,3d3d,3d2d3d", "seed": "0,1"}}}}
+    for name in ("3d", "3d2d3d", "3d3d"):
+        for seed in (1, 0):
+            job = write_job(tmp_path, 0, [f"{rows_key}={name}", f"seed={seed}"], CONFIG_3D3D,
+                            detection_runs(0.2, 0.01 * seed))
+            job = job.rename(tmp_path / f"{name}_s{seed}")
+            (job / ".hydra" / "hydra.yaml").write_text(yaml.safe_dump(params))
+    (tmp_path / "3d_s1" / ".hydra" / "hydra.yaml").write_text("hydra: {sweeper: [")   # torn: no order from it
+    sweep = load_sweep(tmp_path)
+    assert [job.name for job in sweep.jobs][:2] == ["3d2d3d_s0", "3d2d3d_s1"]   # folders: natural order
+    assert sweep.jobs[2].sweep_params == {rows_key.lstrip("+"): ("3d", "3d3d", "3d2d3d"), "seed": ("0", "1")}
+    assert all(job.status == "completed" for job in sweep.jobs)
+    rows = build_rows(sweep)
+    assert [row.setting[rows_key.lstrip("+")] for row in rows] == ["3d", "3d3d", "3d2d3d"]
+    assert rows[0].jobs == ("3d_s0", "3d_s1")
+    # Without hydra.yaml files: the order of the first job of each setting, i.e. the folders' natural order.
+    for job in sweep.jobs:
+        (job.path / ".hydra" / "hydra.yaml").unlink()
+    assert [row.setting[rows_key.lstrip("+")] for row in build_rows(load_sweep(tmp_path))] == ["3d2d3d", "3d3d", "3d"]
+
+
 PRESETS = Path(__file__).resolve().parents[1] / "conf" / "experiment"
 
 

@@ -86,11 +86,20 @@ def setting_of(job: Job, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
 
 def group_jobs(jobs: Sequence[Job], ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
                group_by: Sequence[str] | None = None) -> dict[tuple, list[Job]]:
-    """Jobs by setting, settings in the order of their first job."""
+    """Jobs by setting. Settings in the order the sweep's preset lists their values (its
+    ``hydra.sweeper.params``: a table's rows in the paper's order, whatever the job folders are
+    called), the rest -- and settings that order cannot tell apart -- in the order of their first job."""
     groups: dict[tuple, list[Job]] = {}
     for job in jobs:
         groups.setdefault(setting_of(job, ignored_keys, group_by), []).append(job)
-    return groups
+    params = next((job.sweep_params for job in jobs if job.sweep_params), {})
+
+    def listed_order(setting: tuple) -> tuple[int, ...]:
+        values = dict(setting)
+        return tuple(listed.index(values[key]) if values.get(key) in listed else len(listed)
+                     for key, listed in params.items())
+
+    return dict(sorted(groups.items(), key=lambda item: listed_order(item[0])))   # stable: ties keep job order
 
 
 def apply_overrides(config: Mapping, overrides: Sequence[str]) -> dict:

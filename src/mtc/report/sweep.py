@@ -4,6 +4,8 @@ A sweep folder holds one folder per job (``hydra.sweep.subdir`` = the job number
 conf/hydra/default.yaml), each with::
 
     .hydra/overrides.yaml            the job's command-line overrides (written by Hydra)
+    .hydra/hydra.yaml                optional: the sweep's ``hydra.sweeper.params`` (a preset's rows, in
+                                     the order the preset lists them: the report's row order)
     config.yaml                      the resolved configuration (written by mtc-train)
     status.json                      optional: {"status": "completed" | "failed", "error", "seconds", ...}
     evaluation/metrics.json          RepeatedResult.to_dict(): every metric of every evaluation
@@ -67,6 +69,9 @@ class Job:
         metrics: the evaluation (None unless completed).
         variants: its inference-time variants, by name.
         seconds: the run time status.json reports, if any.
+        sweep_params: the preset's swept values, ``{key: (value, ...)}`` in its order (Hydra's
+            ``hydra.sweeper.params``, ``+``/``~`` stripped from the keys as in ``overrides``); {} when
+            the job has no hydra.yaml or it cannot be read (the order is cosmetic, never an error).
     """
 
     path: Path
@@ -77,6 +82,7 @@ class Job:
     metrics: RepeatedResult | None = None
     variants: dict[str, Variant] = field(default_factory=dict)
     seconds: float | None = None
+    sweep_params: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def name(self) -> str:
@@ -160,6 +166,21 @@ def _read_overrides(path: Path) -> dict[str, str]:
     return overrides
 
 
+def _read_sweep_params(path: Path) -> dict[str, tuple[str, ...]]:
+    """``hydra.sweeper.params`` of a job's hydra.yaml as ``{key: (value, ...)}``; {} if unreadable.
+
+    A value list is split at its commas: exact for the plain lists presets use ("3d,3d3d"); a sweep
+    function (``range(0,3)``) stays one string and so matches no job's value."""
+    try:
+        params = ((_read_yaml(path) or {}).get("hydra") or {}).get("sweeper", {}).get("params") or {}
+    except (_Unreadable, AttributeError):
+        return {}
+    if not isinstance(params, dict):
+        return {}
+    return {str(key).lstrip("+~"): tuple(part.strip() for part in str(values).split(","))
+            for key, values in params.items()}
+
+
 def _read_variants(folder: Path) -> dict[str, Variant]:
     variants = {}
     for path in sorted(p for p in folder.iterdir() if p.is_dir()) if folder.is_dir() else []:
@@ -177,6 +198,7 @@ def load_job(path: Path) -> Job:
     job = Job(path=Path(path))
     try:
         job.overrides = _read_overrides(job.path / ".hydra" / "overrides.yaml")
+        job.sweep_params = _read_sweep_params(job.path / ".hydra" / "hydra.yaml")
         config = job.path / "config.yaml"
         if not config.is_file():
             config = job.path / ".hydra" / "config.yaml"
