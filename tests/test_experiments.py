@@ -70,8 +70,9 @@ def by_row(jobs) -> dict[str, object]:
     return rows
 
 
-# The presets that are not a paper table's: the benchmark and the single real-data runs (docs/sunrgbd.md).
-OTHER_PRESETS = ("synthetic_benchmark", "sunrgbd_")
+# The presets that are not a paper table's: the benchmark, the claims of issue 6 and the single real-data
+# runs (docs/sunrgbd.md).
+OTHER_PRESETS = ("synthetic_benchmark", "synthetic_claims", "sunrgbd_")
 
 
 def test_every_table_has_both_presets_and_nothing_else():
@@ -108,6 +109,18 @@ def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
             assert job[stage].network.backbone.output_stride == 16
     assert {job.cascade.name: dict(job.eval.variants) for job in jobs}["2d3d2d3d"] == {
         "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+
+
+def test_the_claims_preset_is_the_40_epoch_recipe_over_three_seeds(tmp_path):
+    """Issue 6's proof: 3d, 3d3d and 3d2d3d at docs/results.md's recipe (the default rooms, 1000 steps)."""
+    jobs = jobs_of(tmp_path, ["experiment=synthetic_claims"])
+    assert [(job.cascade.name, job.seed) for job in jobs] == [
+        (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d") for seed in (0, 1, 2)]
+    for job in jobs:
+        assert job.recipe.name == "synthetic_small" and job.trainer.max_epochs == 40
+        assert (job.data.synthesize.train, job.data.synthesize.val) == (200, 50)
+        assert job.data.root.endswith("data/synthetic/sunrgbd_trainval")   # the main job's rooms
+        assert job.table.name == "table1" and job.table.row == job.cascade.name
 
 
 def test_the_cpu_benchmark_lanes_together_run_every_job_once():
