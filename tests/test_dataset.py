@@ -344,6 +344,24 @@ def test_datamodule_loaders(sunrgbd_mini: Path, point_cache: Path):
     assert unseeded.datasets["train"].seed == 1234 and unseeded.datasets["val"].sampling_seed == 0
 
 
+
+def test_an_evaluation_can_read_the_train_split_unaugmented(sunrgbd_mini: Path, point_cache: Path):
+    """eval.split=train: the training scenes as val is loaded (native size, seeded points, no
+    augmentation), reproducible per sampling seed; an unknown split is refused, not read as val."""
+    module = SUNRGBDDataModule(sunrgbd_mini, num_points=1000, batch_size=2, num_workers=0, seed=0,
+                               point_cache_dir=point_cache, eval_short_side=512, pad_multiple=64)
+    module.setup("validate")
+    first = next(iter(module.evaluation_dataloader("train")))
+    again = next(iter(module.evaluation_dataloader("train")))
+    assert first[keys.SCENE_ID] == ["000001", "000002"]   # in order, not shuffled
+    assert first[keys.IMAGE_SIZE][:, 0].tolist() == [512, 512]   # eval_short_side, not the training range
+    assert torch.equal(first[keys.POINTS], again[keys.POINTS]) and torch.equal(first[keys.IMAGE], again[keys.IMAGE])
+    module.set_sampling_seed(1)
+    assert not torch.equal(next(iter(module.evaluation_dataloader("train")))[keys.POINTS], first[keys.POINTS])
+    assert next(iter(module.evaluation_dataloader("test")))[keys.SCENE_ID] == ["000003", "000004"]
+    with pytest.raises(ValueError, match="unknown evaluation split 'trian': one of val, test, train"):
+        module.evaluation_dataloader("trian")
+
 class _Recorder(pl.LightningModule):
     """Records what every training step sees."""
 

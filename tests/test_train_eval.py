@@ -92,6 +92,13 @@ def test_mtc_eval_reproduces_the_training_figures(trained_run):
     again = json.loads((out / "metrics.json").read_text())
     before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
     assert again["runs"] == before["runs"]
+    # The same weights over the training scenes, loaded as val is: other scenes, other figures.
+    on_train = tmp_path / "eval_train"
+    assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0]", "eval.split=train",
+                 f"eval.output_dir={on_train}", "eval.device=cpu", "eval.pictures=0", "viz.num_scenes=0"]) == 0
+    train_runs = json.loads((on_train / "metrics.json").read_text())["runs"]
+    assert len(train_runs) == 1 and train_runs[0] != before["runs"][0]
+    assert "train split" in (on_train / "table.md").read_text()
 
 
 def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
@@ -106,6 +113,8 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "cannot read the checkpoint safely" in capsys.readouterr().err
     assert main([str(run / "run" / "checkpoints" / "last.ckpt"), "proposer.no_such_key=1"]) == 2
     assert "no_such_key" in capsys.readouterr().err
+    assert main([str(run / "run" / "checkpoints" / "last.ckpt"), "eval.split=trian"]) == 2
+    assert "eval.split must be one of val, test, train, got 'trian'" in capsys.readouterr().err
 
 
 def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:

@@ -6,7 +6,9 @@ the evaluation itself:
 
     eval.seeds=[0,1,2,3,4]     point-sampling seeds (default: those the run was evaluated with after
                                training, so its table is reproduced; the paper's five otherwise)
-    eval.split=val             the split to evaluate
+    eval.split=val|train       the split to evaluate (default val, = test: SUN RGB-D has no labelled
+                               test split); train: the training scenes loaded as val is (no
+                               augmentation), e.g. for the train side of Table 2's 2D train/test gap
     eval.output_dir=PATH       where the table goes (default: <run folder>/eval_<time>)
     eval.device=cpu|cuda       default: cuda when available
     eval.pictures=N            validation scenes drawn with every 2D head next to the GT (default 4;
@@ -75,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from omegaconf import OmegaConf
 
+    from ..data.datamodule import EVALUATION_SPLITS
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import evaluate_model, write_pictures
@@ -90,6 +93,11 @@ def main(argv: list[str] | None = None) -> int:
         num_pictures = int(settings.get("pictures", 4))
     except ValueError:
         print(f"mtc-eval: error: eval.pictures must be an integer, got {settings['pictures']!r}", file=sys.stderr)
+        return 2
+    split = settings.get("split", "val")
+    if split not in EVALUATION_SPLITS:   # before the model is loaded: a typo must not cost a minute
+        print(f"mtc-eval: error: eval.split must be one of {', '.join(EVALUATION_SPLITS)}, got {split!r}",
+              file=sys.stderr)
         return 2
     try:
         model, cfg = load_model(checkpoint, overrides)
@@ -113,9 +121,10 @@ def main(argv: list[str] | None = None) -> int:
     output_dir = Path(settings.get("output_dir") or default_dir)
     datamodule = build_datamodule(cfg)
     datamodule.prepare_data()
-    result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=settings.get("split", "val"),
+    result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
                             iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"))
-    report_model_evaluation(model, result, output_dir, title=f"{checkpoint} (cascade {cfg.cascade.name})")
+    title = f"{checkpoint} (cascade {cfg.cascade.name}{'' if split == 'val' else f', {split} split'})"
+    report_model_evaluation(model, result, output_dir, title=title)
     write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)
     if num_figures:
         write_cascade_figures(model, datamodule, output_dir / "figures", num_figures, device=device,

@@ -1,7 +1,9 @@
 """``SUNRGBDDataModule``: SUN RGB-D train / val / test loaders for Lightning (Hydra instantiates it).
 
 SUN RGB-D has no labelled test split, so ``test`` is the ``val`` split, evaluated like ``val``
-(no augmentation, point sampling seeded by ``sampling_seed``). Training uses an
+(no augmentation, point sampling seeded by ``sampling_seed``). An evaluation can also read the
+``train`` split that way (:meth:`SUNRGBDDataModule.evaluation_dataloader`: the training scenes as the
+model sees them at test time, e.g. for the train side of Table 2's 2D gap). Training uses an
 :class:`~mtc.data.dataset.EpochSampler`, so each epoch draws fresh, reproducible randomness
 whatever the number of workers.
 
@@ -29,6 +31,8 @@ from .sunrgbd import SUNRGBDReader
 from .transforms import DEFAULT_MAX_DEPTH, AugmentationConfig
 
 _SEED_MODULUS = 2**31
+EVALUATION_SPLITS = ("val", "test", "train")
+_TRAIN_EVALUATION = "train_evaluation"   # the datasets key of the unaugmented train split
 
 
 class SUNRGBDDataModule(pl.LightningDataModule):
@@ -126,8 +130,9 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         if seed < 0:
             raise ValueError(f"sampling_seed must be >= 0, got {seed}")
         self.sampling_seed = int(seed)
-        if "val" in self.datasets:
-            self.datasets["val"].sampling_seed = self.sampling_seed
+        for name in ("val", _TRAIN_EVALUATION):
+            if name in self.datasets:
+                self.datasets[name].sampling_seed = self.sampling_seed
 
     def _require(self, split: str) -> SUNRGBDDataset:
         if split not in self.datasets:
@@ -181,3 +186,23 @@ class SUNRGBDDataModule(pl.LightningDataModule):
     def test_dataloader(self) -> DataLoader:
         """The val split (SUN RGB-D has no labelled test split), evaluated like val."""
         return self.val_dataloader()
+
+    def evaluation_dataloader(self, split: str = "val") -> DataLoader:
+        """The loader of an evaluation pass over ``split`` (:data:`EVALUATION_SPLITS`): ``val`` and
+        ``test`` are :meth:`val_dataloader`; ``train`` is the training scenes loaded as val is --
+        unaugmented, at ``eval_short_side``, painted from the same cache, point-sampled with
+        ``sampling_seed``.
+
+        Raises:
+            ValueError: an unknown split (a typo would otherwise evaluate another split silently).
+        """
+        if split not in EVALUATION_SPLITS:
+            raise ValueError(f"unknown evaluation split {split!r}: one of {', '.join(EVALUATION_SPLITS)}")
+        if split != "train":
+            return self.val_dataloader()
+        if _TRAIN_EVALUATION not in self.datasets:
+            self._check_files()
+            self.datasets[_TRAIN_EVALUATION] = self._dataset("train", train=False)
+        dataset = self.datasets[_TRAIN_EVALUATION]
+        dataset.sampling_seed = self.sampling_seed
+        return self._loader(dataset, self.eval_batch_size, sampler=EvaluationSampler(len(dataset), self.eval_batch_size))

@@ -47,7 +47,7 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     ``curves`` list, the pass's precision-recall curves are appended to it (3D cascades)."""
     model.eval()
     datamodule.set_sampling_seed(seed)
-    loader = datamodule.val_dataloader() if split == "val" else datamodule.test_dataloader()
+    loader = datamodule.evaluation_dataloader(split)
     segmenters = segmentation_stages(model)
     for stage in segmenters.values():  # each 2D stage measures its heads with its own validation metrics
         stage.reset_metrics("val")
