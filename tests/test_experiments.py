@@ -121,6 +121,7 @@ def test_the_claims_preset_is_the_40_epoch_recipe_over_three_seeds(tmp_path):
         assert (job.data.synthesize.train, job.data.synthesize.val) == (200, 50)
         assert job.data.root.endswith("data/synthetic/sunrgbd_trainval")   # the main job's rooms
         assert job.table.name == "table1" and job.table.row == job.cascade.name
+        assert job.seg3dto2d.network.backbone.output_stride == 16   # the small preset's 2D network
 
 
 def test_the_cpu_benchmark_lanes_together_run_every_job_once():
