@@ -362,6 +362,20 @@ def test_an_evaluation_can_read_the_train_split_unaugmented(sunrgbd_mini: Path, 
     with pytest.raises(ValueError, match="unknown evaluation split 'trian': one of val, test, train"):
         module.evaluation_dataloader("trian")
 
+
+def test_an_evaluation_reads_any_lightning_style_datamodule():
+    """evaluate_once also takes DataModules that are not mtc's (scripts/cascade_timing's prepared
+    batches): their val loader for val; a split they cannot give is an error, never val instead."""
+    from mtc.engine.evaluate import evaluation_loader
+
+    class ValOnly:
+        def val_dataloader(self):
+            return ["batch"]
+
+    assert evaluation_loader(ValOnly(), "val") == ["batch"]
+    with pytest.raises(ValueError, match="ValOnly has no evaluation_dataloader nor train_dataloader"):
+        evaluation_loader(ValOnly(), "train")
+
 class _Recorder(pl.LightningModule):
     """Records what every training step sees."""
 

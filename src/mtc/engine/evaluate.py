@@ -40,6 +40,18 @@ class EvaluatedResult(RepeatedResult):
     curve_seed: int | None = None
 
 
+def evaluation_loader(datamodule, split: str = "val"):
+    """The batches an evaluation of ``split`` reads: mtc's DataModules give any split
+    (``evaluation_dataloader``: val, test or train); another DataModule (any object with Lightning's
+    loader methods) its ``val_dataloader`` / ``test_dataloader``."""
+    if hasattr(datamodule, "evaluation_dataloader"):
+        return datamodule.evaluation_dataloader(split)
+    if split in ("val", "test") and hasattr(datamodule, f"{split}_dataloader"):
+        return getattr(datamodule, f"{split}_dataloader")()
+    raise ValueError(f"{type(datamodule).__name__} has no evaluation_dataloader nor {split}_dataloader: it cannot "
+                     f"evaluate the {split!r} split")
+
+
 @torch.no_grad()
 def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str = "val",
                   iou_thresholds: Sequence[float] | None = None, curves: list | None = None) -> dict[str, float]:
@@ -47,7 +59,7 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     ``curves`` list, the pass's precision-recall curves are appended to it (3D cascades)."""
     model.eval()
     datamodule.set_sampling_seed(seed)
-    loader = datamodule.evaluation_dataloader(split)
+    loader = evaluation_loader(datamodule, split)
     segmenters = segmentation_stages(model)
     for stage in segmenters.values():  # each 2D stage measures its heads with its own validation metrics
         stage.reset_metrics("val")
