@@ -228,6 +228,32 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
     assert [(r["setting"], r["metric"]) for r in refinement] == [("cascade=3d3d", "mAP")]   # 3d2d3d logged none
 
 
+def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path):
+    """Per-class AP@0.25 / AP@0.50: mean ± std over trainings of each training's mean; the paper's
+    per-class row of the same cascade (Table 1's breakdown) under it."""
+    desk = {0: [0.10, 0.20], 1: [0.30, 0.40]}   # per training: its evaluations' AP@0.25/desk
+    for seed, values in desk.items():
+        runs = [{"mAP": 0.1, "AP@0.25": 0.2, "AP@0.50": 0.1, "AP@0.25/desk": value, "AP@0.25/bed": 0.5,
+                 "AP@0.50/desk": value / 2, "AP@0.50/bed": 0.25} for value in values]
+        write_job(tmp_path, seed, ["cascade=3d3d", f"seed={seed}"], CONFIG_3D3D, runs)
+    write_job(tmp_path, 2, ["cascade=3d", "seed=0"], {**CONFIG_3D3D, "cascade": {"name": "3d", "stages": ["proposer"]}},
+              [{"mAP": 0.05, "AP@0.25": 0.1, "AP@0.50": 0.05, "AP@0.25/desk": 0.05, "AP@0.25/bed": 0.4}])
+    report = make_report(tmp_path)
+    markdown = (report.folder / "report.md").read_text()
+    means = np.array([np.mean(v) for v in desk.values()])
+    assert "**Per-class AP@0.25, mean ± std over trainings**" in markdown
+    assert "| setting | trainings | desk | bed |" in markdown   # the evaluation's class order
+    assert f"| cascade=3d3d | 2 | {100 * means.mean():.1f} ± {100 * means.std(ddof=1):.1f} | 50.0 ± 0.0 |" in markdown
+    assert "| paper (cascade=3d3d) | | 25.5 | 83.9 |" in markdown   # per_class_ap25 of the published 3d3d
+    assert "| cascade=3d | 1 | 5.0 | 40.0 |" in markdown   # one training: no std; the paper has no 3d row
+    assert "paper (cascade=3d)" not in markdown
+    per_class = json.loads((report.folder / "report.json").read_text())["per_class"]
+    assert [(c["setting"], c["threshold"]) for c in per_class] == [
+        ("cascade=3d3d", "AP@0.25"), ("cascade=3d", "AP@0.25"), ("cascade=3d3d", "AP@0.50")]
+    assert per_class[0]["values"]["desk"]["mean"] == pytest.approx(means.mean())
+    assert per_class[0]["paper"]["bed"] == 83.9 and per_class[1]["paper"] is None
+
+
 def test_a_painted_cascade_reports_its_painter_runs_figures_and_gap(tmp_path):
     root = tmp_path / "sweep"
     config = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True}}

@@ -1,7 +1,8 @@
 """``mtc-report``'s body: a sweep folder in, ``report/`` out.
 
 Writes ``report.md`` (the table, the 2D train / val gaps and the refinement gains of
-:mod:`mtc.report.stage_logs`, then the failed / broken / unfinished jobs with their errors),
+:mod:`mtc.report.stage_logs`, the per-class AP of :mod:`mtc.report.per_class`, then the failed /
+broken / unfinished jobs with their errors),
 ``report.csv`` (one line per row; figures in percent like the paper, ``<column> mean`` and
 ``<column> std``, the published numbers as ``paper <metric>`` alone), ``report.json`` (the table as fractions plus, per row, its jobs, best job and the
 full mean/std of every metric; NaN as null), the training curves ``curves_<metric>.png``, and prints
@@ -25,6 +26,7 @@ from .curves import write_training_curves
 from .stage_logs import (Comparison, TrainingLogs, gaps_markdown, refinement_gains, refinements_markdown,
                          train_val_gaps)
 from .paper import PaperTable, choose_paper_table
+from .per_class import PerClass, per_class_ap, per_class_markdown
 from .stats import DEFAULT_IGNORED_KEYS, Row, build_rows
 from .sweep import Sweep, load_sweep
 from .table import report_table, varied_keys
@@ -82,7 +84,7 @@ def _csv(table, rows: Sequence[Row]) -> str:
 
 
 def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, gaps: Sequence[Comparison] = (),
-          refinements: Sequence[Comparison] = ()) -> str:
+          refinements: Sequence[Comparison] = (), per_class: Sequence[PerClass] = ()) -> str:
     data = {
         "sweep": str(sweep.path), "paper_table": paper.section if paper else None, "table": table.to_json_dict(),
         "rows": [{"label": label, "setting": row.setting, "variant": row.variant,
@@ -96,6 +98,9 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                             "train": g.a, "val": g.b, "gap": g.difference} for g in gaps],
         "refinement": [{"setting": r.label, "metric": r.subject[0], "trainings": r.trainings, "proposer": r.b,
                         "refiner": r.a, "gain": r.difference} for r in refinements],
+        "per_class": [{"setting": c.label, "threshold": c.threshold, "trainings": c.trainings,
+                       "values": {name: {"mean": mean, "std": std} for name, (mean, std) in c.values.items()},
+                       "paper": c.paper} for c in per_class],
         "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
                   "seconds": job.seconds} for job in sweep.jobs],
     }
@@ -140,14 +145,15 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     logs = TrainingLogs()   # each job's CSV read once, for the sections and the curves
     gaps = train_val_gaps(sweep, rows, table.rows, logs)
     refinements = refinement_gains(sweep, rows, table.rows, logs)
-    for section in (gaps_markdown(gaps), refinements_markdown(refinements)):
+    per_class = per_class_ap(rows, table.rows, paper)
+    for section in (gaps_markdown(gaps), refinements_markdown(refinements), per_class_markdown(per_class)):
         if section:
             markdown += "\n" + section
     if problems:
         markdown += "\n**Jobs without results**\n\n" + "\n".join(problems) + "\n"
     files = [atomic_write_text(folder / "report.md", markdown),
              atomic_write_text(folder / "report.csv", _csv(table, rows)),
-             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps, refinements))]
+             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps, refinements, per_class))]
 
     curves: dict[str, dict] = {}
     for label, row in zip(table.rows, rows):
