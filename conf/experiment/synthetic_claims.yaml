@@ -7,8 +7,8 @@
 #   mtc-train -m experiment=synthetic_claims                   9 trainings (3d, 3d3d, 3d2d3d x seeds 0-2)
 #   mtc-train -m experiment=synthetic_claims +experiment/rows/benchmark@_global_=3d,3d3d   the first claim only
 #   mtc-report outputs/train/multiruns/<time>
-# On the 2-core CPU of the development machines, one 1-thread job beside another: ~14 min a training
-# of 3d, ~20 of 3d3d, ~1 h of 3d2d3d (bench_cascade: its step is 2.3x 3d3d's, 4x 3d's).
+# On the 2-core CPU of the development machines, three 1-thread jobs side by side (2026-12-14): 20 min a
+# training of 3d, 42 of 3d3d, 98 of 3d2d3d. Results: docs/results.md.
 defaults:
   - base/synthetic
   - override /painter: deeplab_small
