@@ -203,6 +203,5 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         if _TRAIN_EVALUATION not in self.datasets:
             self._check_files()
             self.datasets[_TRAIN_EVALUATION] = self._dataset("train", train=False)
-        dataset = self.datasets[_TRAIN_EVALUATION]
-        dataset.sampling_seed = self.sampling_seed
+        dataset = self.datasets[_TRAIN_EVALUATION]   # its sampling seed: set at creation and by set_sampling_seed
         return self._loader(dataset, self.eval_batch_size, sampler=EvaluationSampler(len(dataset), self.eval_batch_size))
