@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 from .paper import PaperTable, load_paper_results
+from .stage_logs import percent_mean_std
 from .stats import Row
 
 __all__ = ["PER_CLASS_THRESHOLDS", "PerClass", "per_class_ap", "per_class_markdown"]
@@ -67,9 +68,7 @@ def per_class_ap(rows: Sequence[Row], labels: Sequence[str], paper: PaperTable |
 
 
 def _percent(mean: float, std: float) -> str:
-    if math.isnan(mean):
-        return "-"
-    return f"{100 * mean:.1f}" + ("" if math.isnan(std) else f" ± {100 * std:.1f}")
+    return "-" if math.isnan(mean) else percent_mean_std((mean, std))   # a class one training lacks: "-"
 
 
 def per_class_markdown(entries: Sequence[PerClass]) -> str:

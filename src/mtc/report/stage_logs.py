@@ -31,8 +31,8 @@ from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
 from .sweep import PAINTER_RUN, Job, Sweep
 
-__all__ = ["TrainingLogs", "Comparison", "GAP_HEADS", "train_val_gaps", "gaps_markdown", "REFINEMENT_METRICS", "refinement_gains",
-           "refinements_markdown"]
+__all__ = ["TrainingLogs", "Comparison", "percent_mean_std", "GAP_HEADS", "train_val_gaps", "gaps_markdown",
+           "REFINEMENT_METRICS", "refinement_gains", "refinements_markdown"]
 
 GAP_HEADS = ("dl3", "aux")
 
@@ -132,7 +132,8 @@ def refinement_gains(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
     return found
 
 
-def _percent(value: tuple[float, float]) -> str:
+def percent_mean_std(value: tuple[float, float]) -> str:
+    """A (mean, std) fraction as "12.3 ± 0.4" percent ("12.3" without a std); the report's tables share it."""
     mean, std = value
     return f"{100 * mean:.1f}" + ("" if math.isnan(std) else f" ± {100 * std:.1f}")
 
@@ -144,8 +145,8 @@ def gaps_markdown(gaps: Sequence[Comparison]) -> str:
     lines = ["**2D mIoU, train (last epoch) vs evaluation (Table 2's gap), mean ± std over trainings**", "",
              "| setting | stage | head | trainings | train mIoU | evaluation mIoU | gap |",
              "|:---|:---|:---|---:|---:|---:|---:|"]
-    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {_percent(g.a)} | {_percent(g.b)} | "
-              f"{_percent(g.difference)} |" for g in gaps]
+    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {percent_mean_std(g.a)} | "
+              f"{percent_mean_std(g.b)} | {percent_mean_std(g.difference)} |" for g in gaps]
     return "\n".join(lines) + "\n"
 
 
@@ -155,6 +156,6 @@ def refinements_markdown(refinements: Sequence[Comparison]) -> str:
         return ""
     lines = ["**3D AP before and after refinement, last validation epoch (one pass), mean ± std over trainings**",
              "", "| setting | metric | trainings | Proposer | Refiner | gain |", "|:---|:---|---:|---:|---:|---:|"]
-    lines += [f"| {r.label} | {r.subject[0]} | {r.trainings} | {_percent(r.b)} | {_percent(r.a)} | "
-              f"{_percent(r.difference)} |" for r in refinements]
+    lines += [f"| {r.label} | {r.subject[0]} | {r.trainings} | {percent_mean_std(r.b)} | "
+              f"{percent_mean_std(r.a)} | {percent_mean_std(r.difference)} |" for r in refinements]
     return "\n".join(lines) + "\n"
