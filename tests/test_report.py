@@ -228,7 +228,7 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
     assert [(r["setting"], r["metric"]) for r in refinement] == [("cascade=3d3d", "mAP")]   # 3d2d3d logged none
 
 
-def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path):
+def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path, monkeypatch):
     """Per-class AP@0.25 / AP@0.50: mean ± std over trainings of each training's mean; the paper's
     per-class row of the same cascade (Table 1's breakdown) under it."""
     desk = {0: [0.10, 0.20], 1: [0.30, 0.40]}   # per training: its evaluations' AP@0.25/desk
@@ -238,8 +238,10 @@ def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path):
         write_job(tmp_path, seed, ["cascade=3d3d", f"seed={seed}"], CONFIG_3D3D, runs)
     write_job(tmp_path, 2, ["cascade=3d", "seed=0"], {**CONFIG_3D3D, "cascade": {"name": "3d", "stages": ["proposer"]}},
               [{"mAP": 0.05, "AP@0.25": 0.1, "AP@0.50": 0.05, "AP@0.25/desk": 0.05, "AP@0.25/bed": 0.4}])
-    report = make_report(tmp_path)
+    monkeypatch.chdir(tmp_path)   # `mtc-report .`: the title names the folder, not ""
+    report = make_report(".")
     markdown = (report.folder / "report.md").read_text()
+    assert markdown.startswith(f"**sweep {tmp_path.name}: ")
     means = np.array([np.mean(v) for v in desk.values()])
     assert "**Per-class AP@0.25, mean ± std over trainings**" in markdown
     assert "| setting | trainings | desk | bed |" in markdown   # the evaluation's class order

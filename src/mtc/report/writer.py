@@ -124,7 +124,7 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     experiments = {job.overrides.get("experiment") for job in sweep.jobs} - {None}
     paper = choose_paper_table([(row.config, row.variant) for row in rows], varied_keys(rows),
                                experiment=" ".join(sorted(experiments)) or None)
-    table = report_table(rows, paper, title=f"sweep {sweep.path.name}")
+    table = report_table(rows, paper, title=f"sweep {sweep.path.resolve().name}")
     table.print(console)   # None: a console wide enough for the table
     for line in problems:
         (console or Console()).print(line.replace("**", ""), markup=False)
