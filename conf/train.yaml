@@ -45,7 +45,10 @@ eval:
 # predicted boxes with their wireframes (evaluation/figures/).
 viz:
   num_scenes: 4
-  score_threshold: 0.5   # detections drawn: score >= this
+  # Detections drawn: score >= this. null: each 3D stage's own threshold, its best-F1 operating point
+  # on the validation split (figures/operating_points.json): the Refiner's scores (x its IoU
+  # estimate) run lower than the Proposer's, and one fixed number would draw one of them empty.
+  score_threshold: null
 # A painted cascade (2d3d2d3d, 2d3d_x3) trains its Painter first, as a run of its own in <run>/painter/
 # (mtc.engine.pointpainting): keys given here replace the cascade's for that run, e.g.
 #   painter_run: {trainer: {max_epochs: 10}, recipe: {scheduler: {milestones: [7, 9]}}}

@@ -107,6 +107,17 @@ def test_boxes_above_the_threshold_change_the_pixels_where_they_project():
         assert gt_changed[int(round(v)) - 1:int(round(v)) + 2, int(round(u)) - 1:int(round(u)) + 2].any()
 
 
+def test_each_stage_is_drawn_from_its_own_threshold():
+    background = np.array([120, 120, 120], dtype=np.uint8)
+    predictions = [detection("proposer", 0.3), detection("refiner", 0.3)]
+    panels = scene_panels(scene_batch(), 0, predictions, score_threshold={"proposer": 0.5, "refiner": 0.25})
+    (proposer_title, proposer), (refiner_title, refiner) = panels[:2]
+    assert proposer_title == "1st 3D pred. (proposer, 0 boxes >= 0.5)" and (proposer == background).all()
+    assert refiner_title == "2nd 3D pred. (refiner, 1 boxes >= 0.25)" and (refiner != background).any(-1).sum() > 50
+    with pytest.raises(ValueError, match="no score threshold for the 3D stage 'refiner'"):
+        scene_panels(scene_batch(), 0, predictions, score_threshold={"proposer": 0.5})
+
+
 def test_a_prediction_of_the_wrong_size_is_refused():
     with pytest.raises(ValueError, match="smaller than the scene's image"):
         scene_panels(scene_batch(), 0, [segmentation("painter", 1, width=W - 1)])
@@ -213,6 +224,25 @@ def test_write_cascade_figures_draws_every_stage_of_the_cascade(tiny_cascade):
     assert len(cloud.points) >= cfg.data.num_points
     with pytest.raises(ValueError, match="score_threshold"):
         write_cascade_figures(model, datamodule, tmp_path / "x", 1, "cpu", score_threshold=1.5)
+    assert not (tmp_path / "figures" / "operating_points.json").exists()  # a fixed threshold needs none
+
+
+def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
+    import json
+
+    from mtc.engine.figures import stage_operating_points, write_cascade_figures
+
+    tmp_path, _, model, datamodule, _, _ = tiny_cascade
+    folder = tmp_path / "figures_best_f1"
+    written = write_cascade_figures(model, datamodule, folder, num_scenes=1, device="cpu")
+    assert [p.suffix for p in written] == [".png", ".ply"]
+    stored = json.loads((folder / "operating_points.json").read_text())
+    assert list(stored) == ["proposer", "refiner"]
+    points = stage_operating_points(model, datamodule, "cpu")
+    for name, point in points.items():  # an untrained cascade may have no true positive: then no score
+        assert stored[name] == (point.to_dict() if point else {"score": None, "iou_threshold": 0.25})
+        if point:
+            assert 0.0 <= point.score <= 1.0 and 0.0 < point.f1 <= 1.0
 
 
 def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys):
@@ -227,6 +257,8 @@ def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, caps
     capsys.readouterr()
     assert main(common + ["viz.num_scenes=-1"]) == 2
     assert "viz.num_scenes must be an integer >= 0" in capsys.readouterr().err
+    assert main(common + ["viz.num_scenes=1", "viz.score_threshold=null", f"eval.output_dir={out}_best_f1"]) == 0
+    assert (tmp_path / "eval_best_f1" / "figures" / "operating_points.json").is_file()
     assert main(common + ["viz.score_threshold=high"]) == 2
     assert "viz.score_threshold must be a number in [0, 1]" in capsys.readouterr().err
     with pytest.raises(SystemExit, match="viz.num_scenes, viz.score_threshold"):

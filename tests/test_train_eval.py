@@ -223,6 +223,10 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     figures = tmp_path / "run" / "evaluation" / "figures"  # the paper's Fig. 4: viz.num_scenes=4, 2 scenes here
     assert len(list(figures.glob("*_cascade.png"))) == 2
     assert len(list(figures.glob("*.ply"))) == 2
+    # Each 3D stage drawn from its best-F1 score (viz.score_threshold: null); the Painter alone draws no box.
+    detectors = {"2d": [], "3d2d": ["proposer"]}.get(cascade, ["proposer", "refiner"])
+    operating_points = figures / "operating_points.json"
+    assert (list(json.loads(operating_points.read_text())) if operating_points.exists() else []) == detectors
     out = tmp_path / "eval"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
                  "eval.device=cpu"]) == 0

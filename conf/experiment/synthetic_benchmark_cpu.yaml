@@ -35,4 +35,3 @@ eval:
   pictures: 2
 viz:
   num_scenes: 2
-  score_threshold: 0.1   # a short training's scores stay low (recipe/laptop.yaml)

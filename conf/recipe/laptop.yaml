@@ -16,7 +16,3 @@ recipe:
 trainer:
   max_epochs: 12
   check_val_every_n_epoch: 4
-# A short training's scores stay low (the best box of a scene often scores 0.1-0.3 where a converged
-# model's score 0.9): the figures draw boxes from 0.1, not 0.5, so that they show what it found.
-viz:
-  score_threshold: 0.1

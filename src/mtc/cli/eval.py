@@ -19,7 +19,9 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
     viz.num_scenes=N           validation scenes drawn (default: the run's, 4; 0: none), each as <scene>_cascade.png
                                (every stage's prediction in cascade order | GT 2D | GT 3D) and
                                <scene>.ply (points coloured by the final boxes, edges sampled as points)
-    viz.score_threshold=S      detections drawn: score >= S (default: the run's, 0.5 unless its recipe says)
+    viz.score_threshold=S      detections drawn: score >= S; null: each 3D stage's best-F1 score on the
+                               validation split (figures/operating_points.json). Default: the run's
+                               (null unless its configuration says)
 """
 
 from __future__ import annotations
@@ -73,6 +75,16 @@ def _number(settings: dict, key: str, kind: type, default, low: float, high: flo
     return value
 
 
+def _score_threshold(settings: dict, stored: float | None) -> float | None:
+    """``viz.score_threshold``: a number in [0, 1], or null (each stage's best F1); the run's without one."""
+    text = settings.get("viz.score_threshold")
+    if text is None:
+        return stored
+    if text.lower() in ("null", "none"):
+        return None
+    return _number(settings, "viz.score_threshold", float, None, 0.0, 1.0)
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
     from omegaconf import OmegaConf
@@ -84,8 +96,6 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.figures import cascade_painter, write_cascade_figures
     from ..engine.logging import quiet_library_notices
     from ..engine.report import report_model_evaluation
-    from ..viz.cascade_figure import DEFAULT_SCORE_THRESHOLD
-
     quiet_library_notices()
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
@@ -107,8 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     stored_viz = cfg.get("viz") or {}  # the run's own figure settings are the defaults
     try:
         num_figures = _number(settings, "viz.num_scenes", int, stored_viz.get("num_scenes", 4), 0)
-        score_threshold = _number(settings, "viz.score_threshold", float,
-                                  stored_viz.get("score_threshold", DEFAULT_SCORE_THRESHOLD), 0.0, 1.0)
+        score_threshold = _score_threshold(settings, stored_viz.get("score_threshold"))
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2

@@ -9,6 +9,11 @@ Per scene, in ``folder``:
   other panels then show the last pass).
 * ``<scene>.ply`` -- the scene's points coloured by the final detections, with their wireframes
   (:mod:`mtc.viz.ply`).
+* ``operating_points.json`` -- with ``score_threshold=None`` (the default, ``viz.score_threshold:
+  null``), the threshold each 3D stage's boxes are drawn from: its best-F1 operating point over the
+  validation split at IoU > 0.25 (:mod:`mtc.evaluation.operating_point`), so that a stage whose
+  scores are calibrated lower (the Refiner's IoU estimate) is not drawn empty. A stage without any
+  true positive falls back to :data:`DEFAULT_SCORE_THRESHOLD` (``"score": null`` in the file).
 
 A painted cascade (``cascade.painter: true``, ``2d3d2d3d``) reads its first 2D prediction from points
 painted by a Painter that is not one of its stages; give that Painter (:func:`cascade_painter` loads it
@@ -19,6 +24,7 @@ bit for bit the probabilities on the points.)
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -27,10 +33,12 @@ import torch
 from omegaconf import DictConfig
 
 from ..data import batch as keys
-from ..models.detector import DetectionStage
+from ..evaluation import atomic_write_text
+from ..evaluation.operating_point import OperatingPoint, best_f1_operating_point
+from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, SegmentationPrediction,
-                                  confident_detections, scene_figure)
+                                  confident_detections, scene_figure, threshold_of)
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
 from ..viz.segmentation import argmax_labels
@@ -38,7 +46,10 @@ from .evaluate import validation_outputs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["cascade_painter", "stage_predictions", "write_cascade_figures"]
+__all__ = ["OPERATING_POINT_IOU", "cascade_painter", "stage_operating_points", "stage_predictions",
+           "write_cascade_figures"]
+
+OPERATING_POINT_IOU = 0.25  # SUN RGB-D's headline AP threshold
 
 
 def cascade_painter(cfg: DictConfig | dict):
@@ -67,13 +78,36 @@ def _scene_labels(probabilities: torch.Tensor, image_size: torch.Tensor) -> list
     return labels
 
 
+def _stage_detections(model, outputs: dict) -> dict[str, list]:
+    """Per 3D stage (cascade order), its detections of every scene of an output batch; the last 3D
+    stage's are the cascade's own (:meth:`CascadeModule.detections`: with recursion, of every pass)."""
+    detectors = [name for name, stage in model.stages.items() if isinstance(stage, DetectionStage)]
+    return {name: (model.detections(outputs) if name == detectors[-1] else model.stages[name].detections(outputs))
+            for name in detectors}
+
+
+@torch.no_grad()
+def stage_operating_points(model, datamodule, device: torch.device | str, seed: int = 0,
+                           iou_threshold: float = OPERATING_POINT_IOU) -> dict[str, OperatingPoint | None]:
+    """Per 3D stage, the best-F1 operating point of its detections over the validation split (point
+    sampling seeded by ``seed``); None for a stage without any true positive."""
+    predictions: dict[str, list] = {}
+    ground_truth: list = []
+    for outputs in validation_outputs(model, datamodule, torch.device(device), seed):
+        for name, detections in _stage_detections(model, outputs).items():
+            predictions.setdefault(name, []).extend(detections)
+        ground_truth += ground_truth_per_scene(outputs)
+    return {name: best_f1_operating_point(detections, ground_truth, list(model.class_names), iou_threshold)
+            for name, detections in predictions.items()}
+
+
 def stage_predictions(model, outputs: dict, painter=None) -> list[list]:
     """Per scene of an output batch, the predictions of the figure's panels in cascade order
     (:class:`SegmentationPrediction` / :class:`DetectionPrediction`); ``painter``'s comes first."""
     per_scene: list[list] = [[] for _ in outputs[keys.SCENE_ID]]
     image_size = outputs[keys.IMAGE_SIZE].cpu()
     ordered = ([(painter.NAME, painter)] if painter is not None else []) + list(model.stages.items())
-    detectors = [name for name, stage in model.stages.items() if isinstance(stage, DetectionStage)]
+    detections = _stage_detections(model, outputs)
     for name, stage in ordered:
         if isinstance(stage, SegmentationStage):
             # The Painter is not a stage of the cascade: its logits are not in the outputs yet.
@@ -82,9 +116,7 @@ def stage_predictions(model, outputs: dict, painter=None) -> list[list]:
             for scene, scene_labels in zip(per_scene, labels):
                 scene.append(SegmentationPrediction(name, scene_labels, stage.output_head))
         elif isinstance(stage, DetectionStage):
-            # The last 3D stage's boxes are the cascade's detections (with recursion: of every pass).
-            detections = model.detections(outputs) if name == detectors[-1] else stage.detections(outputs)
-            for scene, scene_detections in zip(per_scene, detections):
+            for scene, scene_detections in zip(per_scene, detections[name]):
                 scene.append(DetectionPrediction.from_detections(name, scene_detections))
     return per_scene
 
@@ -96,21 +128,44 @@ def _file_stem(scene_id) -> str:
     return stem
 
 
+def _resolved_thresholds(model, datamodule, folder: Path, device: torch.device, seed: int,
+                         score_threshold: float | None) -> float | dict[str, float]:
+    """``score_threshold`` when given, else each 3D stage's best-F1 score (written to
+    ``operating_points.json``)."""
+    if score_threshold is not None:
+        return float(score_threshold)
+    if not any(isinstance(stage, DetectionStage) for stage in model.stages.values()):
+        return DEFAULT_SCORE_THRESHOLD  # nothing drawn from it: no pass, no file
+    points = stage_operating_points(model, datamodule, device, seed)
+    for name, point in points.items():
+        if point is None:
+            log.warning("figures: %s has no true positive at IoU > %g on the validation split; its boxes are drawn "
+                        "from score %g", name, OPERATING_POINT_IOU, DEFAULT_SCORE_THRESHOLD)
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "operating_points.json", json.dumps(
+        {name: (point.to_dict() if point else {"score": None, "iou_threshold": OPERATING_POINT_IOU})
+         for name, point in points.items()}, indent=2) + "\n")
+    return {name: (point.score if point else DEFAULT_SCORE_THRESHOLD) for name, point in points.items()}
+
+
 @torch.no_grad()
 def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: torch.device | str, seed: int = 0,
-                          score_threshold: float = DEFAULT_SCORE_THRESHOLD, painter=None,
+                          score_threshold: float | None = None, painter=None,
                           edge_step: float = DEFAULT_EDGE_STEP) -> list[Path]:
     """Write ``<folder>/<scene>_cascade.png`` and ``<folder>/<scene>.ply`` (atomically) for the first
     ``num_scenes`` validation scenes, point sampling seeded by ``seed``; returns the paths, PNG then PLY
-    per scene. Boxes below ``score_threshold`` are neither drawn nor coloured into the points."""
+    per scene. Boxes below the threshold are neither drawn nor coloured into the points: ``score_threshold``
+    for every 3D stage, or with None each stage's best-F1 score (one more pass over the validation split;
+    ``<folder>/operating_points.json``)."""
     if num_scenes < 0:
         raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")
-    if not 0.0 <= score_threshold <= 1.0:
-        raise ValueError(f"score_threshold must lie in [0, 1], got {score_threshold}")
     folder, device = Path(folder), torch.device(device)
+    if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:  # before any work
+        raise ValueError(f"score_threshold must lie in [0, 1] (or None: each stage's best F1), got {score_threshold}")
     written: list[Path] = []
     if num_scenes == 0:
         return written
+    thresholds = _resolved_thresholds(model, datamodule, folder, device, seed, score_threshold)
     if painter is not None:
         painter.eval().to(device)
     done = 0
@@ -118,9 +173,9 @@ def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: to
         predictions = stage_predictions(model, outputs, painter)
         for index, scene in enumerate(predictions[:num_scenes - done]):
             stem = _file_stem(outputs[keys.SCENE_ID][index])
-            written.append(save_png(folder / f"{stem}_cascade.png", scene_figure(outputs, index, scene, score_threshold)))
+            written.append(save_png(folder / f"{stem}_cascade.png", scene_figure(outputs, index, scene, thresholds)))
             final = next((p for p in reversed(scene) if isinstance(p, DetectionPrediction)), None)
-            boxes, labels, scores = (confident_detections(final, score_threshold) if final is not None
+            boxes, labels, scores = (confident_detections(final, threshold_of(final, thresholds)) if final is not None
                                      else (np.zeros((0, 7)), np.zeros(0, dtype=np.int64), None))
             points = outputs[keys.POINTS][index, :, :3].cpu().numpy()
             written.append(write_scene_ply(folder / f"{stem}.ply", points, boxes, labels, scores, edge_step))

@@ -112,7 +112,8 @@ class EvalSchema:
 @dataclasses.dataclass
 class VizSchema:
     num_scenes: int = 4
-    score_threshold: float = 0.5
+    # Boxes drawn: score >= this; null: each 3D stage's best-F1 score on the validation split.
+    score_threshold: Optional[float] = None
 
 
 @dataclasses.dataclass

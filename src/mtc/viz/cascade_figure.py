@@ -11,9 +11,11 @@ and for any other cascade the prediction panels follow its stages (``3d3d``: 1st
 * A **3D panel** is the scene's RGB with a stage's detections (boxes ``[x, y, z, dx, dy, dz, yaw]`` in
   upright depth coordinates) projected as wireframes through the batch's ``calib_Rtilt`` / ``calib_K``
   (:func:`mtc.viz.draw.draw_boxes_3d`, heading face crossed, score written at the top corner), in the
-  colour of the predicted class. Only boxes scoring at least ``score_threshold`` are drawn; the default
-  0.5 also draws every box once: a detection's score is objectness x P(class) with VoteNet's
-  per-class proposals, so at most one class of a box can score above 0.5.
+  colour of the predicted class. Only boxes scoring at least the panel's threshold are drawn:
+  ``score_threshold`` is one number for every 3D stage or ``{stage: threshold}`` (what
+  :mod:`mtc.engine.figures` passes by default: each stage's best-F1 score). A threshold of 0.5 or more
+  draws every Proposer box once: its score is objectness x P(class) with VoteNet's per-class
+  proposals, so at most one class of a box can score above 0.5.
 * **GT 2D** is the generated segmentation ground truth (ignore pixels white, as the paper's
   supplement shows them); **GT 3D** the GT boxes on the RGB.
 
@@ -36,7 +38,7 @@ from .draw import colorize_segmentation, draw_boxes_3d, draw_legend, hstack_pane
 from .segmentation import HEAD_TITLES, check_label_map, denormalize_rgb, labels_present
 
 __all__ = ["DEFAULT_SCORE_THRESHOLD", "SegmentationPrediction", "DetectionPrediction", "ordinal",
-           "prediction_titles", "confident_detections", "scene_panels", "scene_figure"]
+           "prediction_titles", "confident_detections", "threshold_of", "scene_panels", "scene_figure"]
 
 DEFAULT_SCORE_THRESHOLD = 0.5
 LEGEND_WIDTH = 150
@@ -71,6 +73,7 @@ class DetectionPrediction:
 
 
 Prediction = SegmentationPrediction | DetectionPrediction
+ScoreThreshold = float | Mapping[str, float]  # one for every 3D stage, or per stage name
 
 
 def ordinal(n: int) -> str:
@@ -81,13 +84,23 @@ def ordinal(n: int) -> str:
     return f"{n}{suffix}"
 
 
+def threshold_of(prediction: DetectionPrediction, score_threshold: ScoreThreshold) -> float:
+    """The threshold of ``prediction``'s stage: ``score_threshold`` itself, or its entry for the stage."""
+    if not isinstance(score_threshold, Mapping):
+        return float(score_threshold)
+    if prediction.stage not in score_threshold:
+        raise ValueError(f"no score threshold for the 3D stage {prediction.stage!r}; thresholds are given for "
+                         f"{sorted(score_threshold)}")
+    return float(score_threshold[prediction.stage])
+
+
 def confident_detections(prediction: DetectionPrediction, score_threshold: float):
     """(boxes, labels, scores) of the detections scoring at least ``score_threshold``."""
     keep = prediction.scores >= score_threshold
     return prediction.boxes[keep], prediction.labels[keep], prediction.scores[keep]
 
 
-def prediction_titles(predictions: Sequence[Prediction], score_threshold: float) -> list[str]:
+def prediction_titles(predictions: Sequence[Prediction], score_threshold: ScoreThreshold) -> list[str]:
     """The paper's panel names, counted per modality, with the stage (and head, or box count) in brackets:
     ``1st 2D pred. (painter, DL3+Aux)``, ``1st 3D pred. (proposer, 3 boxes >= 0.5)``."""
     counts = {"2D": 0, "3D": 0}
@@ -99,8 +112,9 @@ def prediction_titles(predictions: Sequence[Prediction], score_threshold: float)
             titles.append(f"{ordinal(counts['2D'])} 2D pred. ({prediction.stage}{head})")
         elif isinstance(prediction, DetectionPrediction):
             counts["3D"] += 1
-            shown = int((prediction.scores >= score_threshold).sum())
-            titles.append(f"{ordinal(counts['3D'])} 3D pred. ({prediction.stage}, {shown} boxes >= {score_threshold:g})")
+            threshold = threshold_of(prediction, score_threshold)
+            shown = int((prediction.scores >= threshold).sum())
+            titles.append(f"{ordinal(counts['3D'])} 3D pred. ({prediction.stage}, {shown} boxes >= {threshold:.2g})")
         else:
             raise TypeError(f"a prediction must be a SegmentationPrediction or DetectionPrediction, got "
                             f"{type(prediction).__name__}")
@@ -112,7 +126,7 @@ def _numpy(value) -> np.ndarray:
 
 
 def scene_panels(batch: Mapping, index: int, predictions: Sequence[Prediction],
-                 score_threshold: float = DEFAULT_SCORE_THRESHOLD) -> list[tuple[str, np.ndarray]]:
+                 score_threshold: ScoreThreshold = DEFAULT_SCORE_THRESHOLD) -> list[tuple[str, np.ndarray]]:
     """``(title, panel)`` of scene ``index`` of a data batch: one per prediction in order, then GT 2D,
     GT 3D and the legend of the labels shown; all cropped to the scene's ``image_size``."""
     for key in (keys.IMAGE, keys.IMAGE_SIZE, keys.SEG_GT, keys.GT_BOXES, keys.GT_LABELS, keys.GT_VALID,
@@ -138,7 +152,7 @@ def scene_panels(batch: Mapping, index: int, predictions: Sequence[Prediction],
             present |= labels_present(labels)
             panels.append((title, colorize_segmentation(labels)))
         else:
-            boxes, labels, scores = confident_detections(prediction, score_threshold)
+            boxes, labels, scores = confident_detections(prediction, threshold_of(prediction, score_threshold))
             present |= {int(label) + 1 for label in labels}
             panels.append((title, draw_boxes_3d(rgb, boxes, labels, Rtilt, K, scores=scores)))
     panels.append(("GT 2D (white: ignore)", colorize_segmentation(gt_seg)))
@@ -148,7 +162,7 @@ def scene_panels(batch: Mapping, index: int, predictions: Sequence[Prediction],
 
 
 def scene_figure(batch: Mapping, index: int, predictions: Sequence[Prediction],
-                 score_threshold: float = DEFAULT_SCORE_THRESHOLD) -> np.ndarray:
+                 score_threshold: ScoreThreshold = DEFAULT_SCORE_THRESHOLD) -> np.ndarray:
     """The figure of scene ``index``: :func:`scene_panels` side by side under their titles (RGB uint8)."""
     panels = scene_panels(batch, index, predictions, score_threshold)
     return hstack_panels([panel for _, panel in panels], [title for title, _ in panels])
