@@ -243,6 +243,19 @@ def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
         assert stored[name] == (point.to_dict() if point else {"score": None, "iou_threshold": 0.25})
         if point:
             assert 0.0 <= point.score <= 1.0 and 0.0 < point.f1 <= 1.0
+    # The evaluation's first pass finds the same points (what training and mtc-eval hand the figures),
+    # without changing what it measures.
+    from mtc.engine.evaluate import evaluate_model
+
+    result = evaluate_model(model, datamodule, seeds=[0], device=torch.device("cpu"))
+    assert result.operating_points == points
+    from mtc.engine.evaluate import evaluate_once
+
+    assert evaluate_once(model, datamodule, 0, torch.device("cpu")) == pytest.approx(result.runs[0], nan_ok=True, rel=0, abs=0)
+    given = {"proposer": points["proposer"], "refiner": None}
+    write_cascade_figures(model, datamodule, folder, num_scenes=1, device="cpu", operating_points=given)
+    assert json.loads((folder / "operating_points.json").read_text())["refiner"] == {"score": None,
+                                                                                     "iou_threshold": 0.25}
 
 
 def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys):

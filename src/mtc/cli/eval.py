@@ -136,8 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     report_model_evaluation(model, result, output_dir, title=title)
     write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)
     if num_figures:
+        # The figures draw validation scenes: another split's operating points are not theirs.
         write_cascade_figures(model, datamodule, output_dir / "figures", num_figures, device=device,
-                              score_threshold=score_threshold, painter=cascade_painter(cfg))
+                              score_threshold=score_threshold, painter=cascade_painter(cfg),
+                              operating_points=result.operating_points if split == "val" else None)
     print(f"report written to {output_dir}")
     return 0
 

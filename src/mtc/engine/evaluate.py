@@ -5,8 +5,9 @@ One pass gives a flat ``{metric: value}``: the 3D detection figures of the casca
 (``mAP``, ``AP@0.25``, ``AP/<class>@0.25``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
 has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
 (heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
-:func:`evaluate_model` also keeps the precision-recall curves of its first pass
-(:class:`EvaluatedResult`), which the report writes to ``pr_curves.npz`` / ``pr_curves.png``.
+:func:`evaluate_model` also keeps two things of its first pass (:class:`EvaluatedResult`): the
+precision-recall curves, which the report writes to ``pr_curves.npz`` / ``pr_curves.png``, and each 3D
+stage's best-F1 operating point, which the figures draw its boxes from (:mod:`mtc.engine.figures`).
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import torch
 
 from ..evaluation import RepeatedResult, evaluate_detections
 from ..evaluation.detection import PRCurve
-from ..models.detector import ground_truth_per_scene
+from ..evaluation.operating_point import OperatingPoint, best_f1_operating_point
+from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
 
@@ -30,14 +32,29 @@ def segmentation_stages(model) -> dict[str, SegmentationStage]:
     return {name: stage for name, stage in model.stages.items() if isinstance(stage, SegmentationStage)}
 
 
+OPERATING_POINT_IOU = 0.25  # SUN RGB-D's headline AP threshold
+
+
 @dataclass(frozen=True)
 class EvaluatedResult(RepeatedResult):
-    """A :class:`RepeatedResult` plus the precision-recall curves of the pass with ``curve_seed``
-    (``{(threshold key, class): PRCurve}``, None for a cascade without 3D output)."""
+    """A :class:`RepeatedResult` plus, of the pass with ``curve_seed``, the precision-recall curves
+    (``{(threshold key, class): PRCurve}``) and every 3D stage's best-F1 operating point at IoU 0.25
+    (``{stage: OperatingPoint or None}``, None: no true positive); both None for a cascade without
+    3D output. ``split`` is the split evaluated."""
 
     curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
     class_names: tuple[str, ...] = ()
     curve_seed: int | None = None
+    operating_points: Mapping[str, OperatingPoint | None] | None = field(default=None, compare=False, repr=False)
+    split: str = "val"
+
+
+def stage_detections(model, outputs: dict) -> dict[str, list]:
+    """Per 3D stage (cascade order), its detections of every scene of an output batch; the last 3D
+    stage's are the cascade's own (:meth:`CascadeModule.detections`: with recursion, of every pass)."""
+    detectors = [name for name, stage in model.stages.items() if isinstance(stage, DetectionStage)]
+    return {name: (model.detections(outputs) if name == detectors[-1] else model.stages[name].detections(outputs))
+            for name in detectors}
 
 
 def evaluation_loader(datamodule, split: str = "val"):
@@ -54,9 +71,11 @@ def evaluation_loader(datamodule, split: str = "val"):
 
 @torch.no_grad()
 def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str = "val",
-                  iou_thresholds: Sequence[float] | None = None, curves: list | None = None) -> dict[str, float]:
+                  iou_thresholds: Sequence[float] | None = None, curves: list | None = None,
+                  operating_points: list | None = None) -> dict[str, float]:
     """Every metric of one pass over ``split`` with point-sampling ``seed``, as a flat dict. With a
-    ``curves`` list, the pass's precision-recall curves are appended to it (3D cascades)."""
+    ``curves`` list, the pass's precision-recall curves are appended to it; with an ``operating_points``
+    list, each 3D stage's best-F1 operating point (``{stage: OperatingPoint or None}``; 3D cascades)."""
     model.eval()
     datamodule.set_sampling_seed(seed)
     loader = evaluation_loader(datamodule, split)
@@ -64,15 +83,25 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     for stage in segmenters.values():  # each 2D stage measures its heads with its own validation metrics
         stage.reset_metrics("val")
     predictions, ground_truth = [], []
+    every_stage: dict[str, list] = {}   # with operating_points: each 3D stage's detections
     for batch in loader:
         outputs = model(move_batch(batch, device))
         if model.makes_detections:
-            predictions += model.detections(outputs)
+            if operating_points is None:
+                predictions += model.detections(outputs)
+            else:
+                for name, detections in stage_detections(model, outputs).items():
+                    every_stage.setdefault(name, []).extend(detections)
             ground_truth += ground_truth_per_scene(outputs)
         for stage in segmenters.values():
             stage.update_metrics(outputs, "val")
     flat: dict[str, float] = {}
     if model.makes_detections:
+        if operating_points is not None:
+            predictions = list(every_stage.values())[-1] if every_stage else []
+            operating_points.append({name: best_f1_operating_point(detections, ground_truth, list(model.class_names),
+                                                                   OPERATING_POINT_IOU)
+                                     for name, detections in every_stage.items()})
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
         result = evaluate_detections(predictions, ground_truth, list(model.class_names),
                                      return_curves=curves is not None, **kwargs)
@@ -97,20 +126,26 @@ def depends_on_point_sampling(model) -> bool:
 def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device, split: str = "val",
                    iou_thresholds: Sequence[float] | None = None) -> EvaluatedResult:
     """The paper's protocol: one evaluation per point-sampling seed, then mean ± std of every metric;
-    the precision-recall curves are those of the first seed's pass. A cascade that never reads the
-    points (the Painter alone) is evaluated once, with the first seed."""
+    the precision-recall curves and operating points are those of the first seed's pass. A cascade
+    that never reads the points (the Painter alone) is evaluated once, with the first seed."""
     from ..evaluation import evaluate_repeated
 
     datamodule.setup("validate")
     model = model.to(device)
     seeds = tuple(seeds) if depends_on_point_sampling(model) else tuple(seeds)[:1]
     curves: list = []
-    result = evaluate_repeated(
-        lambda seed: evaluate_once(model, datamodule, seed, device, split, iou_thresholds,
-                                   curves=curves if seeds and seed == seeds[0] else None), seeds=seeds)
+    points: list = []
+
+    def evaluate(seed: int) -> dict[str, float]:
+        first = bool(seeds) and seed == seeds[0]
+        return evaluate_once(model, datamodule, seed, device, split, iou_thresholds, curves=curves if first else None,
+                             operating_points=points if first else None)
+
+    result = evaluate_repeated(evaluate, seeds=seeds)
     return EvaluatedResult(seeds=result.seeds, runs=result.runs, mean=result.mean, std=result.std, ddof=result.ddof,
                            curves=curves[0] if curves else None, class_names=tuple(model.class_names),
-                           curve_seed=seeds[0] if curves else None)
+                           curve_seed=seeds[0] if curves else None, operating_points=points[0] if points else None,
+                           split=split)
 
 
 def headline(model, result) -> tuple[str, float] | None:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -42,14 +43,11 @@ from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, 
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
 from ..viz.segmentation import argmax_labels
-from .evaluate import validation_outputs
+from .evaluate import OPERATING_POINT_IOU, stage_detections, validation_outputs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["OPERATING_POINT_IOU", "cascade_painter", "stage_operating_points", "stage_predictions",
-           "write_cascade_figures"]
-
-OPERATING_POINT_IOU = 0.25  # SUN RGB-D's headline AP threshold
+__all__ = ["cascade_painter", "stage_operating_points", "stage_predictions", "write_cascade_figures"]
 
 
 def cascade_painter(cfg: DictConfig | dict):
@@ -78,14 +76,6 @@ def _scene_labels(probabilities: torch.Tensor, image_size: torch.Tensor) -> list
     return labels
 
 
-def _stage_detections(model, outputs: dict) -> dict[str, list]:
-    """Per 3D stage (cascade order), its detections of every scene of an output batch; the last 3D
-    stage's are the cascade's own (:meth:`CascadeModule.detections`: with recursion, of every pass)."""
-    detectors = [name for name, stage in model.stages.items() if isinstance(stage, DetectionStage)]
-    return {name: (model.detections(outputs) if name == detectors[-1] else model.stages[name].detections(outputs))
-            for name in detectors}
-
-
 @torch.no_grad()
 def stage_operating_points(model, datamodule, device: torch.device | str, seed: int = 0,
                            iou_threshold: float = OPERATING_POINT_IOU) -> dict[str, OperatingPoint | None]:
@@ -94,7 +84,7 @@ def stage_operating_points(model, datamodule, device: torch.device | str, seed: 
     predictions: dict[str, list] = {}
     ground_truth: list = []
     for outputs in validation_outputs(model, datamodule, torch.device(device), seed):
-        for name, detections in _stage_detections(model, outputs).items():
+        for name, detections in stage_detections(model, outputs).items():
             predictions.setdefault(name, []).extend(detections)
         ground_truth += ground_truth_per_scene(outputs)
     return {name: best_f1_operating_point(detections, ground_truth, list(model.class_names), iou_threshold)
@@ -107,7 +97,7 @@ def stage_predictions(model, outputs: dict, painter=None) -> list[list]:
     per_scene: list[list] = [[] for _ in outputs[keys.SCENE_ID]]
     image_size = outputs[keys.IMAGE_SIZE].cpu()
     ordered = ([(painter.NAME, painter)] if painter is not None else []) + list(model.stages.items())
-    detections = _stage_detections(model, outputs)
+    detections = stage_detections(model, outputs)
     for name, stage in ordered:
         if isinstance(stage, SegmentationStage):
             # The Painter is not a stage of the cascade: its logits are not in the outputs yet.
@@ -129,14 +119,16 @@ def _file_stem(scene_id) -> str:
 
 
 def _resolved_thresholds(model, datamodule, folder: Path, device: torch.device, seed: int,
-                         score_threshold: float | None) -> float | dict[str, float]:
+                         score_threshold: float | None,
+                         operating_points: Mapping[str, OperatingPoint | None] | None) -> float | dict[str, float]:
     """``score_threshold`` when given, else each 3D stage's best-F1 score (written to
-    ``operating_points.json``)."""
+    ``operating_points.json``): from ``operating_points`` when given, else from a pass of its own."""
     if score_threshold is not None:
         return float(score_threshold)
     if not any(isinstance(stage, DetectionStage) for stage in model.stages.values()):
         return DEFAULT_SCORE_THRESHOLD  # nothing drawn from it: no pass, no file
-    points = stage_operating_points(model, datamodule, device, seed)
+    points = dict(operating_points) if operating_points is not None else stage_operating_points(
+        model, datamodule, device, seed)
     for name, point in points.items():
         if point is None:
             log.warning("figures: %s has no true positive at IoU > %g on the validation split; its boxes are drawn "
@@ -151,12 +143,14 @@ def _resolved_thresholds(model, datamodule, folder: Path, device: torch.device, 
 @torch.no_grad()
 def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: torch.device | str, seed: int = 0,
                           score_threshold: float | None = None, painter=None,
-                          edge_step: float = DEFAULT_EDGE_STEP) -> list[Path]:
+                          edge_step: float = DEFAULT_EDGE_STEP,
+                          operating_points: Mapping[str, OperatingPoint | None] | None = None) -> list[Path]:
     """Write ``<folder>/<scene>_cascade.png`` and ``<folder>/<scene>.ply`` (atomically) for the first
     ``num_scenes`` validation scenes, point sampling seeded by ``seed``; returns the paths, PNG then PLY
     per scene. Boxes below the threshold are neither drawn nor coloured into the points: ``score_threshold``
-    for every 3D stage, or with None each stage's best-F1 score (one more pass over the validation split;
-    ``<folder>/operating_points.json``)."""
+    for every 3D stage, or with None each stage's best-F1 score on the validation split
+    (``<folder>/operating_points.json``): ``operating_points`` (those of an evaluation of the split,
+    :attr:`EvaluatedResult.operating_points`), or without them from one more pass over it."""
     if num_scenes < 0:
         raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")
     folder, device = Path(folder), torch.device(device)
@@ -165,7 +159,7 @@ def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: to
     written: list[Path] = []
     if num_scenes == 0:
         return written
-    thresholds = _resolved_thresholds(model, datamodule, folder, device, seed, score_threshold)
+    thresholds = _resolved_thresholds(model, datamodule, folder, device, seed, score_threshold, operating_points)
     if painter is not None:
         painter.eval().to(device)
     done = 0

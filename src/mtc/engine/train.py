@@ -92,7 +92,8 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
     pictures = write_pictures(model, datamodule, output_dir / "evaluation" / "pictures", cfg.eval.get("pictures", 0),
                               device=device)
     drawn = write_cascade_figures(model, datamodule, output_dir / "evaluation" / "figures", cfg.viz.num_scenes,
-                                  device=device, score_threshold=cfg.viz.score_threshold, painter=cascade_painter(cfg))
+                                  device=device, score_threshold=cfg.viz.score_threshold, painter=cascade_painter(cfg),
+                                  operating_points=result.operating_points)
     log_pictures(trainer.loggers, pictures, "pictures", step=trainer.global_step)
     log_pictures(trainer.loggers, [path for path in drawn if path.suffix == ".png"], "figures",
                  step=trainer.global_step)
