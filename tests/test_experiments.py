@@ -111,8 +111,9 @@ def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
         "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
 
 
-def test_the_claims_preset_is_the_40_epoch_recipe_over_three_seeds(tmp_path):
-    """Issue 6's proof: 3d, 3d3d and 3d2d3d at docs/results.md's recipe (the default rooms, 1000 steps)."""
+def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_path):
+    """Issue 6's proof: 3d, 3d3d and 3d2d3d at docs/results.md's recipe (the default rooms, 1000 steps),
+    each training evaluated 5 times."""
     jobs = jobs_of(tmp_path, ["experiment=synthetic_claims"])
     assert [(job.cascade.name, job.seed) for job in jobs] == [
         (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d") for seed in (0, 1, 2)]
@@ -122,6 +123,7 @@ def test_the_claims_preset_is_the_40_epoch_recipe_over_three_seeds(tmp_path):
         assert job.data.root.endswith("data/synthetic/sunrgbd_trainval")   # the main job's rooms
         assert job.table.name == "table1" and job.table.row == job.cascade.name
         assert job.seg3dto2d.network.backbone.output_stride == 16   # the small preset's 2D network
+        assert list(job.eval.seeds) == [0, 1, 2, 3, 4]   # the paper's 5 evaluations
 
 
 def test_the_cpu_benchmark_lanes_together_run_every_job_once():

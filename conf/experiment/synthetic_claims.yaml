@@ -3,7 +3,8 @@
 # three training seeds: 3d3d beats 3d (refinement helps) and 3d2d3d beats 3d3d (2D helps), on mAP.
 # The default synthetic rooms (200 train / 50 val), the main job's networks (votenet_small,
 # pointnet_small, DeepLabV3+ R18 at output stride 16: the small preset) and recipe_small's 1000 steps
-# of batch 8; each training evaluated with 3 point-sampling seeds.
+# of batch 8; each training evaluated with the paper's 5 point-sampling seeds: on 50 validation rooms
+# one pass of a model differs from the next by ~0.5 mAP (std; 3d2d3d seed 0: 14.8-16.0 over 6 seeds).
 #   mtc-train -m experiment=synthetic_claims                   9 trainings (3d, 3d3d, 3d2d3d x seeds 0-2)
 #   mtc-train -m experiment=synthetic_claims +experiment/rows/benchmark@_global_=3d,3d3d   the first claim only
 #   mtc-report outputs/train/multiruns/<time>
@@ -14,6 +15,8 @@ defaults:
   - override /painter: deeplab_small
   - override /seg3dto2d: deeplab_small
   - _self_
+eval:
+  seeds: [0, 1, 2, 3, 4]
 table:
   name: table1
 hydra:
