@@ -292,6 +292,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="timed steps per cascade and mode (default: 10 on CUDA; 2 small / 1 paper on CPU)")
     parser.add_argument("--warmup", type=int, default=None, help="untimed steps first (default: 3 CUDA, 1 CPU)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    parser.add_argument("--deterministic", action="store_true",
+                        help="torch.use_deterministic_algorithms(True, warn_only=True), as trainer.deterministic=warn "
+                             "sets it: what reproducible training costs")
     parser.add_argument("--no-train", action="store_true", help="inference only")
     parser.add_argument("--markdown", action="store_true", help="markdown tables instead of rich ones")
     parser.add_argument("--json", type=Path, default=None, help="write every figure to this file")
@@ -323,8 +326,11 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
     warnings.filterwarnings("ignore", message=".*self.log.*")  # training_step logs; no Trainer here
-    print(f"preset {preset}, device {device}, {steps} timed + {warmup} warm-up steps; {machine_line(device)}",
+    print(f"preset {preset}, device {device}, {steps} timed + {warmup} warm-up steps"
+          f"{', deterministic algorithms' if args.deterministic else ''}; {machine_line(device)}",
           flush=True)
 
     results: dict[str, dict] = {}
@@ -356,6 +362,7 @@ def main(argv: list[str] | None = None) -> dict:
     print_tables(results, args.markdown)
     if args.json:
         payload = {"preset": preset, "device": str(device), "machine": machine_line(device),
+                   "deterministic": args.deterministic,
                    "date": time.strftime("%Y-%m-%d %H:%M"),
                    "cascades": {n: {k: (v.as_dict() if isinstance(v, Measurement) else v) for k, v in r.items()}
                                 for n, r in results.items()}}
