@@ -40,13 +40,19 @@ class EvaluatedResult(RepeatedResult):
     """A :class:`RepeatedResult` plus, of the pass with ``curve_seed``, the precision-recall curves
     (``{(threshold key, class): PRCurve}``) and every 3D stage's best-F1 operating point at IoU 0.25
     (``{stage: OperatingPoint or None}``, None: no true positive); both None for a cascade without
-    3D output. ``split`` is the split evaluated."""
+    3D output."""
 
     curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
     class_names: tuple[str, ...] = ()
     curve_seed: int | None = None
     operating_points: Mapping[str, OperatingPoint | None] | None = field(default=None, compare=False, repr=False)
-    split: str = "val"
+
+
+def best_f1_per_stage(detections: Mapping[str, list], ground_truth: list, class_names: Sequence[str],
+                      iou_threshold: float = OPERATING_POINT_IOU) -> dict[str, OperatingPoint | None]:
+    """Per 3D stage, the best-F1 operating point of its detections (``{stage: one entry per scene}``)."""
+    return {name: best_f1_operating_point(scenes, ground_truth, list(class_names), iou_threshold)
+            for name, scenes in detections.items()}
 
 
 def stage_detections(model, outputs: dict) -> dict[str, list]:
@@ -99,9 +105,7 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
     if model.makes_detections:
         if operating_points is not None:
             predictions = list(every_stage.values())[-1] if every_stage else []
-            operating_points.append({name: best_f1_operating_point(detections, ground_truth, list(model.class_names),
-                                                                   OPERATING_POINT_IOU)
-                                     for name, detections in every_stage.items()})
+            operating_points.append(best_f1_per_stage(every_stage, ground_truth, model.class_names))
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
         result = evaluate_detections(predictions, ground_truth, list(model.class_names),
                                      return_curves=curves is not None, **kwargs)
@@ -144,8 +148,7 @@ def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device
     result = evaluate_repeated(evaluate, seeds=seeds)
     return EvaluatedResult(seeds=result.seeds, runs=result.runs, mean=result.mean, std=result.std, ddof=result.ddof,
                            curves=curves[0] if curves else None, class_names=tuple(model.class_names),
-                           curve_seed=seeds[0] if curves else None, operating_points=points[0] if points else None,
-                           split=split)
+                           curve_seed=seeds[0] if curves else None, operating_points=points[0] if points else None)
 
 
 def headline(model, result) -> tuple[str, float] | None:

@@ -35,7 +35,7 @@ from omegaconf import DictConfig
 
 from ..data import batch as keys
 from ..evaluation import atomic_write_text
-from ..evaluation.operating_point import OperatingPoint, best_f1_operating_point
+from ..evaluation.operating_point import OperatingPoint
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, SegmentationPrediction,
@@ -43,7 +43,7 @@ from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, 
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
 from ..viz.segmentation import argmax_labels
-from .evaluate import OPERATING_POINT_IOU, stage_detections, validation_outputs
+from .evaluate import OPERATING_POINT_IOU, stage_detections, best_f1_per_stage, validation_outputs
 
 log = logging.getLogger(__name__)
 
@@ -87,8 +87,7 @@ def stage_operating_points(model, datamodule, device: torch.device | str, seed: 
         for name, detections in stage_detections(model, outputs).items():
             predictions.setdefault(name, []).extend(detections)
         ground_truth += ground_truth_per_scene(outputs)
-    return {name: best_f1_operating_point(detections, ground_truth, list(model.class_names), iou_threshold)
-            for name, detections in predictions.items()}
+    return best_f1_per_stage(predictions, ground_truth, model.class_names, iou_threshold)
 
 
 def stage_predictions(model, outputs: dict, painter=None) -> list[list]:
