@@ -19,7 +19,7 @@ import torch
 
 from ..evaluation import RepeatedResult, evaluate_detections
 from ..evaluation.detection import PRCurve
-from ..evaluation.operating_point import OperatingPoint, best_f1_operating_point
+from ..evaluation.operating_point import OPERATING_POINT_IOU, OperatingPoint, best_f1_operating_point
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
@@ -30,9 +30,6 @@ def move_batch(batch: dict, device: torch.device) -> dict:
 
 def segmentation_stages(model) -> dict[str, SegmentationStage]:
     return {name: stage for name, stage in model.stages.items() if isinstance(stage, SegmentationStage)}
-
-
-OPERATING_POINT_IOU = 0.25  # SUN RGB-D's headline AP threshold
 
 
 @dataclass(frozen=True)

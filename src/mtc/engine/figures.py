@@ -35,7 +35,7 @@ from omegaconf import DictConfig
 
 from ..data import batch as keys
 from ..evaluation import atomic_write_text
-from ..evaluation.operating_point import OperatingPoint
+from ..evaluation.operating_point import OPERATING_POINT_IOU, OperatingPoint
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, SegmentationPrediction,
@@ -43,7 +43,7 @@ from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, 
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
 from ..viz.segmentation import argmax_labels
-from .evaluate import OPERATING_POINT_IOU, stage_detections, best_f1_per_stage, validation_outputs
+from .evaluate import best_f1_per_stage, stage_detections, validation_outputs
 
 log = logging.getLogger(__name__)
 

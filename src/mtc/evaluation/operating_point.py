@@ -24,7 +24,9 @@ import numpy as np
 from ..data.classes import CLASS_NAMES
 from .detection import _best_gt, _check_arguments, _flatten, _single_threaded_torch, _true_positives
 
-__all__ = ["OperatingPoint", "best_f1_operating_point"]
+__all__ = ["OPERATING_POINT_IOU", "OperatingPoint", "best_f1_operating_point"]
+
+OPERATING_POINT_IOU = 0.25  # SUN RGB-D's headline AP threshold
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,7 @@ class OperatingPoint:
 
 def best_f1_operating_point(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]],
                             class_names: Sequence[str] = CLASS_NAMES,
-                            iou_threshold: float = 0.25) -> OperatingPoint | None:
+                            iou_threshold: float = OPERATING_POINT_IOU) -> OperatingPoint | None:
     """The best-F1 score threshold of ``preds`` against ``gts`` (the arguments of
     :func:`~mtc.evaluation.detection.evaluate_detections`, one IoU threshold); None when there is no
     ground truth or no true positive at all (no threshold is better than another)."""
