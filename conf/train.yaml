@@ -36,6 +36,12 @@ eval:
   seeds: [0, 1, 2]       # point-sampling seeds (the protocol group sets them: quick 3, paper 5)
   iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)
   pictures: 4            # validation scenes drawn with every 2D head next to the GT (evaluation/pictures/)
+  # Also measure the trained model on its own training scenes, loaded as the validation scenes are
+  # (eval mode, no augmentation, the first seed), into evaluation/train_split/: the "train" side of
+  # Table 2's 2D gap. mtc-report reads it where every training of a setting has it, and otherwise
+  # the last epoch's training batches (augmented, train mode, fusion dropout on). A finished run gets it
+  # from mtc-eval <run>/checkpoints/last.ckpt eval.split=train eval.seeds=[0] eval.output_dir=<run>/evaluation/train_split
+  train_split: false
   # Inference-time ablations on the trained weights, after the base evaluation, no retraining:
   # name -> overrides, e.g. {points_1024: [refiner.eval_points_per_roi=1024]}; each writes its
   # report to evaluation/variants/<name>/ (+ overrides.json).

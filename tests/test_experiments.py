@@ -91,6 +91,7 @@ def test_the_synthetic_benchmark_trains_every_cascade_over_three_seeds(tmp_path)
         assert job.data.synthesize.train == 1000 and job.data.synthesize.val == 250
         assert "synthetic_benchmark" in job.data.root  # its own rooms, not the main job's 200 + 50
         assert job.recipe.name == "synthetic_small" and job.proposer.network.proposal_head.num_proposals == 64
+        assert job.eval.train_split
         variants = dict(job.eval.variants)
         assert variants == ({"2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
                             if job.cascade.name == "2d3d2d3d" else {})
@@ -124,6 +125,7 @@ def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_
         assert job.table.name == "table1" and job.table.row == job.cascade.name
         assert job.seg3dto2d.network.backbone.output_stride == 16   # the small preset's 2D network
         assert list(job.eval.seeds) == [0, 1, 2, 3, 4]   # the paper's 5 evaluations
+        assert job.eval.train_split   # Table 2's gap on the training scenes, in eval mode
 
 
 def test_the_cpu_benchmark_lanes_together_run_every_job_once():
@@ -179,6 +181,7 @@ def test_table2_rows_are_the_papers_train_and_test_fusions(presets, variant="syn
         assert row == train
         tests = [job.table.base] + [o.split("=")[1] for v in job.eval.variants.values() for o in v]
         assert job.table.base == (job.refiner.fusion_test if fused else "none")
+        assert job.eval.train_split   # the train mIoU column: the training scenes, evaluated
         evaluated |= {(train, test) for test in tests}
     assert evaluated == {(r["train"], r["test"]) for r in paper_rows("table2_head_fusion")}
 

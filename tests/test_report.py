@@ -216,11 +216,12 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
     val = np.array([np.mean([0.40 + offset] * EVALS) for offset in OFFSETS[::-1]])
     gap = train - val
     assert (f"| cascade=3d2d3d | seg3dto2d | dl3 | 5 | {100 * train.mean():.1f} ± {100 * train.std(ddof=1):.1f} | "
-            f"{100 * val.mean():.1f} ± {100 * val.std(ddof=1):.1f} | {100 * gap.mean():.1f} ± "
+            f"training batches (last epoch) | {100 * val.mean():.1f} ± {100 * val.std(ddof=1):.1f} | {100 * gap.mean():.1f} ± "
             f"{100 * gap.std(ddof=1):.1f} |") in markdown
     gaps = json.loads((table1_sweep / "report" / "report.json").read_text())["train_val_gaps"]
     assert [(g["setting"], g["stage"], g["head"]) for g in gaps] == [("cascade=3d2d3d", "seg3dto2d", "dl3")]
     assert gaps[0]["gap"][0] == pytest.approx(gap.mean())
+    assert gaps[0]["train_source"] == "training batches (last epoch)"
     refiner = 0.21 + 0.01 * np.arange(5)
     assert (f"| cascade=3d3d | mAP | 5 | 20.0 ± 0.0 | {100 * refiner.mean():.1f} ± {100 * refiner.std(ddof=1):.1f} | "
             f"{100 * (refiner - 0.2).mean():.1f} ± {100 * refiner.std(ddof=1):.1f} |") in markdown
@@ -277,9 +278,53 @@ def test_a_painted_cascade_reports_its_painter_runs_figures_and_gap(tmp_path):
     markdown = (root / "report" / "report.md").read_text()
     assert "best painter mIoU" in markdown
     # One setting: its label is "all jobs" (nothing varies but the seed).
-    assert "| all jobs | painter | dl3 | 2 | 45.0 ± 7.1 | 30.0 ± 0.0 | 15.0 ± 7.1 |" in markdown
-    assert "| all jobs | painter | aux | 2 | 25.0 ± 0.0 | 20.0 ± 0.0 | 5.0 ± 0.0 |" in markdown
+    batches = "training batches (last epoch)"
+    assert f"| all jobs | painter | dl3 | 2 | 45.0 ± 7.1 | {batches} | 30.0 ± 0.0 | 15.0 ± 7.1 |" in markdown
+    assert f"| all jobs | painter | aux | 2 | 25.0 ± 0.0 | {batches} | 20.0 ± 0.0 | 5.0 ± 0.0 |" in markdown
     assert "1.5 min per job" in markdown
+
+
+def write_train_split(folder: Path, mean: dict[str, float]) -> None:
+    """An evaluation of the training split (eval.train_split: one pass) in ``folder``/evaluation/train_split."""
+    path = folder / "evaluation" / "train_split" / "metrics.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summarize_runs([mean]).to_dict()))
+
+
+def test_the_gap_reads_the_train_split_evaluation_where_every_training_has_one(tmp_path):
+    """Table 2's train side: the evaluation of the training split (eval mode) wins over the training
+    batches' logged mIoU, for the cascade's 2D stage and for a painted cascade's Painter run; a setting
+    where one training lacks it falls back to the logs for all its trainings, never a mix."""
+    root = tmp_path / "sweep"
+    config = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True}}
+    for seed in range(2):
+        runs = [{**run, "seg3dto2d/dl3/mIoU": 0.40, "seg3dto2d/aux/mIoU": 0.30} for run in detection_runs(0.2, 0.0)]
+        job = write_job(root, seed, ["cascade=2d3d2d3d", f"seed={seed}"], config, runs)
+        (job / "painter" / "evaluation").mkdir(parents=True)
+        (job / "painter" / "evaluation" / "metrics.json").write_text(json.dumps(summarize_runs(
+            [{"painter/dl3/mIoU": 0.3}]).to_dict()))
+        write_training_log(job, [{"epoch": 3, "step": 9, "train/seg3dto2d/dl3/mIoU": 0.99,
+                                  "train/seg3dto2d/aux/mIoU": 0.98}])
+        write_training_log(job, [{"epoch": 3, "step": 9, "train/painter/dl3/mIoU": 0.97}], folder="painter")
+        write_train_split(job, {"seg3dto2d/dl3/mIoU": 0.80 + 0.1 * seed, "mAP": 0.5})   # no aux: the logs' for aux
+        write_train_split(job / "painter", {"painter/dl3/mIoU": 0.60})
+    make_report(root)
+    gaps = {(g["stage"], g["head"]): g for g in json.loads((root / "report" / "report.json").read_text())["train_val_gaps"]}
+    assert gaps[("seg3dto2d", "dl3")]["train_source"] == "train split (eval mode)"
+    assert gaps[("seg3dto2d", "dl3")]["train"][0] == pytest.approx(0.85)
+    assert gaps[("seg3dto2d", "dl3")]["gap"][0] == pytest.approx(0.45)
+    assert gaps[("seg3dto2d", "aux")]["train_source"] == "training batches (last epoch)"
+    assert gaps[("seg3dto2d", "aux")]["train"][0] == pytest.approx(0.98)
+    assert gaps[("painter", "dl3")]["train_source"] == "train split (eval mode)"
+    assert gaps[("painter", "dl3")]["train"] == pytest.approx([0.60, 0.0])
+    markdown = (root / "report" / "report.md").read_text()
+    assert "| all jobs | seg3dto2d | dl3 | 2 | 85.0 ± 7.1 | train split (eval mode) | 40.0 ± 0.0 | 45.0 ± 7.1 |" in markdown
+
+    (root / "1" / "evaluation" / "train_split" / "metrics.json").unlink()   # one training without it
+    make_report(root)
+    gaps = {(g["stage"], g["head"]): g for g in json.loads((root / "report" / "report.json").read_text())["train_val_gaps"]}
+    assert gaps[("seg3dto2d", "dl3")]["train_source"] == "training batches (last epoch)"
+    assert gaps[("seg3dto2d", "dl3")]["train"][0] == pytest.approx(0.99)
 
 
 def test_variants_make_rows_and_match_table_4(tmp_path):

@@ -55,7 +55,7 @@ def trained_run(tmp_path_factory):
     from mtc.engine.train import train
 
     tmp_path = tmp_path_factory.mktemp("train")
-    cfg = compose_train(tmp_path, TINY)
+    cfg = compose_train(tmp_path, [*TINY, "eval.train_split=true"])
     mean_map = train(cfg)
     return tmp_path, cfg, mean_map
 
@@ -99,6 +99,10 @@ def test_mtc_eval_reproduces_the_training_figures(trained_run):
     train_runs = json.loads((on_train / "metrics.json").read_text())["runs"]
     assert len(train_runs) == 1 and train_runs[0] != before["runs"][0]
     assert "train split" in (on_train / "table.md").read_text()
+    # eval.train_split=true: mtc-train measured the same, with the first of its evaluation seeds.
+    during_training = tmp_path / "run" / "evaluation" / "train_split"
+    assert json.loads((during_training / "metrics.json").read_text())["runs"] == train_runs
+    assert "training split" in (during_training / "table.md").read_text()
 
 
 def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):

@@ -7,6 +7,8 @@
 defaults:
   - base/paper
   - _self_
+eval:
+  train_split: true   # Table 2's train column: the training scenes evaluated (evaluation/train_split/)
 table:
   name: table2
 hydra:

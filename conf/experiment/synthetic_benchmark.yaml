@@ -15,6 +15,8 @@ data:
     train: 1000
     val: 250
     seed: 1
+eval:
+  train_split: true   # the train side of Table 2's gap (mtc-report), on the training scenes
 table:
   name: table1
 hydra:

@@ -17,6 +17,7 @@ defaults:
   - _self_
 eval:
   seeds: [0, 1, 2, 3, 4]
+  train_split: true   # the train side of Table 2's gap (mtc-report), on the training scenes
 table:
   name: table1
 hydra:

@@ -24,6 +24,10 @@ from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
 
+# Where a run keeps its evaluation of the training split (``evaluation/<this>/``, ``eval.train_split``).
+TRAIN_SPLIT_EVALUATION = "train_split"
+
+
 def move_batch(batch: dict, device: torch.device) -> dict:
     return {k: (v.to(device, non_blocking=True) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 

@@ -104,6 +104,8 @@ class EvalSchema:
     seeds: list[int] = field(default_factory=lambda: [0])
     iou_thresholds: Optional[list[float]] = None
     pictures: int = 4
+    # Also evaluate the training scenes (evaluation/train_split/, the train side of Table 2's gap).
+    train_split: bool = False
     # name -> override strings ("refiner.eval_points_per_roi=1024"), each evaluated on the trained
     # weights after the base evaluation (inference-time ablations: no retraining per row).
     variants: dict[str, list[str]] = field(default_factory=dict)

@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from ..io import atomic_write_text
 from .build import ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
-from .evaluate import evaluate_model, headline, write_pictures
+from .evaluate import TRAIN_SPLIT_EVALUATION, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, write_cascade_figures
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
@@ -89,6 +89,8 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=device,
                             iou_thresholds=cfg.eval.get("iou_thresholds"))
     report_model_evaluation(model, result, output_dir / "evaluation", title=f"cascade {cfg.cascade.name}")
+    if cfg.eval.get("train_split", False):
+        evaluate_training_split(cfg, model, datamodule, output_dir / "evaluation" / TRAIN_SPLIT_EVALUATION, device)
     pictures = write_pictures(model, datamodule, output_dir / "evaluation" / "pictures", cfg.eval.get("pictures", 0),
                               device=device)
     drawn = write_cascade_figures(model, datamodule, output_dir / "evaluation" / "figures", cfg.viz.num_scenes,
@@ -104,6 +106,16 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
                                                         output_dir / "evaluation" / VARIANTS_DIR / name, device)
                                  for name, overrides in variants.items()}
     return figures
+
+
+def evaluate_training_split(cfg: DictConfig, model, datamodule, folder: Path, device) -> None:
+    """One pass (the first evaluation seed) over the training scenes, loaded as the validation scenes
+    are, reported into ``folder``: what the model does on the data it was fitted to, the train side of
+    Table 2's 2D gap. One pass, not one per seed: the training split is several times the validation
+    split, and the gap it measures (tens of mIoU points in the paper) dwarfs one pass's spread."""
+    result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds)[:1], device=device, split="train",
+                            iou_thresholds=cfg.eval.get("iou_thresholds"))
+    report_model_evaluation(model, result, folder, title=f"cascade {cfg.cascade.name}, training split")
 
 
 def train_painter(cfg: DictConfig) -> float | None:

@@ -2,11 +2,15 @@
 paper's Table 2, and 3D AP before and after refinement.
 
 **The 2D gap.** For each trained setting (not its inference-time variants) and each 2D stage with a probability
-head: the head's mIoU on the training batches of the last logged epoch (``train/<stage>/<head>/mIoU``
-in the job's CSV log: augmented scenes, training mode, as the stage saw them) against its mIoU in the
-job's evaluation (``<stage>/<head>/mIoU`` of ``evaluation/metrics.json``: the validation split, eval
-mode), and their difference. Mean ± std over the setting's trainings (sample std, ddof 1). A Painter
-trained as a run of its own (``<job>/painter/``, PointPainting cascades) has its log there.
+head: the head's mIoU on the training data against its mIoU in the job's evaluation
+(``<stage>/<head>/mIoU`` of ``evaluation/metrics.json``: the validation split, eval mode), and their
+difference. Mean ± std over the setting's trainings (sample std, ddof 1). The training side is, where
+every training of the setting has it, the evaluation of the training split (``eval.train_split``:
+``evaluation/train_split/metrics.json``, the training scenes loaded as the validation scenes are, eval
+mode: the paper's "performance on train set"); otherwise the training batches of the last logged epoch
+(``train/<stage>/<head>/mIoU`` in the job's CSV log: augmented scenes, training mode, fusion dropout
+on, as the stage saw them), a noisier stand-in. A Painter trained as a run of its own
+(``<job>/painter/``, PointPainting cascades) has its log and evaluations there.
 
 Table 2's claim is about this gap: a Refiner trained on the auxiliary head's probabilities sees
 inputs whose train / test quality differs less than the DL3 head's.
@@ -27,14 +31,18 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from ..engine.evaluate import TRAIN_SPLIT_EVALUATION
 from .curves import read_training_curves
 from .stats import SEGMENTATION_STAGES, Row
-from .sweep import PAINTER_RUN, Job, Sweep
+from .sweep import PAINTER_RUN, Job, Sweep, read_metrics
 
 __all__ = ["TrainingLogs", "Comparison", "percent_mean_std", "GAP_HEADS", "train_val_gaps", "gaps_markdown",
-           "REFINEMENT_METRICS", "refinement_gains", "refinements_markdown"]
+           "REFINEMENT_METRICS", "refinement_gains", "refinements_markdown", "TRAIN_SPLIT", "TRAINING_BATCHES"]
 
 GAP_HEADS = ("dl3", "aux")
+# Where a gap's training side was measured (Comparison.a_source).
+TRAIN_SPLIT = "train split (eval mode)"
+TRAINING_BATCHES = "training batches (last epoch)"
 
 
 class TrainingLogs:
@@ -61,10 +69,13 @@ class Comparison:
     a: tuple[float, float]
     b: tuple[float, float]
     difference: tuple[float, float]
+    a_source: str | None = None   # a gap: where its train side was measured (TRAIN_SPLIT / TRAINING_BATCHES)
 
     @classmethod
-    def of(cls, label: str, subject: tuple[str, ...], a: Sequence[float], b: Sequence[float]) -> Comparison:
-        return cls(label, subject, len(a), _mean_std(a), _mean_std(b), _mean_std([x - y for x, y in zip(a, b)]))
+    def of(cls, label: str, subject: tuple[str, ...], a: Sequence[float], b: Sequence[float],
+           a_source: str | None = None) -> Comparison:
+        return cls(label, subject, len(a), _mean_std(a), _mean_std(b), _mean_std([x - y for x, y in zip(a, b)]),
+                   a_source)
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -89,9 +100,18 @@ def _trained_settings(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) 
             yield label, row, [jobs[name] for name in row.jobs]
 
 
+def _train_split_miou(job_path: Path, stage: str, key: str) -> float | None:
+    """``key`` of the job's evaluation of its training split (of its Painter run for the Painter)."""
+    path = _log_folder(job_path, stage) / "evaluation" / TRAIN_SPLIT_EVALUATION / "metrics.json"
+    if not path.is_file():
+        return None
+    return read_metrics(path).mean.get(key)
+
+
 def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                    logs: TrainingLogs | None = None) -> list[Comparison]:
-    """Every (setting, 2D stage, head) whose trainings all logged a train mIoU and were evaluated."""
+    """Every (setting, 2D stage, head) whose trainings all have a train mIoU (an evaluation of the
+    training split, else a logged one) and were evaluated; one source for all trainings of a setting."""
     logs = logs or TrainingLogs()
     gaps = []
     for label, row, jobs in _trained_settings(sweep, rows, labels):
@@ -100,15 +120,15 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                 key = f"{stage}/{head}/mIoU"
                 if key not in row.trainings.mean:
                     continue
-                train, val = [], []
-                for job in jobs:
-                    curve = logs(_log_folder(job.path, stage)).get(f"train/{key}")
-                    if not curve:
-                        break
-                    train.append(_last_epoch(curve))
-                    val.append(job.metrics.mean[key])
-                else:
-                    gaps.append(Comparison.of(label, (stage, head), train, val))
+                val = [job.metrics.mean[key] for job in jobs]
+                evaluated = [_train_split_miou(job.path, stage, key) for job in jobs]
+                if all(value is not None for value in evaluated):
+                    gaps.append(Comparison.of(label, (stage, head), evaluated, val, TRAIN_SPLIT))
+                    continue
+                curves = [logs(_log_folder(job.path, stage)).get(f"train/{key}") for job in jobs]
+                if all(curves):
+                    gaps.append(Comparison.of(label, (stage, head), [_last_epoch(c) for c in curves], val,
+                                              TRAINING_BATCHES))
     return gaps
 
 
@@ -142,10 +162,10 @@ def gaps_markdown(gaps: Sequence[Comparison]) -> str:
     """The gaps as a Markdown table ('' when there are none)."""
     if not gaps:
         return ""
-    lines = ["**2D mIoU, train (last epoch) vs evaluation (Table 2's gap), mean ± std over trainings**", "",
-             "| setting | stage | head | trainings | train mIoU | evaluation mIoU | gap |",
-             "|:---|:---|:---|---:|---:|---:|---:|"]
-    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {percent_mean_std(g.a)} | "
+    lines = ["**2D mIoU, train vs evaluation (Table 2's gap), mean ± std over trainings**", "",
+             "| setting | stage | head | trainings | train mIoU | measured on | evaluation mIoU | gap |",
+             "|:---|:---|:---|---:|---:|:---|---:|---:|"]
+    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {percent_mean_std(g.a)} | {g.a_source} | "
               f"{percent_mean_std(g.b)} | {percent_mean_std(g.difference)} |" for g in gaps]
     return "\n".join(lines) + "\n"
 

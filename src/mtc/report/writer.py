@@ -95,7 +95,8 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                   "trainings": {"mean": row.trainings.mean, "std": row.trainings.std} if row.trainings else None}
                  for label, row in zip(table.rows, rows)],
         "train_val_gaps": [{"setting": g.label, "stage": g.subject[0], "head": g.subject[1], "trainings": g.trainings,
-                            "train": g.a, "val": g.b, "gap": g.difference} for g in gaps],
+                            "train": g.a, "train_source": g.a_source, "val": g.b, "gap": g.difference}
+                           for g in gaps],
         "refinement": [{"setting": r.label, "metric": r.subject[0], "trainings": r.trainings, "proposer": r.b,
                         "refiner": r.a, "gain": r.difference} for r in refinements],
         "per_class": [{"setting": c.label, "threshold": c.threshold, "trainings": c.trainings,
