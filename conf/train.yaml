@@ -58,6 +58,8 @@ viz:
 # A painted cascade (2d3d2d3d, 2d3d_x3) trains its Painter first, as a run of its own in <run>/painter/
 # (mtc.engine.pointpainting): keys given here replace the cascade's for that run, e.g.
 #   painter_run: {trainer: {max_epochs: 10}, recipe: {scheduler: {milestones: [7, 9]}}}
+# On the command line with a leading + (the node is empty, so its keys are new to Hydra's struct check):
+#   mtc-train +painter_run.trainer.max_epochs=10    or    mtc-train '+painter_run={trainer:{max_epochs:10}}'
 painter_run: {}
 # The paper-table row this run is (set by the conf/experiment presets; read by reports).
 table:

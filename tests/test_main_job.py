@@ -36,6 +36,9 @@ def test_painter_run_replaces_keys_for_the_painters_own_run_only(tmp_path):
     assert cfg.trainer.max_epochs == 12 and list(cfg.recipe.scheduler.milestones) == [8, 11]  # the cascade's own
     plain = painter_run_config(compose_train(tmp_path, []), tmp_path / "p")
     assert plain.trainer.max_epochs == 12  # nothing given: the cascade's
+    # The whole node at once, the form conf/train.yaml shows for the command line.
+    whole = compose_train(tmp_path, ["+painter_run={trainer:{max_epochs:3},recipe:{scheduler:{milestones:[2]}}}"])
+    assert whole.painter_run == cfg.painter_run
 
 
 @pytest.mark.parametrize("override, key", [("+painter_run.trainer.max_epochs=ten", "max_epochs"),
