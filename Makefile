@@ -4,14 +4,15 @@ STAMP := .make/install.stamp
 SYNTH_ROOT ?= data/synthetic/sunrgbd_trainval
 OUTPUT ?= outputs/data_preview
 
-.PHONY: install train data test test-slow test-all bench clean help
+.PHONY: install train data test test-slow test-all bench bench-all clean help
 
 help:
 	@echo "make train      the main job: mtc-train on synthetic data (generated on first use), then the evaluation table"
 	@echo "make data       synthesise + cache + check the synthetic data, write previews"
 	@echo "make test       the test suite (under 10 minutes on a 2-core CPU)"
 	@echo "make test-slow  the slow tests only"
-	@echo "make bench      benchmarks that print figures"
+	@echo "make bench      the cascades' training / inference scenes/s, per-stage split, loader vs step (~3 min)"
+	@echo "make bench-all  every scripts/bench_*.py: also the component benchmarks (~11 min)"
 	@echo "make install    system library + editable install with the dev extras"
 
 # The stamp saves a reinstall on every call, but only while this checkout is the `mtc` that
@@ -61,8 +62,17 @@ test-slow: install
 test-all: install
 	$(PYTHON) -m pytest -q -m "slow or not slow"
 
+# The figures of issue 8 (docs/benchmarks.md): every cascade's training and inference rate with its
+# per-stage split, then the data loader against the training step. bench-all adds the components'
+# benchmarks (ops, fusion map, Refiner, evaluation, data, synthesis), each against its baseline.
+BENCH_MAIN := scripts/bench_cascade.py scripts/bench_loader.py
+
 bench: install
-	@for script in scripts/bench_*.py; do echo "== $$script"; $(PYTHON) $$script || exit 1; done
+	@for script in $(BENCH_MAIN); do echo "== $$script"; $(PYTHON) $$script || exit 1; done
+
+bench-all: install
+	@for script in $(BENCH_MAIN) $(filter-out $(BENCH_MAIN),$(wildcard scripts/bench_*.py)); do \
+		echo "== $$script"; $(PYTHON) $$script || exit 1; done
 
 clean:
 	rm -rf .make build src/*.egg-info .pytest_cache

@@ -264,7 +264,7 @@ def run_cascade(name: str, preset: str, scratch: Path, device: torch.device, ste
 
 def default_steps(device: torch.device, preset: str) -> int:
     """Timed steps: 10 on a GPU; on CPU 2 (small) or 1 (paper: about a minute each), which keeps
-    ``make bench`` near 10 minutes on the 2-core development machine."""
+    ``make bench`` (this script, then bench_loader.py) to a few minutes on the 2-core development machine."""
     return 10 if device.type == "cuda" else 2 if preset == "small" else 1
 
 
