@@ -295,6 +295,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--deterministic", action="store_true",
                         help="torch.use_deterministic_algorithms(True, warn_only=True), as trainer.deterministic=warn "
                              "sets it: what reproducible training costs")
+    parser.add_argument("--keep-memory-unfilled", action="store_true",
+                        help="with --deterministic: torch.utils.deterministic.fill_uninitialized_memory = False "
+                             "(PyTorch otherwise fills every new tensor with NaN in deterministic mode)")
     parser.add_argument("--no-train", action="store_true", help="inference only")
     parser.add_argument("--markdown", action="store_true", help="markdown tables instead of rich ones")
     parser.add_argument("--json", type=Path, default=None, help="write every figure to this file")
@@ -326,11 +329,15 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.keep_memory_unfilled and not args.deterministic:
+        parser.error("--keep-memory-unfilled goes with --deterministic (only deterministic mode fills memory)")
     if args.deterministic:
         torch.use_deterministic_algorithms(True, warn_only=True)
+        torch.utils.deterministic.fill_uninitialized_memory = not args.keep_memory_unfilled
     warnings.filterwarnings("ignore", message=".*self.log.*")  # training_step logs; no Trainer here
     print(f"preset {preset}, device {device}, {steps} timed + {warmup} warm-up steps"
-          f"{', deterministic algorithms' if args.deterministic else ''}; {machine_line(device)}",
+          f"{', deterministic algorithms' if args.deterministic else ''}"
+          f"{' (memory left unfilled)' if args.keep_memory_unfilled else ''}; {machine_line(device)}",
           flush=True)
 
     results: dict[str, dict] = {}
@@ -362,7 +369,7 @@ def main(argv: list[str] | None = None) -> dict:
     print_tables(results, args.markdown)
     if args.json:
         payload = {"preset": preset, "device": str(device), "machine": machine_line(device),
-                   "deterministic": args.deterministic,
+                   "deterministic": args.deterministic, "memory_unfilled": args.keep_memory_unfilled,
                    "date": time.strftime("%Y-%m-%d %H:%M"),
                    "cascades": {n: {k: (v.as_dict() if isinstance(v, Measurement) else v) for k, v in r.items()}
                                 for n, r in results.items()}}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
@@ -132,7 +133,8 @@ def build_loggers(cfg: DictConfig) -> list:
 def build_trainer(cfg: DictConfig, **overrides):
     """The configured Trainer, plus what every mtc run needs: atomic checkpoint writes
     (:class:`~mtc.engine.checkpoint_io.AtomicCheckpointIO`, unless ``plugins`` are given) and the
-    callbacks of an exact resume (:func:`~mtc.engine.resume.resume_callbacks`)."""
+    callbacks of an exact resume (:func:`~mtc.engine.resume.resume_callbacks`). Sets PyTorch's
+    ``fill_uninitialized_memory`` from the configuration's key of that name."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ProgressBar
 
     from .checkpoint_io import AtomicCheckpointIO
@@ -154,4 +156,7 @@ def build_trainer(cfg: DictConfig, **overrides):
     callbacks += [c for c in resume_callbacks() if type(c) not in present]
     if overrides.get("plugins") is None and trainer_cfg.get("plugins") is None:
         overrides["plugins"] = [AtomicCheckpointIO()]
-    return instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
+    trainer = instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
+    # Process-wide, like the deterministic mode Lightning has just set (trainer.deterministic); it acts only there.
+    torch.utils.deterministic.fill_uninitialized_memory = bool(cfg.get("fill_uninitialized_memory", True))
+    return trainer

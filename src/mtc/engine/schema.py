@@ -144,6 +144,8 @@ class TrainSchema:
     paths: Any = None
     task_name: str = "train"
     seed: int = 0
+    # Deterministic mode's NaN fill of new tensors (torch.utils.deterministic.fill_uninitialized_memory).
+    fill_uninitialized_memory: bool = True
     ckpt_path: Optional[str] = None
     evaluate: bool = True
     eval: EvalSchema = field(default_factory=EvalSchema)
