@@ -113,11 +113,13 @@ def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
 
 
 def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_path):
-    """Issue 6's proof: 3d, 3d3d and 3d2d3d at docs/results.md's recipe (the default rooms, 1000 steps),
-    each training evaluated 5 times."""
+    """Issue 6's and 8's proof: 3d, 3d3d, 3d2d3d and 2d3d2d3d at docs/results.md's recipe (the default
+    rooms, 1000 steps), each training evaluated 5 times."""
     jobs = jobs_of(tmp_path, ["experiment=synthetic_claims"])
     assert [(job.cascade.name, job.seed) for job in jobs] == [
-        (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d") for seed in (0, 1, 2)]
+        (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d", "2d3d2d3d") for seed in (0, 1, 2)]
+    assert {job.cascade.name: dict(job.eval.variants) for job in jobs}["2d3d2d3d"] == {
+        "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
     for job in jobs:
         assert job.recipe.name == "synthetic_small" and job.trainer.max_epochs == 40
         assert (job.data.synthesize.train, job.data.synthesize.val) == (200, 50)
