@@ -11,7 +11,7 @@ help:
 	@echo "make data       synthesise + cache + check the synthetic data, write previews"
 	@echo "make test       the test suite (under 10 minutes on a 2-core CPU)"
 	@echo "make test-slow  the slow tests only"
-	@echo "make bench      the cascades' training / inference scenes/s, per-stage split, loader vs step (~3 min)"
+	@echo "make bench      the cascades' training / inference scenes/s, per-stage split, loader vs step (~1 min)"
 	@echo "make bench-all  every scripts/bench_*.py: also the component benchmarks (~11 min)"
 	@echo "make install    system library + editable install with the dev extras"
 
