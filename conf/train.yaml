@@ -30,8 +30,9 @@ task_name: train
 seed: 0
 # With trainer.deterministic=true PyTorch also fills every new tensor with NaN
 # (torch.utils.deterministic.fill_uninitialized_memory), so that a kernel reading memory it never wrote
-# still repeats: a quarter to a third of a cascade's op time on CPU (docs/benchmarks.md). mtc's steps
-# read none (tests/test_determinism.py): false gives the same bits without that cost.
+# still repeats: what deterministic mode costs (3d3d on CPU: training 0.89x, inference 0.82x of the
+# default; docs/benchmarks.md). mtc's steps read none (tests/test_determinism.py): false gives the
+# same bits without that cost.
 fill_uninitialized_memory: true
 # Resume: a checkpoint path, or "last" for the newest last.ckpt of this run's folder.
 ckpt_path: null

@@ -10,8 +10,8 @@
 #   mtc-train -m experiment=synthetic_claims +experiment/rows/benchmark@_global_=3d,3d3d   the first claim only
 #   mtc-report outputs/train/multiruns/<time>
 # On the 2-core CPU of the development machines, three 1-thread jobs side by side (2026-12-14): 20 min a
-# training of 3d, 42 of 3d3d, 98 of 3d2d3d; two side by side (2026-12-17): 2d3d2d3d 36 for its Painter,
-# then the cascade. Results: docs/results.md.
+# training of 3d, 42 of 3d3d, 98 of 3d2d3d; two side by side (2026-12-17): 100 of 2d3d2d3d (its Painter
+# 36, the cascade 64). Results: docs/results.md.
 defaults:
   - base/synthetic
   - override /painter: deeplab_small
