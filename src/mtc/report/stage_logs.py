@@ -46,15 +46,24 @@ TRAINING_BATCHES = "training batches (last epoch)"
 
 
 class TrainingLogs:
-    """Each job folder's training curves (:func:`read_training_curves`), read once per report."""
+    """Each job folder's training curves (:func:`read_training_curves`) and the mean figures of its
+    training-split evaluation (``evaluation/train_split/metrics.json``), each read once per report."""
 
     def __init__(self) -> None:
         self._curves: dict[Path, dict[str, dict[int, float]]] = {}
+        self._train_split: dict[Path, dict[str, float]] = {}
 
     def __call__(self, folder: Path) -> dict[str, dict[int, float]]:
         if folder not in self._curves:
             self._curves[folder] = read_training_curves(folder)
         return self._curves[folder]
+
+    def train_split(self, folder: Path) -> dict[str, float]:
+        """``{metric: mean}`` of the folder's training-split evaluation; empty when it has none."""
+        if folder not in self._train_split:
+            path = folder / "evaluation" / TRAIN_SPLIT_EVALUATION / "metrics.json"
+            self._train_split[folder] = read_metrics(path).mean if path.is_file() else {}
+        return self._train_split[folder]
 
 
 @dataclass(frozen=True)
@@ -100,14 +109,6 @@ def _trained_settings(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) 
             yield label, row, [jobs[name] for name in row.jobs]
 
 
-def _train_split_miou(job_path: Path, stage: str, key: str) -> float | None:
-    """``key`` of the job's evaluation of its training split (of its Painter run for the Painter)."""
-    path = _log_folder(job_path, stage) / "evaluation" / TRAIN_SPLIT_EVALUATION / "metrics.json"
-    if not path.is_file():
-        return None
-    return read_metrics(path).mean.get(key)
-
-
 def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                    logs: TrainingLogs | None = None) -> list[Comparison]:
     """Every (setting, 2D stage, head) whose trainings all have a train mIoU (an evaluation of the
@@ -121,7 +122,7 @@ def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
                 if key not in row.trainings.mean:
                     continue
                 val = [job.metrics.mean[key] for job in jobs]
-                evaluated = [_train_split_miou(job.path, stage, key) for job in jobs]
+                evaluated = [logs.train_split(_log_folder(job.path, stage)).get(key) for job in jobs]
                 if all(value is not None for value in evaluated):
                     gaps.append(Comparison.of(label, (stage, head), evaluated, val, TRAIN_SPLIT))
                     continue
