@@ -261,6 +261,20 @@ def test_resume_skips_painted_scenes_and_overwrite_repaints(mixed_root, tmp_path
     assert any("total: 6 written, 0 skipped" in line for line in report.lines())
 
 
+def test_scene_ids_paint_only_those_scenes_of_the_splits(mixed_root, tmp_path):
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, tmp_path / "all", progress=False)
+    stage = GroundTruthStage()
+    report = paint(stage, module, tmp_path / "fold", splits="train", scene_ids=["4", "000002"], progress=False)
+    assert sorted(stage.seen) == ["000002", "000004"]  # the others were not even loaded
+    assert (report.splits["train"].scenes, report.written, report.skipped) == (2, 2, 0)
+    assert sorted(p.stem for p in (tmp_path / "fold" / "probs").glob("*.npz")) == ["000002", "000004"]
+    every = PainterCache(tmp_path / "all")
+    for scene in ("000002", "000004"):
+        np.testing.assert_array_equal(PainterCache(tmp_path / "fold").read_map(scene, NATIVE_HW[scene]),
+                                      every.read_map(scene, NATIVE_HW[scene]))
+
+
 def test_loader_workers_give_the_same_maps(mixed_root, tmp_path):
     paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=72), tmp_path / "w0", progress=False)
     paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=72, num_workers=2), tmp_path / "w2",
@@ -301,6 +315,8 @@ def test_the_cache_the_configuration_reads_may_be_the_one_being_written(mixed_ro
     ({"splits": ["test"]}, ValueError, "unknown split"),
     ({"splits": []}, ValueError, "at least one"),
     ({"batch_size": 0}, ValueError, "batch_size"),
+    ({"splits": ["train"], "scene_ids": ["1", "3", "6"]}, ValueError, r"2 scene\(s\) in none of the splits.*000003, 000006"),
+    ({"scene_ids": ["scene-1"]}, ValueError, "integers"),
 ])
 def test_bad_arguments_are_refused_before_writing(mixed_root, tmp_path, kwargs, error, match):
     with pytest.raises(error, match=match):

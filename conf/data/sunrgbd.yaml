@@ -15,5 +15,6 @@ eval_short_side: null
 sampling_seed: 0
 painter_cache_dir: null
 painter_channels: null
+held_out_fold: null            # {index: k, folds: K}: train without fold k of K (cross-fitted painting)
 pin_memory: true
 persistent_workers: true

@@ -18,6 +18,7 @@ one, so creating a loader does not shift the random stream the model's dropout d
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -27,6 +28,7 @@ from torch.utils.data import DataLoader
 from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
 from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset
 from .errors import DataError
+from .folds import HeldOutFold
 from .sunrgbd import SUNRGBDReader
 from .transforms import DEFAULT_MAX_DEPTH, AugmentationConfig
 
@@ -58,6 +60,9 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         pin_memory: pin batches (only when CUDA is available).
         persistent_workers: keep workers between epochs (only when num_workers > 0).
         drop_last: drop the last, smaller training batch.
+        held_out_fold: ``{index: k, folds: K}`` (:class:`~mtc.data.folds.HeldOutFold`): the train split
+            without its fold k of K, for training as for evaluating it (the Painters of cross-fitted
+            painting, :mod:`mtc.engine.pointpainting`); None: the whole split.
     """
 
     def __init__(self, root: str | Path, label_version: str = "v2", num_points: int = 20000, batch_size: int = 8,
@@ -66,7 +71,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
                  painter_channels: int | None = None, point_cache_dir: str | Path | None = None,
                  seed: int | None = None, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
                  pad_multiple: int = DEFAULT_PAD_MULTIPLE, pin_memory: bool = True,
-                 persistent_workers: bool = False, drop_last: bool = False, eval_batch_size: int | None = None):
+                 persistent_workers: bool = False, drop_last: bool = False, eval_batch_size: int | None = None,
+                 held_out_fold: HeldOutFold | Mapping | None = None):
         super().__init__()
         if batch_size < 1 or (eval_batch_size is not None and eval_batch_size < 1):
             raise ValueError(f"batch sizes must be >= 1, got {batch_size} and {eval_batch_size}")
@@ -90,6 +96,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
         self.drop_last = drop_last
+        self.held_out_fold = HeldOutFold.from_value(held_out_fold)
         self.datasets: dict[str, SUNRGBDDataset] = {}
         self._resume_at: tuple[int, int] | None = None  # (epoch, batches already trained in it)
 
@@ -101,6 +108,17 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             if not reader.split_path(split).is_file():
                 raise DataError(f"the {split} split file is missing", path=reader.split_path(split))
 
+    def _scene_ids(self, split: str) -> list[str] | None:
+        """The scenes of ``split`` when not its whole split file (a held-out fold of train)."""
+        if split != "train" or self.held_out_fold is None:
+            return None
+        reader = SUNRGBDReader(self.root, self.label_version)
+        scene_ids = reader.scene_ids("train")
+        if len(scene_ids) < self.held_out_fold.folds:
+            raise DataError(f"the train split has {len(scene_ids)} scenes, too few for "
+                            f"{self.held_out_fold.folds} folds (data.held_out_fold)", path=reader.split_path("train"))
+        return self.held_out_fold.training(scene_ids)
+
     def _dataset(self, split: str, train: bool, painted: bool = True) -> SUNRGBDDataset:
         seed = self.seed if self.seed is not None else torch.initial_seed() % _SEED_MODULUS
         return SUNRGBDDataset(
@@ -108,7 +126,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             augmentation=self.augmentation, eval_short_side=self.eval_short_side,
             painter_cache_dir=self.painter_cache_dir if painted else None,
             painter_channels=self.painter_channels if painted else None, seed=seed,
-            sampling_seed=self.sampling_seed, max_depth=self.max_depth, point_cache_dir=self.point_cache_dir)
+            sampling_seed=self.sampling_seed, max_depth=self.max_depth, point_cache_dir=self.point_cache_dir,
+            scene_ids=self._scene_ids(split))
 
     def evaluation_dataset(self, split: str, painted: bool = False) -> SUNRGBDDataset:
         """The unaugmented dataset of any split (train included), e.g. to paint it; ``painted=False``

@@ -38,7 +38,7 @@ import hashlib
 import re
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,7 +51,7 @@ from ..data import batch as keys
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
-from ..data.sunrgbd import SPLITS
+from ..data.sunrgbd import SPLITS, scene_file_name
 from .evaluate import move_batch
 
 PAINTER_STAGE = "painter"
@@ -164,6 +164,20 @@ def _checked_splits(splits: Sequence[str] | str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(chosen))
 
 
+def _checked_scene_ids(scene_ids: Collection[str] | None, datasets: dict) -> set[str] | None:
+    if scene_ids is None:
+        return None
+    try:
+        wanted = {scene_file_name(scene_id) for scene_id in scene_ids}
+    except ValueError as error:
+        raise ValueError(f"scene_ids: scene ids are integers (SUN RGB-D's numbering): {error}") from error
+    missing = sorted(wanted.difference(*(dataset.scene_ids for dataset in datasets.values())))
+    if missing:
+        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise ValueError(f"scene_ids: {len(missing)} scene(s) in none of the splits {list(datasets)}: {shown}")
+    return wanted
+
+
 def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, overwrite: bool) -> PainterCacheWriter:
     if cache_dir.exists() and not cache_dir.is_dir():
         raise DataError("the painter cache path exists but is not a folder", path=cache_dir)
@@ -201,11 +215,13 @@ def _check_probabilities(probs, batch: dict, num_channels: int) -> None:
 
 # -- painting -----------------------------------------------------------------------------------------
 def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device: torch.device, head: str | None,
-                 batch_size: int, overwrite: bool, done: set[str], progress) -> SplitPaintReport:
+                 batch_size: int, overwrite: bool, done: set[str], progress,
+                 wanted: set[str] | None = None) -> SplitPaintReport:
     start = time.perf_counter()
-    report = SplitPaintReport(dataset.split, scenes=len(dataset.scene_ids))
-    todo = [index for index, scene_id in enumerate(dataset.scene_ids)
-            if scene_id not in done and (overwrite or not writer.path(scene_id).is_file())]
+    chosen = [index for index, scene_id in enumerate(dataset.scene_ids) if wanted is None or scene_id in wanted]
+    report = SplitPaintReport(dataset.split, scenes=len(chosen))
+    todo = [index for index in chosen
+            if dataset.scene_ids[index] not in done and (overwrite or not writer.path(dataset.scene_ids[index]).is_file())]
     report.skipped = report.scenes - len(todo)
     task = progress.add_task(f"painting {dataset.split}", total=len(todo)) if progress is not None else None
     if todo:
@@ -231,7 +247,8 @@ def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device:
 
 def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str = DEFAULT_SPLITS,
           device: str | torch.device = "cpu", head: str | None = None, batch_size: int | None = None,
-          overwrite: bool = False, progress: bool = True, source: str | None = None) -> PaintReport:
+          overwrite: bool = False, progress: bool = True, source: str | None = None,
+          scene_ids: Collection[str] | None = None) -> PaintReport:
     """Write ``stage``'s class probabilities of every scene of ``splits`` into the painter cache ``cache_dir``.
 
     Args:
@@ -250,6 +267,8 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
         overwrite: repaint scenes already in the cache.
         progress: show a progress bar (rich, on stderr).
         source: what meta.json records as the producer (default: the stage's class and head).
+        scene_ids: paint only these scenes of ``splits`` (None: all of them); every one must be in
+            one of the splits (a fold of the train split, for cross-fitted painting).
 
     Returns:
         :class:`PaintReport`. Raises DataError for a cache of another format or source (naming its
@@ -267,6 +286,7 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
     if source is None:
         source = f"{type(stage).__name__} head={head or getattr(stage, 'output_head', 'default')}"
     datasets = {split: evaluation_dataset(datamodule, split) for split in chosen}  # fail before writing anything
+    wanted = _checked_scene_ids(scene_ids, datasets)
     writer = _open_writer(cache_dir, class_names, source, overwrite)
 
     report = PaintReport(cache_dir=cache_dir, channel_names=class_names)
@@ -282,7 +302,7 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
         with torch.no_grad(), (bar if bar is not None else contextlib.nullcontext()):
             for split, dataset in datasets.items():
                 report.splits[split] = _paint_split(stage, dataset, writer, datamodule, device, head, batch_size,
-                                                    overwrite, done, bar)
+                                                    overwrite, done, bar, wanted)
     finally:
         if was_training and hasattr(stage, "train"):
             stage.train()
