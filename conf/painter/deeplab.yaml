@@ -16,3 +16,5 @@ loss:
   aux_weight: 0.4            # Eq. 3
 output_head: dl3             # the probabilities written for painting: dl3 | aux | dl3+aux
 ckpt: null                   # start from the painter of an mtc checkpoint (e.g. a trained `cascade=2d` run)
+cross_fit_folds: null        # K >= 2: paint each training scene with a Painter trained without it (K more
+                             # Painters; mtc.engine.pointpainting). null: the paper's, one Painter paints all

@@ -14,6 +14,9 @@ from ..models.cascade import CascadeModule
 STAGE_GROUPS = ("painter", "proposer", "seg3dto2d", "refiner")
 # A stage config may name a checkpoint to start from: ``<stage>.ckpt=PATH`` (e.g. a trained Painter).
 INIT_CHECKPOINT_KEY = "ckpt"
+# Keys of a stage's config that say how its run prepares the stage, not what the stage is
+# (painter.cross_fit_folds: mtc.engine.pointpainting).
+PREPARATION_KEYS = ("cross_fit_folds",)
 
 
 class ConfigError(ValueError):
@@ -69,6 +72,8 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
                           f"add `- {name}: <option>` to the defaults or `+{name}=<option>`")
     node = OmegaConf.to_container(node, resolve=True)
     init_checkpoint = node.pop(INIT_CHECKPOINT_KEY, None)
+    for key in PREPARATION_KEYS:
+        node.pop(key, None)
     fill_input_widths(cfg, name, node)
     extra = {}
     if name in ("proposer", "refiner"):  # the 3D stages measure AP

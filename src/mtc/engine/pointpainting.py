@@ -16,12 +16,27 @@ A cascade with ``cascade.painter: true`` (``2d3d2d3d``, ``2d3d_x3``) trains on p
    another checkpoint is refused, naming its folder);
 3. the configuration is returned with ``data.painter_cache_dir`` / ``data.painter_channels`` set, and
    the cascade trains on the painted points.
+
+**Cross-fitted painting** (``painter.cross_fit_folds=K``, K >= 2; not in the paper, whose recipe is
+the default, null). The Painter's paint of its own training scenes is better than its paint of any
+other scene, so the Proposer learns to trust paint more than test-time paint deserves (docs/results.md,
+"The 2d3d2d3d rows"). With K folds (:mod:`mtc.data.folds`), K more Painters are trained, in
+``<run>/painter_folds/fold<k>/``, each without fold k of the training split (``data.held_out_fold``);
+fold k's training scenes are painted by the Painter that never saw them, and the val split by the
+Painter of step 1, which every later use of the model (mtc-eval, new scenes) paints with. The cache is
+``<run>/painter_folds/painted``. K more trainings, each on (K - 1) / K of the scenes.
+
+**Resume.** ``mtc-train ... ckpt_path=last`` on a painted cascade's folder does not train its Painters
+again: a Painter run of this folder that completed is reused, one that was killed is resumed from its
+own last checkpoint. A fresh run into the folder retrains them and repaints its own cache from
+scratch (an old Painter's maps never mix with a new one's).
 """
 
 from __future__ import annotations
 
 import copy
 import logging
+import shutil
 from pathlib import Path
 
 import torch
@@ -31,16 +46,32 @@ from omegaconf.errors import ValidationError
 log = logging.getLogger(__name__)
 
 PAINTER_RUN = "painter"
+CROSS_FIT_RUNS = "painter_folds"   # <run>/painter_folds/fold<k>/, and the cache painter_folds/painted
+PAINTED_DIR = "painted"
+CROSS_FIT_KEY = "cross_fit_folds"  # painter.cross_fit_folds
 
 
 def needs_painting(cfg: DictConfig) -> bool:
     return bool(cfg.cascade.get("painter", False)) and not cfg.data.get("painter_cache_dir")
 
 
-def painter_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
+def cross_fit_folds(cfg: DictConfig) -> int:
+    """``painter.cross_fit_folds`` checked: 0 when off (null or 0), else the number of folds, >= 2."""
+    from .build import ConfigError
+
+    value = cfg.painter.get(CROSS_FIT_KEY) if cfg.get("painter") is not None else None
+    if value in (None, 0):
+        return 0
+    if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+        raise ConfigError(f"painter.{CROSS_FIT_KEY} must be null (the paper's painting) or an integer >= 2, "
+                          f"got {value!r}")
+    return value
+
+
+def painter_run_config(cfg: DictConfig, output_dir: Path, held_out_fold: dict | None = None) -> DictConfig:
     """The configuration of the Painter's own run: the same data, recipe and trainer, cascade ``2d``,
     then ``painter_run``'s keys over it (type-checked as any override; a :class:`ConfigError` names
-    the key)."""
+    the key). ``held_out_fold``: ``{index, folds}``, a cross-fitting Painter's ``data.held_out_fold``."""
     from .build import ConfigError
 
     sub = copy.deepcopy(cfg)  # interpolations kept: the checkpoint and log folders follow paths.output_dir
@@ -49,6 +80,7 @@ def painter_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
         sub.cascade = {"name": "2d", "stages": [PAINTER_RUN]}
         sub.paths.output_dir = str(output_dir)
         sub.ckpt_path = None
+        sub.painter.ckpt = None   # a fold's Painter must not start from one that saw its held-out scenes
         sub.painter_run = {}
         try:
             sub.merge_with(replaced)
@@ -56,39 +88,132 @@ def painter_run_config(cfg: DictConfig, output_dir: Path) -> DictConfig:
             key = getattr(error, "full_key", None)
             message = getattr(error, "msg", None) or str(error)
             raise ConfigError(f"painter_run.{key}: {message}" if key else f"painter_run: {message}") from error
+        if held_out_fold is not None:
+            sub.data.held_out_fold = dict(held_out_fold)
     return sub
 
 
+def _completed(run_dir: Path) -> bool:
+    from .job_status import read_status
+
+    try:
+        return read_status(run_dir)["status"] == "completed"
+    except (FileNotFoundError, ValueError):
+        return False
+
+
+def trained_painter(cfg: DictConfig, run_dir: Path, train_fn, resuming: bool,
+                    held_out_fold: dict | None = None) -> tuple[Path, bool]:
+    """The last checkpoint of the Painter run in ``run_dir``, and whether it was (re)trained now.
+
+    Resuming the cascade (``ckpt_path`` set): a Painter run that completed is reused; one with a
+    checkpoint but no completion (killed) continues from it. Otherwise it is trained from scratch."""
+    checkpoint = run_dir / "checkpoints" / "last.ckpt"
+    if resuming and checkpoint.is_file() and _completed(run_dir):
+        log.info("resuming: the Painter run %s completed before; reusing %s", run_dir, checkpoint)
+        return checkpoint, False
+    sub = painter_run_config(cfg, run_dir, held_out_fold)
+    if resuming and checkpoint.is_file():
+        log.info("resuming: the Painter run %s stopped before it completed; continuing from %s", run_dir, checkpoint)
+        with open_dict(sub):
+            sub.ckpt_path = str(checkpoint)
+    else:
+        log.info("cascade %s paints its points: training the Painter first (%s)", cfg.cascade.name, run_dir)
+    train_fn(sub)
+    return checkpoint, True
+
+
+def _fresh_cache(cache_dir: Path) -> None:
+    """A run's own cache, about to be painted by Painters trained just now: the maps of the Painters
+    it held before go (they would be refused as another source, or worse, mixed)."""
+    if cache_dir.exists():
+        log.info("removing %s: painted by this folder's previous Painters", cache_dir)
+        shutil.rmtree(cache_dir)
+
+
 def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
-    """Steps 1-3 of the module doc; ``train_fn(cfg)`` trains a run (``mtc.engine.train.train``)."""
+    """Steps 1-3 of the module doc (and the cross-fitting Painters when ``painter.cross_fit_folds``);
+    ``train_fn(cfg)`` trains a run (``mtc.engine.train.train_painter``)."""
     from .build import build_datamodule
     from .checkpoint import load_model
-    from .paint import checkpoint_source, default_output_dir, find_painter, paint
+    from .paint import checkpoint_source, default_output_dir, find_painter
 
+    folds = cross_fit_folds(cfg)
     output_dir = Path(cfg.paths.output_dir)
+    resuming = bool(cfg.get("ckpt_path"))
     checkpoint = cfg.painter.get("ckpt")
+    retrained = False
     cache_dir = None
     if checkpoint is None:
-        log.info("cascade %s paints its points: training the Painter first (%s)", cfg.cascade.name,
-                 output_dir / PAINTER_RUN)
-        painter_dir = output_dir / PAINTER_RUN
-        train_fn(painter_run_config(cfg, painter_dir))
-        checkpoint = painter_dir / "checkpoints" / "last.ckpt"
-        cache_dir = painter_dir / "painted"
+        checkpoint, retrained = trained_painter(cfg, output_dir / PAINTER_RUN, train_fn, resuming)
+        cache_dir = output_dir / PAINTER_RUN / PAINTED_DIR
     checkpoint = Path(checkpoint)
-    model, _ = load_model(checkpoint)
-    painter = find_painter(model)
+    painter = _load_painter(checkpoint, load_model, find_painter)
+    source = checkpoint_source(checkpoint, painter.output_head)
     datamodule = build_datamodule(cfg)
     datamodule.prepare_data()
-    cache_dir = cache_dir or default_output_dir(cfg.data.root, checkpoint)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    report = paint(painter, datamodule, cache_dir, device=device,
-                   source=checkpoint_source(checkpoint, painter.output_head), progress=False)
-    for line in report.lines():
-        log.info(line)
+    if folds:
+        fold_checkpoints = []
+        for index in range(folds):
+            fold_checkpoint, fold_retrained = trained_painter(
+                cfg, output_dir / CROSS_FIT_RUNS / f"fold{index}", train_fn, resuming,
+                held_out_fold={"index": index, "folds": folds})
+            fold_checkpoints.append(fold_checkpoint)
+            retrained = retrained or fold_retrained
+        cache_dir = output_dir / CROSS_FIT_RUNS / PAINTED_DIR
+        if retrained:
+            _fresh_cache(cache_dir)
+        channels = _paint_cross_fitted(painter, source, fold_checkpoints, datamodule, cache_dir,
+                                       load_model, find_painter)
+    else:
+        if retrained:
+            _fresh_cache(cache_dir)
+        cache_dir = cache_dir or default_output_dir(cfg.data.root, checkpoint)
+        channels = _paint_and_log(painter, datamodule, cache_dir, source=source)
     painted = copy.deepcopy(cfg)
     with open_dict(painted):
         painted.data.painter_cache_dir = str(cache_dir)
-        painted.data.painter_channels = report.num_channels
+        painted.data.painter_channels = channels
         painted.painter.ckpt = str(checkpoint)  # the stored config says which Painter painted the points
     return painted
+
+
+def _load_painter(checkpoint: Path, load_model, find_painter):
+    model, _ = load_model(checkpoint)
+    return find_painter(model)
+
+
+def _paint_and_log(painter, datamodule, cache_dir: Path, **kwargs) -> int:
+    from .paint import paint
+
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    report = paint(painter, datamodule, cache_dir, device=device, progress=False, **kwargs)
+    for line in report.lines():
+        log.info(line)
+    return report.num_channels
+
+
+def _paint_cross_fitted(painter, source: str, fold_checkpoints: list[Path], datamodule, cache_dir: Path,
+                        load_model, find_painter) -> int:
+    """val by ``painter``; fold k of train by the Painter of ``fold_checkpoints[k]``. One source string
+    names them all, so the cache resumes as one and refuses any other set of Painters."""
+    from ..data.folds import HeldOutFold
+    from ..data.sunrgbd import SUNRGBDReader
+    from .paint import checkpoint_source
+
+    fold_painters = [_load_painter(path, load_model, find_painter) for path in fold_checkpoints]
+    folds = len(fold_painters)
+    names = [checkpoint_source(path, fold.output_head) for path, fold in zip(fold_checkpoints, fold_painters)]
+    combined = f"cross-fit {folds} folds; val: {source}; " + "; ".join(
+        f"train fold {index}: {name}" for index, name in enumerate(names))
+    channels = _paint_and_log(painter, datamodule, cache_dir, splits=("val",), source=combined)
+    training_scenes = SUNRGBDReader(datamodule.root, datamodule.label_version).scene_ids("train")
+    for index, fold_painter in enumerate(fold_painters):
+        scenes = HeldOutFold(index, folds).held_out(training_scenes)
+        log.info("cross-fit: painting fold %d of %d (%d training scenes) with %s", index, folds, len(scenes),
+                 fold_checkpoints[index])
+        if _paint_and_log(fold_painter, datamodule, cache_dir, splits=("train",), source=combined,
+                          scene_ids=scenes) != channels:
+            raise ValueError(f"cross-fit: the Painter {fold_checkpoints[index]} has other classes than "
+                             f"the one painting val")
+    return channels

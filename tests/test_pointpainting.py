@@ -1,0 +1,120 @@
+"""A painted cascade's preparation (mtc.engine.pointpainting): its Painter runs, resuming them, and
+cross-fitted painting (painter.cross_fit_folds), on the real configs with tiny trainings."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+from test_train_eval import TINY_2D, compose_train
+
+from mtc.data.folds import HeldOutFold
+from mtc.data.sunrgbd import SUNRGBDReader
+from mtc.engine.build import ConfigError, build_datamodule
+from mtc.engine.checkpoint import load_model
+from mtc.engine.paint import find_painter, paint
+from mtc.engine.pointpainting import cross_fit_folds, trained_painter
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+PAINTED = TINY_2D + ["cascade=2d3d2d3d", "evaluate=false"]
+
+
+def digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def last_checkpoint(run: Path) -> Path:
+    return run / "checkpoints" / "last.ckpt"
+
+
+# -- which Painter runs train, and from where ------------------------------------------------------
+@pytest.mark.parametrize("resuming, state, trains_from", [
+    (False, "completed", "scratch"),   # a fresh run retrains whatever the folder holds
+    (True, "completed", None),         # resuming: a completed Painter is reused
+    (True, "running", "checkpoint"),   # resuming: a killed one continues from its checkpoint
+    (True, None, "scratch"),           # resuming before the Painter wrote a checkpoint
+])
+def test_a_painter_run_is_trained_reused_or_continued(tmp_path, resuming, state, trains_from):
+    cfg = compose_train(tmp_path, PAINTED)
+    run_dir = tmp_path / "run" / "painter"
+    if state is not None:
+        last_checkpoint(run_dir).parent.mkdir(parents=True)
+        last_checkpoint(run_dir).write_bytes(b"weights")
+        (run_dir / "status.json").write_text(json.dumps({"status": state}))
+    calls = []
+    checkpoint, trained = trained_painter(cfg, run_dir, calls.append, resuming)
+    assert checkpoint == last_checkpoint(run_dir) and trained == (trains_from is not None)
+    if trains_from is None:
+        assert calls == []
+        return
+    (sub,) = calls
+    assert sub.cascade.stages == ["painter"] and sub.paths.output_dir == str(run_dir)
+    assert sub.ckpt_path == (str(checkpoint) if trains_from == "checkpoint" else None)
+
+
+@pytest.mark.parametrize("value", [1, -2, 2.5, True, "two"])
+def test_bad_cross_fit_folds_are_a_config_error(tmp_path, value):
+    cfg = compose_train(tmp_path, PAINTED)
+    OmegaConf.update(cfg, "painter.cross_fit_folds", value)
+    with pytest.raises(ConfigError, match="painter.cross_fit_folds"):
+        cross_fit_folds(cfg)
+
+
+# -- whole trainings -------------------------------------------------------------------------------
+def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
+    """``ckpt_path=last`` used to retrain the Painter, then refuse its own cache (another source)."""
+    from mtc.engine.train import train
+
+    train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=1"]))
+    painter = last_checkpoint(tmp_path / "run" / "painter")
+    before = digest(painter)
+    train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", "ckpt_path=last"]))
+    assert digest(painter) == before
+    assert json.loads((tmp_path / "run" / "status.json").read_text())["status"] == "completed"
+
+
+def test_cross_fit_paints_each_training_scene_with_a_painter_that_never_saw_it(tmp_path):
+    from mtc.engine.train import train
+
+    train(compose_train(tmp_path, PAINTED + ["painter.cross_fit_folds=2"]))
+    run = tmp_path / "run"
+    stored = OmegaConf.load(run / "config.yaml")
+    cache = run / "painter_folds" / "painted"
+    assert stored.data.painter_cache_dir == str(cache)
+    assert "cross-fit 2 folds" in json.loads((cache / "meta.json").read_text())["source"]
+    full_cfg = compose_train(tmp_path, PAINTED)
+    training_scenes = SUNRGBDReader(full_cfg.data.root).scene_ids("train")
+    reference = build_datamodule(full_cfg)
+    for index in range(2):
+        fold_run = run / "painter_folds" / f"fold{index}"
+        fold_cfg = OmegaConf.load(fold_run / "config.yaml")
+        assert dict(fold_cfg.data.held_out_fold) == {"index": index, "folds": 2}
+        held_out = HeldOutFold(index, 2).held_out(training_scenes)
+        trained_on = build_datamodule(fold_cfg)._dataset("train", train=True).scene_ids
+        assert set(trained_on).isdisjoint(held_out) and len(trained_on) + len(held_out) == len(training_scenes)
+        # The cache's maps of fold k are the fold-k Painter's.
+        fold_painter = find_painter(load_model(last_checkpoint(fold_run))[0])
+        paint(fold_painter, reference, tmp_path / f"again{index}", splits="train", scene_ids=held_out, progress=False)
+        for scene in held_out:
+            np.testing.assert_array_equal(_raw(cache, scene), _raw(tmp_path / f"again{index}", scene))
+    # val: the Painter trained on every training scene, the one the model keeps.
+    assert stored.painter.ckpt == str(last_checkpoint(run / "painter"))
+    full_painter = find_painter(load_model(last_checkpoint(run / "painter"))[0])
+    paint(full_painter, reference, tmp_path / "val", splits="val", progress=False)
+    for scene in SUNRGBDReader(full_cfg.data.root).scene_ids("val"):
+        np.testing.assert_array_equal(_raw(cache, scene), _raw(tmp_path / "val", scene))
+    # Resuming reuses all three Painters and their cache.
+    painters = {path: digest(path) for path in run.glob("painter*/**/last.ckpt")}
+    assert len(painters) == 3
+    train(compose_train(tmp_path, PAINTED + ["painter.cross_fit_folds=2", "trainer.max_epochs=2", "ckpt_path=last"]))
+    assert {path: digest(path) for path in painters} == painters
+
+
+def _raw(cache: Path, scene: str) -> np.ndarray:
+    with np.load(cache / "probs" / f"{scene}.npz") as stored:
+        return stored["probs"]
