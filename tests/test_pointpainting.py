@@ -81,8 +81,16 @@ def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
 def test_cross_fit_paints_each_training_scene_with_a_painter_that_never_saw_it(tmp_path):
     from mtc.engine.train import train
 
-    train(compose_train(tmp_path, PAINTED + ["painter.cross_fit_folds=2"]))
+    from mtc.cli.eval import main as mtc_eval
+
+    train(compose_train(tmp_path, PAINTED + ["painter.cross_fit_folds=2", "evaluate=true", "eval.pictures=0",
+                                             "viz.num_scenes=0"]))
     run = tmp_path / "run"
+    # mtc-eval finds the cross-fitted cache from the stored configuration and reproduces the evaluation.
+    assert mtc_eval([str(last_checkpoint(run)), "eval.seeds=[0,1]", f"eval.output_dir={tmp_path / 'eval'}",
+                     "eval.device=cpu"]) == 0
+    assert (json.loads((tmp_path / "eval" / "metrics.json").read_text())["runs"]
+            == json.loads((run / "evaluation" / "metrics.json").read_text())["runs"])
     stored = OmegaConf.load(run / "config.yaml")
     cache = run / "painter_folds" / "painted"
     assert stored.data.painter_cache_dir == str(cache)
