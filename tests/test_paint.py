@@ -9,6 +9,7 @@ crop and resize). A small real Painter checks that the maps do not depend on the
 
 from __future__ import annotations
 
+import importlib.util
 import shlex
 import shutil
 import string
@@ -38,6 +39,8 @@ from mtc.data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, ImageResize
 from mtc.engine.paint import _scene_probabilities, paint
 from mtc.models.deeplab import build_deeplabv3plus
 from mtc.models.painter import Painter
+
+REPO = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
@@ -187,6 +190,28 @@ def test_native_maps_are_stored_exactly(mixed_root, tmp_path):
                              for c in range(NUM_SEG_CLASSES)])
         assert stored.shape == (NUM_SEG_CLASSES, h, w) and stored.dtype == np.uint8
         assert np.abs(stored.astype(int) - np.rint(expected * 255).astype(int)).max() <= 1, scene
+
+
+def test_ground_truth_painting_script_paints_the_one_hot_masks(mixed_root, tmp_path, capsys):
+    """scripts/paint_ground_truth.py (mtc.engine.paint.GroundTruthPainter) writes exactly the maps of
+    the one-hot fake the chain tests above check, and refuses a folder another source painted."""
+    spec = importlib.util.spec_from_file_location("paint_ground_truth", REPO / "scripts" / "paint_ground_truth.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    reference = tmp_path / "reference"
+    paint(GroundTruthStage(), datamodule(mixed_root), reference, progress=False)
+    out = tmp_path / "ground_truth"
+    assert script.main([str(mixed_root), "--out", str(out), "--workers", "0"]) == 0
+    printed = capsys.readouterr().out
+    assert "train: 4 written" in printed and "val: 2 written" in printed
+    assert f"data.painter_cache_dir={out} data.painter_channels={NUM_SEG_CLASSES}" in printed
+    assert PainterCache(out).channel_names == list(SEG_CLASS_NAMES)
+    for scene, stored in stored_maps(out).items():
+        np.testing.assert_array_equal(stored, stored_maps(reference)[scene], err_msg=scene)
+    assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0"]) == 1
+    assert "reference/meta.json: the cache was painted by" in capsys.readouterr().err
+    assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0", "--overwrite"]) == 0
+    assert "train: 4 written" in capsys.readouterr().out
 
 
 def test_resized_batches_go_back_to_the_native_pixels(mixed_root, tmp_path):

@@ -48,6 +48,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from ..data import batch as keys
+from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
@@ -211,6 +212,28 @@ def _check_probabilities(probs, batch: dict, num_channels: int) -> None:
         shape = tuple(probs.shape) if isinstance(probs, torch.Tensor) else type(probs).__name__
         raise ValueError(f"the stage's probabilities must be (B, C, H, W) = {expected} over the padded batch "
                          f"image (C = len(stage.class_names)), got {shape} for scenes {batch[keys.SCENE_ID]}")
+
+
+class GroundTruthPainter(torch.nn.Module):
+    """A stand-in Painter whose probabilities are the scene's projected 2D ground truth, one-hot;
+    pixels the ground truth leaves unlabelled (no point, or points of two boxes) get the uniform
+    distribution. The paint a perfect Painter would give: the upper bound of what PointPainting can
+    hand a Proposer, for ablations (``scripts/paint_ground_truth.py``). Not a model to deploy -- it
+    reads the labels."""
+
+    class_names = SEG_CLASS_NAMES
+    output_head = "ground truth"
+
+    def forward(self, batch: dict) -> dict:
+        return {}
+
+    def probabilities(self, batch: dict, head: str | None = None) -> torch.Tensor:
+        labels = batch[keys.SEG_GT]
+        classes = len(self.class_names)
+        # label -> its one-hot row; anything else (SEG_IGNORE) -> the uniform row
+        lookup = torch.full((256, classes), 1.0 / classes, device=labels.device)
+        lookup[:classes] = torch.eye(classes, device=labels.device)
+        return lookup[labels.long().clamp(0, 255)].permute(0, 3, 1, 2)
 
 
 # -- painting -----------------------------------------------------------------------------------------
