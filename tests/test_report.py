@@ -357,6 +357,22 @@ def test_the_experiment_name_picks_its_table_and_unknown_settings_get_none():
     assert {table.section for table in PAPER_TABLES} >= {"table1_sota", "table4_points_per_roi", "table8_first_2d_backbone"}
 
 
+def test_the_pipeline_facet_writes_each_cascade_as_the_paper_does():
+    from mtc.report.paper import facets
+
+    def pipeline(stages, painter=False, recursions=1):
+        config = {"cascade": {"stages": stages, "painter": painter, "recursions": recursions}}
+        return facets(config, ["pipeline"])[0]
+
+    full = ["proposer", "seg3dto2d", "refiner"]
+    assert pipeline(["proposer"]) == "3d" and pipeline(["painter"]) == "2d"
+    assert pipeline(["proposer", "refiner"]) == "3d3d" and pipeline(full) == "3d2d3d"
+    assert pipeline(["proposer"], painter=True) == "2d3d"  # PointPainting + VoteNet, not 2d3d2d3d
+    assert pipeline(full, painter=True) == "2d3d2d3d"
+    assert pipeline(full, painter=True, recursions=3) == "2d3d2d3d2d3d2d3d"  # Table 6's x3
+    assert pipeline(["proposer", "mystery"]) is None
+
+
 def test_preset_labels_name_the_table_and_its_rows(tmp_path):
     # As conf/experiment/synthetic_table2 writes them: table.row = the training fusion, table.base the
     # base evaluation's test fusion, the variant "dl3+aux" the other test fusion.

@@ -191,7 +191,7 @@ def test_unknown_stage_list_is_a_config_error(tmp_path):
         build_model(cfg)
 
 
-CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d", "2d3d2d3d")
+CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d", "2d3d", "2d3d2d3d")
 
 
 @pytest.fixture(scope="module")
@@ -212,8 +212,8 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
 
     tmp_path, headline = trained_cascades[cascade]
     before = json.loads((tmp_path / "run" / "evaluation" / "metrics.json").read_text())
-    stage = {"2d": "painter", "3d3d": None}.get(cascade, "seg3dto2d")
-    if cascade == "2d3d2d3d":  # trained its Painter first, in its own run folder, and painted both splits
+    stage = {"2d": "painter", "3d3d": None, "2d3d": None}.get(cascade, "seg3dto2d")
+    if cascade in ("2d3d", "2d3d2d3d"):  # trained its Painter first, in its own run folder, and painted both splits
         assert (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").is_file()
         assert len(list((tmp_path / "run" / "painter" / "painted" / "probs").glob("*.npz"))) == 6
     for head in ("dl3", "aux", "dl3+aux") if stage else ():
@@ -228,7 +228,7 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     assert len(list(figures.glob("*_cascade.png"))) == 2
     assert len(list(figures.glob("*.ply"))) == 2
     # Each 3D stage drawn from its best-F1 score (viz.score_threshold: null); the Painter alone draws no box.
-    detectors = {"2d": [], "3d2d": ["proposer"]}.get(cascade, ["proposer", "refiner"])
+    detectors = {"2d": [], "3d2d": ["proposer"], "2d3d": ["proposer"]}.get(cascade, ["proposer", "refiner"])
     operating_points = figures / "operating_points.json"
     assert (list(json.loads(operating_points.read_text())) if operating_points.exists() else []) == detectors
     out = tmp_path / "eval"

@@ -71,16 +71,19 @@ def cascade_stages(config: Mapping) -> list[str]:
 
 
 def _pipeline(config: Mapping) -> str | None:
-    """The cascade as the paper writes it: "3d3d", "3d2d3d", "2d3d2d3d" (+ "2d3d" per extra recursion)."""
+    """The cascade as the paper writes it: "3d3d", "3d2d3d", "2d3d", "2d3d2d3d" (+ "2d3d" per extra recursion)."""
     stages = cascade_stages(config)
     if stages == ["painter"]:
         return "2d"
     names = {"proposer": "3d", "seg3dto2d": "2d", "refiner": "3d"}
     if not stages or any(stage not in names for stage in stages):
         return None
+    pipeline = "".join(names[stage] for stage in stages)
     if not config_value(config, "cascade.painter", False):
-        return "".join(names[stage] for stage in stages)
-    return _painted_pipeline(int(config_value(config, "cascade.recursions", 1) or 1))
+        return pipeline
+    # Each recursion after the first repaints the points and runs the 3D-2D-3D stages again.
+    recursions = int(config_value(config, "cascade.recursions", 1) or 1)
+    return "2d" + pipeline + "2d3d" * (recursions - 1)
 
 
 def _refiner_fusion(config: Mapping, key: str) -> str | None:
