@@ -163,7 +163,10 @@ def test_ddp_ranks_train_on_disjoint_shards_and_validate_every_scene_once(ddp_ru
     assert sorted(len(rank["val"]) for rank in ranks) == [1, 2]
 
 
-def test_ddp_validation_equals_a_single_process_validation_of_the_same_weights(ddp_run):
+def test_ddp_validation_equals_a_single_process_validation_of_the_same_weights(ddp_run, single_torch_thread):
+    # One thread, as each rank had (OMP_NUM_THREADS=1): with two, the convolutions sum in another
+    # order and the proposals move by ~1e-7, enough to change the AP of this barely trained model
+    # (AP@0.25 0.00413 against the ranks' 0.00424 on 2026-12-20) -- rounding, not the gathering.
     import pytorch_lightning as pl
 
     from mtc.engine.build import build_datamodule
