@@ -81,9 +81,7 @@ def _pipeline(config: Mapping) -> str | None:
     pipeline = "".join(names[stage] for stage in stages)
     if not config_value(config, "cascade.painter", False):
         return pipeline
-    # Each recursion after the first repaints the points and runs the 3D-2D-3D stages again.
-    recursions = int(config_value(config, "cascade.recursions", 1) or 1)
-    return "2d" + pipeline + "2d3d" * (recursions - 1)
+    return _painted_pipeline(int(config_value(config, "cascade.recursions", 1) or 1), pipeline)
 
 
 def _refiner_fusion(config: Mapping, key: str) -> str | None:
@@ -172,8 +170,10 @@ def _recursions(evaluation: str | None) -> int:
     return 1 if evaluation is None else int(evaluation.removeprefix("recursions_"))
 
 
-def _painted_pipeline(recursions: int) -> str:
-    return "2d" + "3d2d" * recursions + "3d"
+def _painted_pipeline(recursions: int, stages: str = "3d2d3d") -> str:
+    """The Painter ("2d"), then ``stages``; each recursion after the first repaints the points and
+    runs the 3D-2D-3D stages again."""
+    return "2d" + stages + "2d3d" * (recursions - 1)
 
 
 def _table8(section: dict) -> dict:
