@@ -11,7 +11,7 @@
 #   mtc-report outputs/train/multiruns/<time>
 #   mtc-train -m experiment=synthetic_claims +experiment/rows/benchmark@_global_=2d3d2d3d painter.cross_fit_folds=2
 #       the 2d3d2d3d rows with cross-fitted painting (not in the paper; +2 fold Painters per training)
-#   mtc-train experiment=synthetic_claims cascade=2d3d seed=2      one training of PointPainting + VoteNet (docs/results.md)
+#   mtc-train experiment=synthetic_claims cascade=2d3d seed=S      one training of PointPainting + VoteNet (docs/results.md, paint quality)
 # On the 2-core CPU of the development machines, three 1-thread jobs side by side (2026-12-14): 20 min a
 # training of 3d, 42 of 3d3d, 98 of 3d2d3d; two side by side (2026-12-17): 100 of 2d3d2d3d (its Painter
 # 36, the cascade 64). Results: docs/results.md.
