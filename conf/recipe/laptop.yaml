@@ -12,7 +12,7 @@ defaults:
 recipe:
   name: laptop
   scheduler:
-    milestones: [8, 11]
+    milestones: [6, 8]
 trainer:
-  max_epochs: 12
-  check_val_every_n_epoch: 4
+  max_epochs: 9
+  check_val_every_n_epoch: 3
