@@ -8,17 +8,28 @@ Arguments whose annotation OmegaConf cannot express (unions of objects, callable
 
 They are registered in Hydra's ConfigStore by :func:`register_schemas`, which ``conf/__init__.py``
 calls, and used as the first default of ``trainer/default.yaml``, ``data/*.yaml`` and ``train.yaml``.
+The derived fields are cached as JSON (:func:`load_specs`, in :func:`cache_dir`), so that composing
+-- and refusing a bad override -- does not import Lightning and torch.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import hashlib
+import importlib.metadata
+import importlib.util
 import inspect
+import json
+import os
+import sys
 import types
 import typing
 from dataclasses import field, make_dataclass
 from pathlib import Path
 from typing import Any, Optional
+
+from ..io import atomic_write_text
 
 _PRIMITIVES = (int, float, bool, str)
 
@@ -64,39 +75,69 @@ def _resolved_hints(function) -> dict:
         return hints
 
 
-def _default(parameter: inspect.Parameter):
+# A derived field is stored as JSON (the cache below): its OmegaConf type by name, and its default.
+_TYPE_NAMES = {int: "int", float: "float", bool: "bool", str: "str"}
+_TYPES_BY_NAME = {name: kind for kind, name in _TYPE_NAMES.items()}
+
+
+def _default_spec(parameter: inspect.Parameter) -> dict:
+    """The argument's default as JSON: {"missing": true}, {"factory": [...]} (copied for each config)
+    or {"value": v}."""
     value = parameter.default
     if value is inspect.Parameter.empty:
-        return dataclasses.MISSING
+        return {"missing": True}
     if value is None or isinstance(value, _PRIMITIVES):
-        return value
+        return {"value": value}
     if isinstance(value, Path):
-        return str(value)
+        return {"value": str(value)}
     if isinstance(value, (list, tuple, dict)):
-        return field(default_factory=lambda v=value: type(v)(v) if not isinstance(v, tuple) else list(v))
-    return None  # an object default (a plugin instance, ...) is not expressible: leave it unset
+        try:
+            json.dumps(value)
+        except (TypeError, ValueError):
+            return {"value": None}  # holds objects: not expressible either
+        return {"factory": list(value) if isinstance(value, tuple) else value}
+    return {"value": None}  # an object default (a plugin instance, ...) is not expressible: leave it unset
 
 
-def schema_from_signature(name: str, target: type, extra: dict[str, tuple[Any, Any]] | None = None) -> type:
-    """A dataclass with ``_target_`` and one field per constructor argument of ``target``."""
-    fields = [("_target_", str, field(default=f"{target.__module__}.{target.__qualname__}"))]
+def signature_spec(target: type) -> dict:
+    """``target``'s constructor arguments as JSON: its dotted path and, per argument, type and default."""
     hints = _resolved_hints(target.__init__)
+    fields = []
     for parameter in inspect.signature(target.__init__).parameters.values():
         if parameter.name == "self" or parameter.kind in (parameter.VAR_POSITIONAL, parameter.VAR_KEYWORD):
             continue
         kind = _omegaconf_type(hints.get(parameter.name, parameter.annotation))
-        default = _default(parameter)
-        if default is None and kind is not Any and typing.get_origin(kind) is not typing.Union:
+        optional = typing.get_origin(kind) is typing.Union
+        inner = typing.get_args(kind)[0] if optional else kind
+        default = _default_spec(parameter)
+        if default.get("value", 0) is None and inner is not Any:
+            optional = True
+        fields.append({"name": parameter.name, "type": _TYPE_NAMES.get(inner, "any"), "optional": optional, **default})
+    return {"target": f"{target.__module__}.{target.__qualname__}", "fields": fields}
+
+
+def schema_from_spec(name: str, spec: dict, extra: dict[str, tuple[Any, Any]] | None = None) -> type:
+    """A dataclass with ``_target_`` and one field per argument of a :func:`signature_spec`."""
+    fields = [("_target_", str, field(default=spec["target"]))]
+    for argument in spec["fields"]:
+        kind = _TYPES_BY_NAME.get(argument["type"], Any)
+        if argument["optional"] and kind is not Any:
             kind = Optional[kind]
-        if isinstance(default, dataclasses.Field):
-            fields.append((parameter.name, kind, default))
-        elif default is dataclasses.MISSING:
-            fields.append((parameter.name, kind, field(default="???")))
+        if argument.get("missing"):
+            fields.append((argument["name"], kind, field(default="???")))
+        elif "factory" in argument:
+            factory = argument["factory"]
+            fields.append((argument["name"], kind, field(default_factory=lambda v=factory: copy.deepcopy(v))))
         else:
-            fields.append((parameter.name, kind, field(default=default)))
+            fields.append((argument["name"], kind, field(default=argument["value"])))
     for key, (kind, default) in (extra or {}).items():
         fields.append((key, kind, field(default=default) if not isinstance(default, dataclasses.Field) else default))
     return make_dataclass(name, fields)
+
+
+def schema_from_signature(name: str, target: type, extra: dict[str, tuple[Any, Any]] | None = None) -> type:
+    """A dataclass with ``_target_`` and one field per constructor argument of ``target``."""
+    return schema_from_spec(name, signature_spec(target), extra)
 
 
 @dataclasses.dataclass
@@ -155,24 +196,102 @@ class TrainSchema:
     painter_run: Any = field(default_factory=dict)
 
 
-_REGISTERED = False
+# ---------------------------------------------------------------------------------------------------
+# The cache. Deriving the schemas imports Lightning and torch (~5 s of the ~9 s a bad override took to
+# fail); composing needs neither. So the derived specs are kept as JSON, one file per Python
+# environment, with a key over everything they are derived from: the Python and Lightning versions,
+# the source of Lightning's Trainer, and of this file and mtc.data (the DataModule and the defaults it
+# imports). Any change there rebuilds the file; a corrupt or unreadable one is rebuilt; an
+# unwritable cache folder only costs the import.
+# ---------------------------------------------------------------------------------------------------
+
+_CACHE_FORMAT = 1
 
 
-def register_schemas() -> None:
-    global _REGISTERED
-    if _REGISTERED:
-        return
+def cache_dir() -> Path:
+    """``$MTC_CACHE_DIR``, else ``$XDG_CACHE_HOME/mtc``, else ``~/.cache/mtc``."""
+    if os.environ.get("MTC_CACHE_DIR"):
+        return Path(os.environ["MTC_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mtc"
+
+
+def _cache_key() -> str | None:
+    """A digest of what the specs are derived from, read without importing it; None: no Lightning."""
+    lightning = importlib.util.find_spec("pytorch_lightning")
+    if lightning is None or lightning.origin is None:
+        return None
+    digest = hashlib.sha256(f"{_CACHE_FORMAT} {sys.version}".encode())
+    for distribution in ("pytorch-lightning", "lightning-fabric", "torch"):
+        try:
+            digest.update(f"{distribution}={importlib.metadata.version(distribution)}".encode())
+        except importlib.metadata.PackageNotFoundError:
+            digest.update(f"{distribution} absent".encode())
+    sources = [Path(lightning.origin).parent / "trainer" / "trainer.py", Path(__file__),
+               *sorted((Path(__file__).resolve().parents[1] / "data").glob("*.py"))]
+    for source in sources:
+        digest.update(source.name.encode())
+        digest.update(source.read_bytes() if source.is_file() else b"absent")
+    return digest.hexdigest()
+
+
+def _cache_file(folder: Path) -> Path:
+    environment = hashlib.sha256(f"{sys.prefix} {Path(__file__).resolve()}".encode()).hexdigest()[:16]
+    return folder / f"schemas-{environment}.json"
+
+
+def _derive_specs() -> dict:
     import pytorch_lightning as pl
-    from hydra.core.config_store import ConfigStore
 
     from ..data.datamodule import SUNRGBDDataModule
 
+    return {"trainer": signature_spec(pl.Trainer), "data": signature_spec(SUNRGBDDataModule)}
+
+
+def _valid_specs(specs) -> bool:
+    return isinstance(specs, dict) and all(
+        isinstance(specs.get(key), dict) and isinstance(specs[key].get("target"), str)
+        and isinstance(specs[key].get("fields"), list)
+        and all(isinstance(f, dict) and {"name", "type", "optional"} <= f.keys() for f in specs[key]["fields"])
+        for key in ("trainer", "data"))
+
+
+def load_specs(folder: Path | None = None) -> dict:
+    """The Trainer's and the DataModule's specs: from the cache when its key matches, else derived and cached."""
+    folder = cache_dir() if folder is None else folder
+    key = _cache_key()
+    path = _cache_file(folder)
+    if key is not None:
+        try:
+            cached = json.loads(path.read_text())
+            if cached.get("key") == key and _valid_specs(cached.get("specs")):
+                return cached["specs"]
+        except (OSError, ValueError, AttributeError):
+            pass  # absent, unreadable or corrupt: derive again and overwrite
+    specs = _derive_specs()
+    if key is not None:
+        try:  # a reader running beside us sees the old file or the new one, never half of one
+            atomic_write_text(path, json.dumps({"key": key, "specs": specs}, indent=1))
+        except OSError:
+            pass  # an unwritable cache folder: derive again next time
+    return specs
+
+
+_REGISTERED = False
+
+
+def register_schemas(folder: Path | None = None) -> None:
+    global _REGISTERED
+    if _REGISTERED:
+        return
+    from hydra.core.config_store import ConfigStore
+
+    specs = load_specs(folder)
     store = ConfigStore.instance()
     store.store(name="train_schema", node=TrainSchema)
-    store.store(group="trainer", name="trainer_schema", node=schema_from_signature("TrainerSchema", pl.Trainer))
+    store.store(group="trainer", name="trainer_schema", node=schema_from_spec("TrainerSchema", specs["trainer"]))
     # Real data takes the DataModule's arguments only; the synthetic one adds its `synthesize` settings
     # (a `synthesize: null` reaching SUNRGBDDataModule would be an unexpected argument).
-    store.store(group="data", name="data_schema", node=schema_from_signature("DataSchema", SUNRGBDDataModule))
-    store.store(group="data", name="synthetic_data_schema", node=schema_from_signature(
-        "SyntheticDataSchema", SUNRGBDDataModule, extra={"synthesize": (Optional[dict[str, Any]], None)}))
+    store.store(group="data", name="data_schema", node=schema_from_spec("DataSchema", specs["data"]))
+    store.store(group="data", name="synthetic_data_schema", node=schema_from_spec(
+        "SyntheticDataSchema", specs["data"], extra={"synthesize": (Optional[dict[str, Any]], None)}))
     _REGISTERED = True
