@@ -57,7 +57,6 @@ import contextlib
 import copy
 import json
 import os
-import platform
 import tempfile
 import time
 import warnings
@@ -71,6 +70,7 @@ from cascade_timing import (OTHER_INFERENCE, OTHER_TRAIN, PAINTER_ROW, ROI_SAMPL
                             same_outputs)
 from mtc.data.dataset import SampleKey
 from mtc.engine.build import build_datamodule, build_model, build_stage, compose_run
+from mtc.engine.machine import describe_machine, machine_summary
 from mtc.engine.pointpainting import needs_painting
 from mtc.io import atomic_write_text
 
@@ -215,9 +215,10 @@ def print_tables(results: dict, markdown: bool) -> None:
 
 def machine_line(device: torch.device) -> str:
     load = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU {platform.processor() or ''}"
-    return (f"{where.strip()}, {os.cpu_count()} CPUs, torch {torch.__version__}, {torch.get_num_threads()} threads, "
-            f"load average {load}")
+    machine = describe_machine()
+    if device.type != "cuda":
+        machine.pop("gpu", None)  # a CPU run on a GPU machine
+    return f"{machine_summary(machine)}, load average {load}"
 
 
 # -- main ---------------------------------------------------------------------------------------------

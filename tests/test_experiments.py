@@ -286,11 +286,14 @@ def test_job_status_records_success_and_failure(tmp_path):
         record["headline"] = {"mAP": 0.5}
     done = read_status(tmp_path / "ok")
     assert done["status"] == "completed" and done["headline"] == {"mAP": 0.5} and done["seconds"] >= 0
+    machine = {"cpu": "AMD EPYC", "cpus": 2}
     with pytest.raises(MemoryError, match="out of memory"):
-        with job_status(tmp_path / "oom"):
+        with job_status(tmp_path / "oom", machine=machine):
+            assert read_status(tmp_path / "oom")["machine"] == machine  # known from the start
             raise MemoryError("out of memory")
     failed = read_status(tmp_path / "oom")
     assert failed["status"] == "failed" and failed["error"] == "MemoryError: out of memory"
+    assert failed["machine"] == machine
     assert "raise MemoryError" in failed["traceback"]
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "status.json").write_text("{trunc")

@@ -88,3 +88,22 @@ def test_the_run_summary_names_what_landed_and_how_to_reproduce_it(tmp_path):
     assert "AP@0.25 15.2, mAP 3.8, seg3dto2d/dl3/mIoU 20.6" in text  # in %, per-class figures left out
     assert "bed" not in text and "painter run" not in text  # nothing that is not there
     assert f"mtc-eval {run.resolve() / 'checkpoints' / 'last.ckpt'}" in text
+    assert "machine" not in text  # no status.json here
+    (run / "status.json").write_text(json.dumps({"status": "completed", "machine": {
+        "cpu": "AMD EPYC", "family": "23", "model": "1", "mhz": 1996, "cpus": 2, "torch": "2.14.1", "threads": 2}}))
+    out = io.StringIO()
+    print_run_summary(run, 754.4, console=Console(file=out, width=120))
+    assert "machine      AMD EPYC (family 23 model 1, 1996 MHz), 2 CPUs, torch 2.14.1, 2 threads" in out.getvalue()
+
+
+def test_the_machine_is_read_from_cpuinfo(tmp_path):
+    from mtc.engine.machine import cpu_description, describe_machine, machine_summary
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 23\nmodel\t\t: 1\n"
+                       "model name\t: AMD EPYC\ncpu MHz\t\t: 1996.249\n\nprocessor\t: 1\nmodel name\t: other\n")
+    assert cpu_description(cpuinfo) == {"cpu": "AMD EPYC", "family": "23", "model": "1", "mhz": 1996}
+    assert "cpu" in cpu_description(tmp_path / "absent")  # not Linux: platform's name
+    assert machine_summary({"cpu": "Apple M2", "cpus": 8}) == "Apple M2, 8 CPUs"
+    info = describe_machine()
+    assert info["cpus"] >= 1 and info["threads"] >= 1 and info["torch"]

@@ -3,10 +3,13 @@
 Every ``mtc-train`` run writes ``<output_dir>/status.json`` (atomically, so that a reader never sees
 half a file), and only on the global rank 0 of a multi-process run:
 
-* ``{"status": "running", "started": "<ISO time>"}`` when the run starts;
-* ``{"status": "completed", "started", "seconds", "headline": {...}}`` when it ends;
-* ``{"status": "failed", "started", "seconds", "error": "<type>: <message>", "traceback": "..."}``
+* ``{"status": "running", "started": "<ISO time>", "machine": {...}}`` when the run starts;
+* ``{"status": "completed", "started", "machine", "seconds", "headline": {...}}`` when it ends;
+* ``{"status": "failed", "started", "machine", "seconds", "error": "<type>: <message>", "traceback": "..."}``
   when it raises -- the exception then goes on up, unchanged.
+
+``machine`` is what ran it (:func:`mtc.engine.machine.describe_machine`: CPU model, family and clock,
+cores, torch and its threads, the GPU), so that a run's timing can be compared with another's.
 
 In a multirun, Hydra's basic launcher catches a job's exception, runs the remaining jobs, and at the
 end raises the first failure (the command exits 1 with "Error executing job with overrides: [...]").
@@ -68,22 +71,23 @@ def read_status(output_dir: str | Path) -> dict[str, Any]:
 
 
 @contextlib.contextmanager
-def job_status(output_dir: str | Path) -> Iterator[dict[str, Any]]:
-    """``with job_status(dir) as record: ...; record["headline"] = {...}`` -- status.json says
-    running while the body runs, then completed (with what the body put in ``record``) or failed."""
+def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[dict[str, Any]]:
+    """``with job_status(dir, machine={...}) as record: ...; record["headline"] = {...}`` -- status.json
+    says running while the body runs, then completed (with what the body put in ``record``) or failed;
+    every version of it holds the ``fixed`` fields (what ran it, known from the start)."""
     started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
     start = time.monotonic()
-    write_status(output_dir, {"status": "running", "started": started_at})
+    write_status(output_dir, {"status": "running", "started": started_at, **fixed})
     record: dict[str, Any] = {}
     try:
         yield record
     except BaseException as error:  # KeyboardInterrupt too: the status must not stay "running"
-        write_status(output_dir, {"status": "failed", "started": started_at,
+        write_status(output_dir, {"status": "failed", "started": started_at, **fixed,
                                   "seconds": round(time.monotonic() - start, 3),
                                   "error": f"{type(error).__name__}: {error}",
                                   "traceback": traceback.format_exc()})
         raise
-    write_status(output_dir, {"status": "completed", "started": started_at,
+    write_status(output_dir, {"status": "completed", "started": started_at, **fixed,
                               "seconds": round(time.monotonic() - start, 3), **record})
 
 

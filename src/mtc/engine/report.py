@@ -14,6 +14,8 @@ from rich.tree import Tree
 from ..evaluation import RepeatedResult, metrics_table
 from ..evaluation.tables import segmentation_table
 from ..io import atomic_write_text
+from .job_status import STATUS_FILE
+from .machine import machine_summary
 
 # The groups shown first in the printed config; the rest follow in their own order.
 CONFIG_ORDER = ("data", "cascade", "painter", "proposer", "seg3dto2d", "refiner", "recipe", "trainer", "logger", "callbacks", "paths")
@@ -90,6 +92,15 @@ def report_model_evaluation(model, result: RepeatedResult, folder: Path, title: 
 SUMMARY_METRICS = ("AP@0.25", "AP@0.50", "mAP")
 
 
+def _machine_of(output_dir: Path) -> str | None:
+    """The machine line of the run's status.json (:mod:`mtc.engine.machine`), if it has one."""
+    try:
+        machine = json.loads((output_dir / STATUS_FILE).read_text()).get("machine")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return machine_summary(machine) if isinstance(machine, dict) else None
+
+
 def print_run_summary(output_dir: Path, seconds: float, console: Console | None = None) -> None:
     """The last lines of ``mtc-train``: how long it took, where everything landed, the headline
     figures (mean over the evaluation seeds, in %) and the command that evaluates the checkpoint
@@ -113,4 +124,7 @@ def print_run_summary(output_dir: Path, seconds: float, console: Console | None 
             lines.append(f"  {what:<12} {path.relative_to(output_dir)}")
     if checkpoint.is_file():
         lines.append(f"  reproduce    mtc-eval {checkpoint}")
+    machine = _machine_of(output_dir)
+    if machine:
+        lines.append(f"  machine      {machine}")
     console.print("\n".join(lines), highlight=False, soft_wrap=True)

@@ -28,6 +28,7 @@ from .evaluate import TRAIN_SPLIT_EVALUATION, evaluate_model, headline, write_pi
 from .figures import cascade_painter, write_cascade_figures
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
+from .machine import describe_machine
 from .pointpainting import needs_painting, prepare_painted_data
 from .report import print_config, print_run_summary, report_model_evaluation
 
@@ -40,7 +41,7 @@ def train(cfg: DictConfig, summary: bool = True) -> float | None:
     runs its Painter first (:mod:`mtc.engine.pointpainting`). ``summary``: end with where the run
     landed and how to evaluate it again (rank 0, evaluated runs)."""
     started = time.monotonic()
-    with job_status(cfg.paths.output_dir) as status:
+    with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
         status["headline"] = fit_and_evaluate(cfg)
     base = {k: v for k, v in status["headline"].items() if k != VARIANTS_DIR}
     if summary and base:

@@ -1,0 +1,58 @@
+"""What a run ran on, recorded in its status.json and printed by the benchmarks.
+
+A timing means little without the machine: the development machines are "2-core AMD EPYC" VMs whose
+CPU changes from one boot to the next (2026-12-22's, family 23 model 1 -- Zen 1 at 2.0 GHz -- ran the
+cascade's training step 2.6x slower than 2026-12-13's, docs/benchmarks.md), and
+``platform.processor()`` is empty on Linux. So the CPU is read from /proc/cpuinfo where there is one.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from pathlib import Path
+from typing import Any
+
+_CPUINFO_KEYS = {"model name": "cpu", "cpu family": "family", "model": "model", "cpu MHz": "mhz"}
+
+
+def cpu_description(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, Any]:
+    """The first CPU's model name, family, model and clock (Linux); elsewhere platform's processor name."""
+    info: dict[str, Any] = {}
+    try:
+        text = cpuinfo.read_text(errors="replace")
+    except OSError:
+        text = ""
+    for line in text.split("\n\n", 1)[0].splitlines():
+        key, _, value = line.partition(":")
+        name = _CPUINFO_KEYS.get(key.strip())
+        if name and value.strip():
+            info[name] = value.strip()
+    if "mhz" in info:
+        info["mhz"] = round(float(info["mhz"]))
+    info.setdefault("cpu", platform.processor() or platform.machine() or "unknown CPU")
+    return info
+
+
+def describe_machine() -> dict[str, Any]:
+    """CPU, core count, torch version and threads, and the CUDA device when one is visible."""
+    import torch
+
+    info = {**cpu_description(), "cpus": os.cpu_count(), "torch": torch.__version__,
+            "threads": torch.get_num_threads()}
+    if torch.cuda.is_available():
+        info["gpu"] = torch.cuda.get_device_name()
+    return info
+
+
+def machine_summary(info: dict[str, Any]) -> str:
+    """One line: 'AMD EPYC (family 23 model 1, 1996 MHz), 2 CPUs, torch 2.14.1, 2 threads[, GPU ...]'."""
+    detail = ", ".join(part for part in (
+        f"family {info['family']} model {info['model']}" if "family" in info and "model" in info else "",
+        f"{info['mhz']} MHz" if "mhz" in info else "") if part)
+    line = f"{info.get('cpu', 'unknown CPU')}{f' ({detail})' if detail else ''}, {info.get('cpus')} CPUs"
+    if "torch" in info:
+        line += f", torch {info['torch']}, {info.get('threads')} threads"
+    if info.get("gpu"):
+        line += f", GPU {info['gpu']}"
+    return line
