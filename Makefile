@@ -9,7 +9,7 @@ OUTPUT ?= outputs/data_preview
 help:
 	@echo "make train      the main job: mtc-train on synthetic data (generated on first use), then the evaluation table"
 	@echo "make data       synthesise + cache + check the synthetic data, write previews"
-	@echo "make test       the test suite (under 10 minutes on a 2-core CPU)"
+	@echo "make test       the test suite, 2 workers (under 10 minutes on a 2-core CPU; TEST_WORKERS=1: one process)"
 	@echo "make test-slow  the slow tests only"
 	@echo "make bench      the cascades' training / inference scenes/s, per-stage split, loader vs step (~1 min)"
 	@echo "make bench-all  every scripts/bench_*.py: also the component benchmarks (~11 min)"
@@ -53,14 +53,20 @@ data: install
 	@for id in 1 2 3; do mtc-data preview $(SYNTH_ROOT) $$id --out $(OUTPUT)/preview_$$id.png || exit 1; done
 	@echo "previews in $(OUTPUT)/"
 
+# Two pytest-xdist workers, one torch thread each (tests/conftest.py), a test file per worker so that a
+# module's trained fixtures are built once: 6 min 26 s against 11 min 49 s for one process of two
+# threads on 2026-12-22's 2-core VM. TEST_WORKERS=1 runs them in one process.
+TEST_WORKERS ?= 2
+PYTEST := $(PYTHON) -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
+
 test: install
-	$(PYTHON) -m pytest -q
+	$(PYTEST)
 
 test-slow: install
-	$(PYTHON) -m pytest -q -m slow
+	$(PYTEST) -m slow
 
 test-all: install
-	$(PYTHON) -m pytest -q -m "slow or not slow"
+	$(PYTEST) -m "slow or not slow"
 
 # The figures of issue 8 (docs/benchmarks.md): every cascade's training and inference rate with its
 # per-stage split, then the data loader against the training step. bench-all adds the components'

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -10,6 +12,26 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 SUNRGBD_MINI = REPO.parent / "shared" / "data" / "sunrgbd_mini" / "sunrgbd_trainval"
+
+
+def pytest_configure(config):
+    """The derived config schemas (mtc.engine.schema) are cached in a folder of this session, not the
+    user's ~/.cache; the commands the tests start inherit it.
+
+    Under pytest-xdist (``make test`` runs ``-n 2``) each worker gets its share of the cores as torch
+    threads, and so do the commands it starts (OMP_NUM_THREADS): two workers of two threads each on
+    two cores make every parallel op wait for a descheduled thread (see single_torch_thread)."""
+    config.mtc_cache_dir = tempfile.mkdtemp(prefix="mtc-test-cache-")
+    os.environ["MTC_CACHE_DIR"] = config.mtc_cache_dir
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+    if workers > 1:
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        torch.set_num_threads(threads)
+        os.environ["OMP_NUM_THREADS"] = os.environ["MKL_NUM_THREADS"] = str(threads)
+
+
+def pytest_unconfigure(config):
+    shutil.rmtree(getattr(config, "mtc_cache_dir", ""), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
