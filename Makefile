@@ -54,7 +54,7 @@ data: install
 	@echo "previews in $(OUTPUT)/"
 
 # Two pytest-xdist workers, one torch thread each (tests/conftest.py), a test file per worker so that a
-# module's trained fixtures are built once: 6 min 26 s against 11 min 49 s for one process of two
+# module's trained fixtures are built once: 6 min 26-29 s against 11 min 40-49 s for one process of two
 # threads on 2026-12-22's 2-core VM. TEST_WORKERS=1 runs them in one process.
 TEST_WORKERS ?= 2
 PYTEST := $(PYTHON) -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)

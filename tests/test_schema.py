@@ -60,7 +60,10 @@ def test_a_stale_corrupt_or_unwritable_cache_is_derived_again(tmp_path, monkeypa
     specs = schema.load_specs(tmp_path)
     assert len(derived) == 1 and schema.load_specs(tmp_path) == specs and len(derived) == 1  # warm
     cache_file = next(tmp_path.glob("schemas-*.json"))
-    for corrupt in ("{not json", json.dumps({"key": schema._cache_key(), "specs": {"trainer": []}}), "[]"):
+    no_default = {key: {**spec, "fields": [{k: v for k, v in f.items() if k not in ("missing", "factory", "value")}
+                                           for f in spec["fields"]]} for key, spec in specs.items()}
+    for corrupt in ("{not json", json.dumps({"key": schema._cache_key(), "specs": {"trainer": []}}), "[]",
+                    json.dumps({"key": schema._cache_key(), "specs": no_default})):
         cache_file.write_text(corrupt)
         assert schema.load_specs(tmp_path) == specs
         assert json.loads(cache_file.read_text())["specs"] == specs  # rewritten whole

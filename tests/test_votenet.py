@@ -150,5 +150,5 @@ def test_training_steps_lower_the_loss():
         optimizer.step()
         votes.append(float(out["vote"].detach()))
         objectness.append(float(out["objectness"].detach()))
-    assert sum(votes[10:]) / len(votes[10:]) < 0.8 * votes[0], votes
+    assert sum(votes[10:]) / len(votes[10:]) < 0.75 * votes[0], votes
     assert sum(objectness[-3:]) / 3 < 0.75 * sum(objectness[:3]) / 3, objectness

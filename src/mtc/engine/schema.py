@@ -135,11 +135,6 @@ def schema_from_spec(name: str, spec: dict, extra: dict[str, tuple[Any, Any]] | 
     return make_dataclass(name, fields)
 
 
-def schema_from_signature(name: str, target: type, extra: dict[str, tuple[Any, Any]] | None = None) -> type:
-    """A dataclass with ``_target_`` and one field per constructor argument of ``target``."""
-    return schema_from_spec(name, signature_spec(target), extra)
-
-
 @dataclasses.dataclass
 class EvalSchema:
     seeds: list[int] = field(default_factory=lambda: [0])
@@ -197,8 +192,8 @@ class TrainSchema:
 
 
 # ---------------------------------------------------------------------------------------------------
-# The cache. Deriving the schemas imports Lightning and torch (~5 s of the ~9 s a bad override took to
-# fail); composing needs neither. So the derived specs are kept as JSON, one file per Python
+# The cache. Deriving the schemas imports Lightning and torch (a bad override took 11-12 s to fail,
+# 1.7-1.9 s without that import, on 2026-12-22's 2-core VM); composing needs neither. So the derived specs are kept as JSON, one file per Python
 # environment, with a key over everything they are derived from: the Python and Lightning versions,
 # the source of Lightning's Trainer, and of this file and mtc.data (the DataModule and the defaults it
 # imports). Any change there rebuilds the file; a corrupt or unreadable one is rebuilt; an
@@ -251,7 +246,8 @@ def _valid_specs(specs) -> bool:
     return isinstance(specs, dict) and all(
         isinstance(specs.get(key), dict) and isinstance(specs[key].get("target"), str)
         and isinstance(specs[key].get("fields"), list)
-        and all(isinstance(f, dict) and {"name", "type", "optional"} <= f.keys() for f in specs[key]["fields"])
+        and all(isinstance(f, dict) and {"name", "type", "optional"} <= f.keys()
+                and any(default in f for default in ("missing", "factory", "value")) for f in specs[key]["fields"])
         for key in ("trainer", "data"))
 
 
