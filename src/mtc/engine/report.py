@@ -14,7 +14,7 @@ from rich.tree import Tree
 from ..evaluation import RepeatedResult, metrics_table
 from ..evaluation.tables import segmentation_table
 from ..io import atomic_write_text
-from .job_status import STATUS_FILE
+from .job_status import read_status
 from .machine import machine_summary
 
 # The groups shown first in the printed config; the rest follow in their own order.
@@ -95,8 +95,8 @@ SUMMARY_METRICS = ("AP@0.25", "AP@0.50", "mAP")
 def _machine_of(output_dir: Path) -> str | None:
     """The machine line of the run's status.json (:mod:`mtc.engine.machine`), if it has one."""
     try:
-        machine = json.loads((output_dir / STATUS_FILE).read_text()).get("machine")
-    except (OSError, ValueError, AttributeError):
+        machine = read_status(output_dir).get("machine")
+    except (OSError, ValueError):  # no status file, or not a status: the summary goes without the line
         return None
     return machine_summary(machine) if isinstance(machine, dict) else None
 

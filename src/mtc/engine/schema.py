@@ -193,11 +193,11 @@ class TrainSchema:
 
 # ---------------------------------------------------------------------------------------------------
 # The cache. Deriving the schemas imports Lightning and torch (a bad override took 11-12 s to fail,
-# 1.7-1.9 s without that import, on 2026-12-22's 2-core VM); composing needs neither. So the derived specs are kept as JSON, one file per Python
-# environment, with a key over everything they are derived from: the Python and Lightning versions,
-# the source of Lightning's Trainer, and of this file and mtc.data (the DataModule and the defaults it
-# imports). Any change there rebuilds the file; a corrupt or unreadable one is rebuilt; an
-# unwritable cache folder only costs the import.
+# 1.7-1.9 s without that import, on 2026-12-22's 2-core VM); composing needs neither. So the derived
+# specs are kept as JSON, one file per Python environment, with a key over everything they are derived
+# from: the Python, Lightning, fabric and torch versions, the source of Lightning's Trainer, and of
+# this file and mtc.data (the DataModule and the defaults it imports). Any change there rebuilds the
+# file; a corrupt or unreadable one is rebuilt; an unwritable cache folder only costs the import.
 # ---------------------------------------------------------------------------------------------------
 
 _CACHE_FORMAT = 1
@@ -275,13 +275,13 @@ def load_specs(folder: Path | None = None) -> dict:
 _REGISTERED = False
 
 
-def register_schemas(folder: Path | None = None) -> None:
+def register_schemas() -> None:
     global _REGISTERED
     if _REGISTERED:
         return
     from hydra.core.config_store import ConfigStore
 
-    specs = load_specs(folder)
+    specs = load_specs()
     store = ConfigStore.instance()
     store.store(name="train_schema", node=TrainSchema)
     store.store(group="trainer", name="trainer_schema", node=schema_from_spec("TrainerSchema", specs["trainer"]))
