@@ -15,7 +15,7 @@ def test_the_default_run_is_the_full_cascade_on_the_laptop_budget(tmp_path):
     assert cfg.cascade.name == "2d3d2d3d" and cfg.cascade.painter
     assert cfg.data._target_.endswith("SyntheticDataModule")  # generated on first use
     assert cfg.recipe.name == "laptop" and cfg.trainer.max_epochs == 9
-    assert max(cfg.recipe.scheduler.milestones) < cfg.trainer.max_epochs  # both lr steps happen
+    assert max(cfg.recipe.scheduler.milestones) < cfg.trainer.max_epochs  # every lr step happens
     for stage in ("painter", "seg3dto2d"):
         assert cfg[stage].network.backbone.output_stride == 16  # deeplab_small
     # the presets keep the paper's 2D networks (output stride 8), whatever the default
@@ -33,7 +33,7 @@ def test_painter_run_replaces_keys_for_the_painters_own_run_only(tmp_path):
     painter = painter_run_config(cfg, tmp_path / "run" / "painter")
     assert painter.trainer.max_epochs == 3 and list(painter.recipe.scheduler.milestones) == [2]
     assert painter.cascade.stages == ["painter"] and painter.paths.output_dir == str(tmp_path / "run" / "painter")
-    assert cfg.trainer.max_epochs == 9 and list(cfg.recipe.scheduler.milestones) == [6, 8]  # the cascade's own
+    assert cfg.trainer.max_epochs == 9 and list(cfg.recipe.scheduler.milestones) == [8]  # the cascade's own
     plain = painter_run_config(compose_train(tmp_path, []), tmp_path / "p")
     assert plain.trainer.max_epochs == 9  # nothing given: the cascade's
     # The whole node at once, the form conf/train.yaml shows for the command line.

@@ -1,11 +1,15 @@
 # @package _global_
 # The main job's budget (`make train`, the default): the full cascade trained from scratch on a 2-core
-# laptop CPU -- the paper's recipe shape (AdamW, x0.1 at 2/3 and 7/8 of training) over 9 epochs of the
-# 200 synthetic rooms. The Painter, trained first as a run of its own, gets the same 9 epochs
-# (painter_run: {trainer: {max_epochs: N}} to change that). 9 rather than 12 because 12 took 18-25 min
-# on the 2-core AMD EPYC VMs of 2026-12-13/21 (twice over the 20 we aim for); 9 take ~3/4 of that.
-# On 2026-12-22's VM, a Zen 1 at 2.0 GHz whose cascade step is 2.6x slower, 9 epochs took 31 min.
-# The cut costs the figures: AP@0.25 5.4 in that run, 12-18 in four 12-epoch runs (docs/results.md).
+# laptop CPU -- the paper's optimiser (AdamW) over 9 epochs of the 200 synthetic rooms, with one x0.1
+# step before the last epoch. The Painter, trained first as a run of its own, gets the same 9 epochs
+# (painter_run: {trainer: {max_epochs: N}} to change that). 9 epochs rather than 12 because 12 took
+# 18-25 min on the 2-core AMD EPYC VMs of 2026-12-13/21 (twice over the 20 we aim for); 9 take ~3/4 of
+# that (31-42 min on 2026-12-22's Zen 1 VM, whose cascade step is 2.6x slower).
+# One late step rather than the paper's two (at 2/3 and 7/8 of training, [6, 8] here): this short a
+# training is still on the steep part of its curve at epoch 6. Measured 2026-12-22 (docs/results.md):
+# [6, 8] reached AP@0.25 5.4 / 7.1 / 10.0 in three runs of seed 0, [8] 16.6 (seed 0) and 10.2 (seed
+# 1); epochs 6-8 added 8.7 points of validation AP@0.25 in both [8] runs, 4.6 in the [6, 8] one. The
+# same time; the Painter 14.1 against 14.0.
 # A tour of the whole path, not a converged model: recipe=synthetic_small trains 40 epochs, the
 # paper 240.
 defaults:
@@ -14,7 +18,7 @@ defaults:
 recipe:
   name: laptop
   scheduler:
-    milestones: [6, 8]
+    milestones: [8]
 trainer:
   max_epochs: 9
   check_val_every_n_epoch: 3
