@@ -42,8 +42,8 @@ end-to-end rate with it. 2d3d_x3 trains exactly as 2d3d2d3d (one pass): its trai
 
 ``--compare`` times the code paths the performance pass replaced (scripts/perf_baseline.py) against
 the current ones in the same run, step by step on two copies of each model (alternating which goes
-first), and checks that they agree exactly: the first training step's loss, and every metric of
-every inference pass (the two models hold the same weights then). ``--baseline`` times the old paths
+first), and checks that they agree exactly: every training step's loss on CPU (the two copies' weights stay
+equal while the paths do; on a GPU the first step's), and every metric of every inference pass. ``--baseline`` times the old paths
 alone. ``--profile DIR`` also profiles one training step and one inference pass of each cascade with
 torch.profiler (CPU, + CUDA on a GPU) and cProfile: the top operators and Python functions are
 printed, the Chrome traces and .pstats files written to DIR. ``--json PATH`` writes every figure.
@@ -249,12 +249,14 @@ def run_cascade(name: str, preset: str, scratch: Path, device: torch.device, ste
     phases += [("inference", lambda m: InferencePasses(m, device, painter), eval_batches)] if inference else []
     for phase, runner, batches in phases:
         if mode == "compare":
-            # Both models start each phase with the same weights. Training is compared on its first
-            # step only: the CPU backward with 2+ threads is not bitwise reproducible (accumulating
-            # index/scatter kernels), so the weights part after one step whatever the code.
+            # Both models start each phase with the same weights. On CPU a training step repeats
+            # bitwise (tests/test_determinism.py), so the two copies stay equal from step to step
+            # unless the code paths differ: every step is checked. On a GPU the backward's atomic
+            # adds part them after one step whatever the code: the first step only.
             twin.load_state_dict(model.state_dict())
+            checked = 1 if phase == "train" and device.type != "cpu" else None
             result[f"{phase}_baseline"], result[phase], differences = run_compared(
-                runner(twin), runner(model), batches, warmup, checked=1 if phase == "train" else None)
+                runner(twin), runner(model), batches, warmup, checked=checked)
             if differences:
                 result.setdefault("differences", {})[phase] = differences
         else:

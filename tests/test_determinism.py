@@ -1,4 +1,9 @@
-"""trainer.deterministic=true and the NaN fill of new tensors that PyTorch adds to it.
+"""Repeatable trainings: the default mode on CPU, trainer.deterministic=true and its NaN fill.
+
+Without deterministic mode a CPU training repeats bitwise only if no kernel of its step sums in an
+order that depends on thread timing. The one such kernel a cascade used was the backward of advanced
+indexing with repeated indices (``probs[batch, proposal]``: float atomics from every thread); a scan
+of a real training step keeps it out.
 
 ``fill_uninitialized_memory: false`` is only safe if no step of a cascade reads memory it never wrote:
 then the fill cannot change a single bit. Two deterministic trainings of every stage type (Proposer,
@@ -12,6 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 from tiny_runs import TINY_IMAGES, TINY_PROPOSER
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from mtc.engine.build import build_trainer, compose_run
 
@@ -66,3 +72,66 @@ def test_build_trainer_sets_the_fill_from_the_configuration(tmp_path, restore_to
                           output_dir=tmp_path / "run")
         build_trainer(cfg)
         assert torch.utils.deterministic.fill_uninitialized_memory is fill
+
+
+class AccumulatingIndexWrites(TorchDispatchMode):
+    """Records every float ``index_put`` with ``accumulate=True`` whose indices repeat, with the autograd
+    node it ran in. On CPU, PyTorch adds those with float atomics from every thread once a call has
+    >= 32768 values: the order of the sum, and so its last bits, then changes from run to run."""
+
+    def __init__(self):
+        super().__init__()
+        self.found: list[str] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if func.__name__.startswith(("index_put", "_index_put_impl")):
+            target, indices, values = args[:3]
+            accumulate = kwargs.get("accumulate", args[3] if len(args) > 3 else False)
+            if accumulate and values.is_floating_point() and _repeats(indices, target):
+                node = torch._C._current_autograd_node()
+                self.found.append(f"{func} in {node.name() if node is not None else 'forward'}, "
+                                  f"target {tuple(target.shape)}, values {tuple(values.shape)}")
+        return func(*args, **kwargs)
+
+
+def _repeats(indices, target: torch.Tensor) -> bool:
+    """Whether two index tuples of an index_put address the same element of the indexed dimensions."""
+    used = [(dim, index) for dim, index in enumerate(indices) if index is not None]
+    if not used:
+        return False
+    if used[0][1].dtype == torch.bool:
+        return False  # a mask addresses each element once
+    broadcast = torch.broadcast_tensors(*(index for _, index in used))
+    flat = torch.zeros_like(broadcast[0])
+    for (dim, _), index in zip(used, broadcast):
+        flat = flat * target.shape[dim] + index % target.shape[dim]
+    return bool(flat.unique().numel() < flat.numel())
+
+
+def test_the_scan_sees_a_repeated_index_gather():
+    table = torch.randn(4, 3, requires_grad=True)
+    scan = AccumulatingIndexWrites()
+    with scan:
+        table[torch.tensor([0, 2, 0])].sum().backward()
+    assert scan.found and "IndexBackward" in scan.found[0]
+    scan = AccumulatingIndexWrites()
+    with scan:
+        table[torch.tensor([0, 2, 1])].sum().backward()  # a permutation: one writer per element
+        table.index_select(0, torch.tensor([0, 2, 0])).sum().backward()
+    assert scan.found == []
+
+
+def test_no_backward_of_a_painted_recursive_cascade_sums_in_thread_order(tmp_path):
+    """A training step of 2d3d2d3d (every stage type, the Painter, the recursion) must not accumulate
+    through advanced indexing with repeated indices, whatever the tensor sizes."""
+    from mtc.engine.train import train
+
+    overrides = [o.replace("3d2d3d", "2d3d2d3d") for o in TINY_3D2D3D if o != "trainer.deterministic=true"]
+    cfg = compose_run([*overrides, "trainer.max_steps=1", "+painter_run.trainer.max_steps=1"],
+                      root_dir=tmp_path, output_dir=tmp_path / "run")
+    scan = AccumulatingIndexWrites()
+    with scan:
+        train(cfg, summary=False)
+    assert (tmp_path / "run" / "checkpoints" / "last.ckpt").is_file()
+    assert scan.found == [], "\n".join(scan.found)

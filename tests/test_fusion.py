@@ -293,6 +293,35 @@ def test_gradients_reach_an_upstream_layer():
     assert (head.weight.grad.abs().sum(1) > 0).all()
 
 
+def test_backward_repeats_bitwise_on_two_threads():
+    """Thousands of pixels read one proposal, so its gradient is a sum over all of them. PyTorch's CPU
+    backward of advanced indexing (``probs[batch, proposal]``) adds those with float atomics from
+    every thread once it has >= 32768 values: the order, and so the last bits, changed from run to run
+    (100 of 100 backward passes differed), and a training diverged from its own rerun."""
+    side = 192
+    v, u = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
+    pixels = torch.stack([u, v], -1).reshape(1, -1, 2).float()  # one point per pixel
+    g = torch.Generator().manual_seed(0)
+    points = torch.rand(1, side * side, 3, generator=g) - 0.5
+    boxes = torch.tensor([[[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0], [0.1, 0.0, 0.0, 0.4, 0.4, 0.4, 0.3]]],
+                         requires_grad=True)  # every point in the first, which wins them all
+    probs = torch.softmax(torch.randn(1, 2, C, generator=g), -1).requires_grad_()
+    upstream = torch.randn(1, fusion_channels(C), side, side, generator=g)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        grads = []
+        for _ in range(8):
+            fused = fusion_feature_map(points, pixels, None, boxes, probs, torch.tensor([[0.9, 0.2]]),
+                                       (side, side), side * side, torch.Generator().manual_seed(0))
+            grads.append(torch.autograd.grad((fused * upstream).sum(), (probs, boxes)))
+    finally:
+        torch.set_num_threads(previous)
+    assert fused[0, :C].abs().sum(0).gt(0).float().mean() == 1.0  # every pixel drawn
+    for grad_probs, grad_boxes in grads[1:]:
+        assert torch.equal(grad_probs, grads[0][0]) and torch.equal(grad_boxes, grads[0][1])
+
+
 # ------------------------------------------------------------------------------------------
 # The module, its modes, and bad input
 # ------------------------------------------------------------------------------------------

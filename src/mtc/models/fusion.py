@@ -235,9 +235,14 @@ def fusion_feature_map(points_xyz: torch.Tensor, point_pixels: torch.Tensor, poi
                                      (height, width), points_per_proposal, generator)
     batch, num_classes = points_xyz.shape[0], proposal_class_probs.shape[-1]
     dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
-    semantic = proposal_class_probs[selection.batch, selection.proposal].to(dtype)  # (S, C)
+    # index_select, not proposal_class_probs[batch, proposal]: thousands of pixels read one proposal,
+    # and the CPU backward of advanced indexing sums their gradients with float atomics from every
+    # thread (>= 32768 values), in an order that changes from run to run. index_select's backward
+    # (index_add_) adds them in a fixed order, and is ~3x faster here.
+    flat_proposal = selection.batch * proposal_boxes.shape[1] + selection.proposal
+    semantic = proposal_class_probs.flatten(0, 1).index_select(0, flat_proposal).to(dtype)  # (S, C)
     points = points_xyz[selection.batch, selection.point, :3].to(dtype)  # (S, 3)
-    boxes = proposal_boxes[selection.batch, selection.proposal].to(dtype)  # (S, 7)
+    boxes = proposal_boxes.flatten(0, 1).index_select(0, flat_proposal).to(dtype)  # (S, 7)
     geometric = geometric_features(points[:, None, :], boxes)[:, 0]  # (S, 9)
     features = torch.cat([semantic, geometric], -1)
 
