@@ -541,6 +541,13 @@ def test_cli_help_and_default_folder_names(capsys, tmp_path):
     checkpoint = tmp_path / "runs" / "2d run" / "checkpoints" / "epoch=3-step=10.ckpt"
     assert painting_engine.default_output_dir("/data", checkpoint) == Path("/data/mtc_painter/2d-run_epoch-3-step-10")
     assert painting_engine.default_output_dir("/data", tmp_path / "x" / "model.ckpt") == Path("/data/mtc_painter/x_model")
+    # A painted cascade's own Painter runs are all called painter/ (or painter_folds/fold<k>/): the
+    # cascade run's folder keeps two of them apart.
+    for run in ("2026-12-22_06-39-49", "2026-12-22_07-41-02"):
+        nested = tmp_path / "runs" / run / "painter" / "checkpoints" / "last.ckpt"
+        assert painting_engine.default_output_dir("/data", nested) == Path(f"/data/mtc_painter/{run}_painter_last")
+    fold = tmp_path / "runs" / "r1" / "painter_folds" / "fold2" / "checkpoints" / "last.ckpt"
+    assert painting_engine.default_output_dir("/data", fold) == Path("/data/mtc_painter/r1_painter_folds_fold2_last")
     assert cli.override_argument("data.painter_cache_dir", "/plain/path") == "data.painter_cache_dir=/plain/path"
 
 

@@ -13,7 +13,8 @@ on top of it (``data.root=/elsewhere``, ``data.eval_short_side=530``), and these
 painting itself:
 
     paint.out=DIR              the cache folder (default: <data.root>/mtc_painter/<run>_<checkpoint
-                               stem>, <run> the folder holding checkpoints/)
+                               stem>, <run> the folder holding checkpoints/, after its cascade
+                               run's name for a painted cascade's own painter/)
     paint.splits=[train,val]   the splits to paint (default both)
     paint.head=dl3             dl3 | aux | dl3+aux (default: the Painter's output_head)
     paint.device=cpu|cuda      default: cuda when available

@@ -360,10 +360,22 @@ def find_painter(model):
 def default_output_dir(data_root: str | Path, checkpoint: Path) -> Path:
     """``<data root>/mtc_painter/<run>_<checkpoint stem>``: ``<run>`` is the folder that holds
     ``checkpoints/`` (else the checkpoint's folder); characters other than letters, digits and
-    ``._-`` become ``-`` so the path is a plain Hydra override value (``=`` is not)."""
+    ``._-`` become ``-`` so the path is a plain Hydra override value (``=`` is not).
+
+    A painted cascade's own Painter runs (``<cascade run>/painter/``, ``<cascade
+    run>/painter_folds/fold<k>/``) are named alike in every cascade run, so their ``<run>`` starts
+    from the cascade run's folder (``2026-12-22_06-39-49_painter``): two `make train` Painters
+    reused with ``painter.ckpt=`` then paint into two folders, not into one that refuses the second."""
+    from .pointpainting import CROSS_FIT_RUNS, PAINTER_RUN
+
     path = checkpoint.resolve()
-    run = path.parent.parent.name if path.parent.name == "checkpoints" else path.parent.name
-    name = re.sub(r"[^A-Za-z0-9._-]+", "-", f"{run}_{path.stem}").strip("-") or "painter"
+    run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
+    names = [run_dir.name]
+    nested = re.compile(rf"{re.escape(PAINTER_RUN)}|{re.escape(CROSS_FIT_RUNS)}|fold\d+")
+    while nested.fullmatch(names[0]) and run_dir.parent != run_dir:
+        run_dir = run_dir.parent
+        names.insert(0, run_dir.name)
+    name = re.sub(r"[^A-Za-z0-9._-]+", "-", "_".join([*names, path.stem])).strip("-") or "painter"
     return Path(data_root) / DEFAULT_CACHE_FOLDER / name
 
 
