@@ -42,11 +42,12 @@ end-to-end rate with it. 2d3d_x3 trains exactly as 2d3d2d3d (one pass): its trai
 
 ``--compare`` times the code paths the performance pass replaced (scripts/perf_baseline.py) against
 the current ones in the same run, step by step on two copies of each model (alternating which goes
-first), and checks that they agree exactly: every training step's loss on CPU (the two copies' weights stay
-equal while the paths do; on a GPU the first step's), and every metric of every inference pass. ``--baseline`` times the old paths
-alone. ``--profile DIR`` also profiles one training step and one inference pass of each cascade with
-torch.profiler (CPU, + CUDA on a GPU) and cProfile: the top operators and Python functions are
-printed, the Chrome traces and .pstats files written to DIR. ``--json PATH`` writes every figure.
+first), and checks that they agree exactly: every training step's loss on CPU (the two copies'
+weights stay equal while the paths do; on a GPU the first step's), and every metric of every
+inference pass. ``--baseline`` times the old paths alone. ``--profile DIR`` also profiles one
+training step and one inference pass of each cascade with torch.profiler (CPU, + CUDA on a GPU) and
+cProfile: the top operators and Python functions are printed, the Chrome traces and .pstats files
+written to DIR. ``--json PATH`` writes every figure.
 Timings on a shared machine are noisy: the load average is printed before and after.
 """
 

@@ -8,8 +8,9 @@
 # One late step rather than the paper's two (at 2/3 and 7/8 of training, [6, 8] here): this short a
 # training is still on the steep part of its curve at epoch 6. Measured 2026-12-22 (docs/results.md):
 # [6, 8] reached AP@0.25 5.4 / 7.1 / 10.0 (seed 0) and 5.9 (seed 1), [8] 16.6 (seed 0) and 10.2
-# (seed 1); epochs 6-8 added 8.7 points of validation AP@0.25 in both [8] runs, 3.2-4.6 in the
-# [6, 8] ones. The same time; the Painter 14.1 against 14.0.
+# (seed 1), and 11.0 (seed 0) once the fusion map's backward became repeatable; epochs 6-8 added
+# 8.7-10.1 points of validation AP@0.25 in the [8] runs, 3.2-4.6 in the [6, 8] ones. The same
+# time; the Painter 14.1 against 14.0.
 # A tour of the whole path, not a converged model: recipe=synthetic_small trains 40 epochs, the
 # paper 240.
 defaults:
