@@ -366,12 +366,12 @@ def default_output_dir(data_root: str | Path, checkpoint: Path) -> Path:
     run>/painter_folds/fold<k>/``) are named alike in every cascade run, so their ``<run>`` starts
     from the cascade run's folder (``2026-12-22_06-39-49_painter``): two `make train` Painters
     reused with ``painter.ckpt=`` then paint into two folders, not into one that refuses the second."""
-    from .pointpainting import CROSS_FIT_RUNS, PAINTER_RUN
+    from .pointpainting import CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN
 
     path = checkpoint.resolve()
     run_dir = path.parent.parent if path.parent.name == "checkpoints" else path.parent
     names = [run_dir.name]
-    nested = re.compile(rf"{re.escape(PAINTER_RUN)}|{re.escape(CROSS_FIT_RUNS)}|fold\d+")
+    nested = re.compile(rf"{re.escape(PAINTER_RUN)}|{re.escape(CROSS_FIT_RUNS)}|{re.escape(FOLD_RUN_PREFIX)}\d+")
     while nested.fullmatch(names[0]) and run_dir.parent != run_dir:
         run_dir = run_dir.parent
         names.insert(0, run_dir.name)

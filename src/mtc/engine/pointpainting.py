@@ -47,6 +47,7 @@ log = logging.getLogger(__name__)
 
 PAINTER_RUN = "painter"
 CROSS_FIT_RUNS = "painter_folds"   # <run>/painter_folds/fold<k>/, and the cache painter_folds/painted
+FOLD_RUN_PREFIX = "fold"           # <run>/painter_folds/fold<k>/: the Painter without fold k
 PAINTED_DIR = "painted"
 CROSS_FIT_KEY = "cross_fit_folds"  # painter.cross_fit_folds
 
@@ -156,7 +157,7 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
         fold_checkpoints = []
         for index in range(folds):
             fold_checkpoint, fold_retrained = trained_painter(
-                cfg, output_dir / CROSS_FIT_RUNS / f"fold{index}", train_fn, resuming,
+                cfg, output_dir / CROSS_FIT_RUNS / f"{FOLD_RUN_PREFIX}{index}", train_fn, resuming,
                 held_out_fold={"index": index, "folds": folds})
             fold_checkpoints.append(fold_checkpoint)
             retrained = retrained or fold_retrained
