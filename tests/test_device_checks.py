@@ -31,3 +31,13 @@ def test_the_flags_handed_to_the_benchmarks_exist(bench, array):
     usage = subprocess.run([sys.executable, str(SCRIPTS / bench), "--help"], capture_output=True, text=True,
                            timeout=120).stdout
     assert not {flag for flag in flags if flag not in usage}, usage
+
+
+def test_only_selects_steps_by_name_prefix():
+    checks = (SCRIPTS / "device" / "checks.sh").read_text()
+    selected = re.search(r"^selected\(\) \{.*?^\}", checks, re.S | re.M).group(0)
+    probe = "; ".join(f"selected {name} && echo {name}" for name in
+                      ["environment", "bench_cascade", "train_2d3d2d3d", "deterministic_1", "deterministic_repeats"])
+    result = subprocess.run(["bash", "-c", f"{selected}\nONLY='environment deterministic'; {probe}; true"],
+                            capture_output=True, text=True)
+    assert result.stdout.split() == ["environment", "deterministic_1", "deterministic_repeats"], result

@@ -11,5 +11,7 @@ precision: 32-true
 max_epochs: 240
 check_val_every_n_epoch: 1
 log_every_n_steps: 10
+# true (or warn): PyTorch's deterministic kernels; on a GPU mtc.models.deterministic stands in for the
+# three that have none (README, "Sweeps, reports, logging and many GPUs").
 deterministic: false
 num_sanity_val_steps: 0

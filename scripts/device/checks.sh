@@ -3,7 +3,7 @@
 # scripts/device/prepare.sh; the call to make is printed there):
 #   bash scripts/device/checks.sh [BUDGET_SECONDS]       (default 540: one call's 10 minutes, less margin)
 # Each step runs under `timeout` within what is left of the budget and appends a line to
-# $OUT/summary.md; its output goes to a log in $OUT (six files in all: a call brings back at most 8).
+# $OUT/summary.md; its output goes to a log in $OUT (seven files in all: a call brings back at most 8).
 # Steps, most wanted first:
 #   1. environment: GPU, torch, the carried wheels, `import mtc`
 #   2. bench_cascade --preset paper: training / inference scenes/s of every cascade and the
@@ -12,6 +12,9 @@
 #   4. the main job's path on the GPU: mtc-train cascade=2d3d2d3d trainer=gpu on a few synthetic rooms
 #      (the Painter, the painting, the cascade, the evaluation and its figures), then mtc-eval of its
 #      checkpoint
+#   5. trainer.deterministic=true on the GPU: two short trainings must run and end with the same weights
+# ONLY="NAME ..." runs just the steps whose names start with one of those words, e.g. a second call's
+# ONLY=deterministic when the first one's budget ran out before step 5.
 # DRY_RUN=1 runs the same plumbing on a CPU with tiny settings (OUT defaults to outputs/device_checks).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -24,8 +27,17 @@ rm -f "$out"/*.log
 start=$SECONDS
 export PYTHONUNBUFFERED=1
 
+selected() {  # selected NAME: NAME starts with one of the words of $ONLY
+    local word
+    for word in $ONLY; do [[ "$1" == "$word"* ]] && return 0; done
+    return 1
+}
+
 step() {  # step NAME LOG LIMIT_SECONDS COMMAND...: run it under what is left of the budget, output to LOG.log
     local name=$1 log=$2 limit=$3; shift 3
+    if [[ -n "${ONLY:-}" ]] && ! selected "$name"; then
+        echo "- $name: not in ONLY=\"$ONLY\"" >> "$summary"; return
+    fi
     local left=$(( budget - (SECONDS - start) ))
     (( limit > left )) && limit=$left
     if (( limit < 20 )); then
@@ -72,5 +84,18 @@ step eval_2d3d2d3d train 60 python3 -m mtc.cli.eval "$run_dir/checkpoints/last.c
 # mtc-eval must reproduce the training run's own evaluation (the same weights, seeds and scenes).
 step eval_reproduces train 20 python3 -c "import json, sys; a, b = (json.load(open(p))['mean'] for p in sys.argv[1:]);
 print('mAP', a['mAP'], b['mAP']); sys.exit(0 if a == b else 1)" "$run_dir/evaluation/metrics.json" "$scratch/eval/metrics.json"
+# trainer.deterministic=true on the GPU: no kernel refused (mtc.models.deterministic stands in for the
+# three the cascade reaches), and two trainings end with the same weights.
+for copy in 1 2; do
+    step "deterministic_$copy" deterministic 90 python3 -m mtc.cli.train cascade=2d3d2d3d trainer=$trainer \
+        trainer.deterministic=true "paths.data_dir=$scratch/data" data.synthesize.train=16 data.synthesize.val=8 \
+        trainer.max_steps=4 +painter_run.trainer.max_steps=2 refiner.fusion_train=dl3_features \
+        refiner.fusion_test=dl3_features evaluate=false "hydra.run.dir=$scratch/deterministic_$copy"
+done
+step deterministic_repeats deterministic 30 python3 -c "import sys, torch
+a, b = (torch.load(p, map_location='cpu', weights_only=True)['state_dict'] for p in sys.argv[1:])
+differ = [k for k in a if not torch.equal(a[k], b[k])]
+print(len(a), 'tensors,', len(differ), 'differ:', differ[:10]); sys.exit(1 if differ or a.keys() != b.keys() else 0)" \
+    "$scratch/deterministic_1/checkpoints/last.ckpt" "$scratch/deterministic_2/checkpoints/last.ckpt"
 echo "- total: $(( SECONDS - start )) s of a $budget s budget" >> "$summary"
 cat "$summary"

@@ -20,4 +20,5 @@ du -sh .whl .device_data
 cat <<'CALL'
 Now, if `status` says can_start_another: run(command="bash scripts/device/checks.sh", carry=[".whl", ".device_data"],
 timeout_s=560). It stops its own steps before 540 s; the figures come back in $OUT (summary.md first).
+A second call can pick steps: command="ONLY='environment deterministic' bash scripts/device/checks.sh".
 CALL

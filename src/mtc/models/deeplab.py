@@ -34,11 +34,11 @@ C2's exact size and both heads' logits are resized (bilinear, ``align_corners=Fa
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..data.classes import NUM_SEG_CLASSES
 from .backbones import ResNetBackbone
+from .deterministic import resize_bilinear
 
 DL3_LOGITS = "dl3_logits"
 AUX_LOGITS = "aux_logits"
@@ -83,7 +83,7 @@ class ASPP(nn.Module):
         self.bottleneck = ConvBNReLU(channels * (len(dilations) + 2), channels, 3)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        pooled = F.interpolate(self.image_pool(x), size=x.shape[-2:], mode="bilinear", align_corners=False)
+        pooled = resize_bilinear(self.image_pool(x), x.shape[-2:])
         return self.bottleneck(torch.cat([pooled] + [branch(x) for branch in self.branches], 1))
 
 
@@ -155,11 +155,11 @@ class DeepLabV3Plus(nn.Module):
         stages = self.backbone(image)
         context = self.aspp(stages["c5"])
         low = self.low_level(stages["c2"])
-        context = F.interpolate(context, size=low.shape[-2:], mode="bilinear", align_corners=False)
+        context = resize_bilinear(context, low.shape[-2:])
         features = self.decoder(torch.cat([context, low], 1))
-        dl3 = F.interpolate(self.dl3_classifier(features), size=size, mode="bilinear", align_corners=False)
+        dl3 = resize_bilinear(self.dl3_classifier(features), size)
         aux = self.aux_classifier(self.aux_head(stages["c4"]))
-        aux = F.interpolate(aux, size=size, mode="bilinear", align_corners=False)
+        aux = resize_bilinear(aux, size)
         return {DL3_LOGITS: dl3, AUX_LOGITS: aux, DL3_FEATURES: features}
 
 

@@ -29,9 +29,9 @@ from __future__ import annotations
 import math
 
 import torch
-import torch.nn.functional as F
 
 from ..data import batch as keys
+from .deterministic import grid_sample_bilinear_border
 
 
 def paint_points(points: torch.Tensor, point_pixels: torch.Tensor, probabilities: torch.Tensor) -> torch.Tensor:
@@ -94,6 +94,5 @@ def bilinear_pixel_values(maps: torch.Tensor, pixels: torch.Tensor, image_hw: tu
     inside = on_image(pixels, height, width)
     safe = pixels.nan_to_num(0.0)
     grid = torch.stack([(safe[..., 0] + 0.5) / width * 2 - 1, (safe[..., 1] + 0.5) / height * 2 - 1], -1)
-    values = F.grid_sample(maps, grid[:, :, None, :].to(maps.dtype), mode="bilinear", padding_mode="border",
-                           align_corners=False)[..., 0].transpose(1, 2)  # (B, N, C)
+    values = grid_sample_bilinear_border(maps, grid[:, :, None, :].to(maps.dtype))[..., 0].transpose(1, 2)  # (B, N, C)
     return torch.where(inside[..., None], values, torch.zeros_like(values))

@@ -32,7 +32,6 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from ..data import batch as keys
@@ -40,6 +39,7 @@ from ..data.classes import NUM_SEG_CLASSES, SEG_CLASS_NAMES, SEG_IGNORE
 from ..evaluation.metrics import SegmentationIoU
 from ..evaluation.segmentation import label_map
 from .deeplab import DeepLabV3Plus
+from .deterministic import cross_entropy_mean
 from .stage import Stage
 
 AUX_WEIGHT = 0.4
@@ -98,7 +98,7 @@ class SegmentationLoss(nn.Module):
     def _cross_entropy(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         if not (target != self.ignore_index).any():
             return logits.sum() * 0.0  # keeps the graph (and DDP's gradient bookkeeping) intact
-        return F.cross_entropy(logits, target, ignore_index=self.ignore_index)
+        return cross_entropy_mean(logits, target, self.ignore_index)
 
     def forward(self, dl3_logits: torch.Tensor, aux_logits: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         if dl3_logits.shape != aux_logits.shape or dl3_logits.shape[-2:] != target.shape[-2:]:
