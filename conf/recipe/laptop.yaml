@@ -6,11 +6,11 @@
 # 18-25 min on the 2-core AMD EPYC VMs of 2026-12-13/21 (twice over the 20 we aim for); 9 take ~3/4 of
 # that (31-42 min on 2026-12-22's Zen 1 VM, whose cascade step is 2.6x slower).
 # One late step rather than the paper's two (at 2/3 and 7/8 of training, [6, 8] here): this short a
-# training is still on the steep part of its curve at epoch 6. Measured 2026-12-22 (docs/results.md):
-# [6, 8] reached AP@0.25 5.4 / 7.1 / 10.0 (seed 0) and 5.9 (seed 1), [8] 16.6 (seed 0) and 10.2
-# (seed 1), and 11.0 (seed 0) once the fusion map's backward became repeatable; epochs 6-8 added
-# 8.7-10.1 points of validation AP@0.25 in the [8] runs, 3.2-4.6 in the [6, 8] ones. The same
-# time; the Painter 14.1 against 14.0.
+# training is still on the steep part of its curve at epoch 6. Measured 2026-12-22 (docs/results.md),
+# once trainings repeat bit for bit, with one Painter: AP@0.25 11.0 ([8]) against 6.6 ([6, 8]) at
+# seed 0, 15.7 against 10.9 at seed 1 (both schedules identical up to epoch 5, then +10.1 / +13.0
+# points of validation AP@0.25 at the full rate against +5.6 / +7.0); before that fix, [6, 8]
+# 5.4-10.0 and [8] 10.2-16.6 in six runs. The same time; the Painter 14.1 against 14.0.
 # A tour of the whole path, not a converged model: recipe=synthetic_small trains 40 epochs, the
 # paper 240.
 defaults:
