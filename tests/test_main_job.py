@@ -87,6 +87,8 @@ def test_the_run_summary_names_what_landed_and_how_to_reproduce_it(tmp_path):
     assert "finished in 12 min 34 s" in text
     assert "AP@0.25 15.2, mAP 3.8, seg3dto2d/dl3/mIoU 20.6" in text  # in %, per-class figures left out
     assert "bed" not in text and "painter run" not in text  # nothing that is not there
+    assert "checkpoint   checkpoints/last.ckpt            (every stage's weights" in text  # and what it is
+    assert "figures      evaluation/figures               (the paper's Fig. 4" in text
     assert f"mtc-eval {run.resolve() / 'checkpoints' / 'last.ckpt'}" in text
     assert "machine" not in text  # no status.json here
     (run / "status.json").write_text(json.dumps({"status": "completed", "machine": {

@@ -101,6 +101,17 @@ def _machine_of(output_dir: Path) -> str | None:
     return machine_summary(machine) if isinstance(machine, dict) else None
 
 
+# What the summary lists when the run has it: (path in the run folder, label, what it is).
+RUN_OUTPUTS = (
+    ("checkpoints/last.ckpt", "checkpoint", "every stage's weights; loads with weights_only=True"),
+    ("evaluation/table.md", "tables", "+ table.json, metrics.json beside it"),
+    ("evaluation/figures", "figures", "the paper's Fig. 4 per scene: PNG + PLY"),
+    ("evaluation/pictures", "2D pictures", "every 2D head next to the GT"),
+    ("painter", "painter run", "the Painter's own run and its painted cache"),
+    ("csv", "curves (csv)", "losses and validation figures per epoch"),
+)
+
+
 def print_run_summary(output_dir: Path, seconds: float, console: Console | None = None) -> None:
     """The last lines of ``mtc-train``: how long it took, where everything landed, the headline
     figures (mean over the evaluation seeds, in %) and the command that evaluates the checkpoint
@@ -116,12 +127,9 @@ def print_run_summary(output_dir: Path, seconds: float, console: Console | None 
     shown += [key for key in mean if key.endswith("/mIoU") and key.count("/") == 2]  # <stage>/<head>/mIoU
     if shown:
         lines.append("  results      " + ", ".join(f"{key} {mean[key] * 100:.1f}" for key in shown))
-    for path, what in ((checkpoint, "checkpoint"), (output_dir / "evaluation" / "table.md", "tables"),
-                       (output_dir / "evaluation" / "figures", "figures"),
-                       (output_dir / "evaluation" / "pictures", "2D pictures"),
-                       (output_dir / "painter", "painter run"), (output_dir / "csv", "curves (csv)")):
-        if path.exists():
-            lines.append(f"  {what:<12} {path.relative_to(output_dir)}")
+    for path, what, description in RUN_OUTPUTS:
+        if (output_dir / path).exists():
+            lines.append(f"  {what:<12} {path:<32} ({description})")
     if checkpoint.is_file():
         lines.append(f"  reproduce    mtc-eval {checkpoint}")
     machine = _machine_of(output_dir)
