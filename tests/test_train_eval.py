@@ -119,6 +119,32 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "no_such_key" in capsys.readouterr().err
     assert main([str(run / "run" / "checkpoints" / "last.ckpt"), "eval.split=trian"]) == 2
     assert "eval.split must be one of val, test, train, got 'trian'" in capsys.readouterr().err
+    checkpoint = str(run / "run" / "checkpoints" / "last.ckpt")
+    assert main([checkpoint, "eval.seeds=zero"]) == 2  # not the seeds 'z', 'e', 'r', 'o'
+    assert "eval.seeds must be a non-negative integer or a list of them" in capsys.readouterr().err
+    assert main([checkpoint, "eval.device=gpu"]) == 2
+    assert "mtc-eval: error:" in capsys.readouterr().err
+    assert main([checkpoint, "proposer.postprocess.nms_mode=bev"]) == 2  # a value the stage refuses: its words
+    error = capsys.readouterr().err
+    assert "cannot build its model with these settings: nms_mode must be 'axis_aligned' or 'rotated', got 'bev'" in error
+    assert "Traceback" not in error
+
+
+def test_unreadable_checkpoints_say_why_without_advising_an_unsafe_load(tmp_path):
+    import argparse
+
+    from mtc.engine.checkpoint import CheckpointError, read_checkpoint
+
+    truncated = tmp_path / "truncated.ckpt"
+    torch.save({"state_dict": {"w": torch.zeros(3)}}, truncated)
+    truncated.write_bytes(truncated.read_bytes()[:-40])
+    with pytest.raises(CheckpointError, match="truncated.ckpt: cannot read the checkpoint safely: not a zip archive"):
+        read_checkpoint(truncated)
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {}, "args": argparse.Namespace(lr=1.0)}, foreign)  # a pickled object of a class
+    with pytest.raises(CheckpointError, match="holds objects that a weights_only load refuses") as caught:
+        read_checkpoint(foreign)
+    assert "Namespace" in str(caught.value) and "weights_only=False will" not in str(caught.value)
 
 
 def _cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess:
@@ -134,6 +160,42 @@ def test_bad_overrides_fail_with_hydras_message(tmp_path):
     wrong_type = _cli(["trainer.max_epochs=ten", "evaluate=false", "hydra.run.dir=" + str(tmp_path / "r")], tmp_path)
     assert wrong_type.returncode != 0
     assert "max_epochs" in wrong_type.stderr
+
+
+def test_input_the_user_can_fix_fails_in_one_line_before_training(tmp_path):
+    missing = _cli(["cascade=3d", f"ckpt_path={tmp_path / 'nope.ckpt'}", "hydra.run.dir=" + str(tmp_path / "r")],
+                   tmp_path)
+    assert missing.returncode == 2, missing.stderr
+    assert missing.stderr.strip().splitlines()[-1] == (
+        f"mtc-train: error: ckpt_path={tmp_path / 'nope.ckpt'}: no such checkpoint file (ckpt_path=last with "
+        "hydra.run.dir=<run folder> resumes a run)")
+    assert "Traceback" not in missing.stderr
+    assert json.loads((tmp_path / "r" / "status.json").read_text())["status"] == "failed"
+
+
+def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path, caplog):
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import check_resume_checkpoint
+
+    cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
+    with caplog.at_level("WARNING", logger="mtc.engine.train"):
+        check_resume_checkpoint(cfg)
+    assert "holds no last.ckpt, so the run starts from scratch" in caplog.text
+    caplog.clear()
+    (tmp_path / "run" / "painter" / "checkpoints").mkdir(parents=True)  # a killed painted cascade's Painter
+    (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").write_bytes(b"")
+    check_resume_checkpoint(cfg)
+    assert "starts from scratch" not in caplog.text
+    with pytest.raises(ConfigError, match="no such checkpoint file"):
+        check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d", f"ckpt_path={tmp_path / 'nope.ckpt'}"]))
+
+
+def test_a_gpu_trainer_without_a_gpu_names_the_way_out(tmp_path, monkeypatch):
+    from mtc.engine.build import ConfigError, build_trainer
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match="trainer.accelerator=gpu, but torch sees no CUDA GPU.*add trainer=cpu"):
+        build_trainer(compose_train(tmp_path, ["trainer=gpu", "logger=none"]))
 
 
 def test_configs_are_found_from_any_directory(tmp_path):

@@ -75,6 +75,18 @@ def _number(settings: dict, key: str, kind: type, default, low: float, high: flo
     return value
 
 
+def _seeds(text: str) -> list[int]:
+    """``eval.seeds``: one non-negative integer or a non-empty list of them, e.g. ``[0,1,2]``."""
+    from omegaconf import OmegaConf
+
+    value = OmegaConf.from_dotlist([f"seeds={text}"]).seeds
+    seeds = list(value) if not isinstance(value, (int, str, float, bool)) and value is not None else [value]
+    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
+        raise ValueError(f"eval.seeds must be a non-negative integer or a list of them, e.g. eval.seeds=[0,1,2], "
+                         f"got {text!r}")
+    return seeds
+
+
 def _score_threshold(settings: dict, stored: float | None) -> float | None:
     """``viz.score_threshold``: a number in [0, 1], or null (each stage's best F1); the run's without one."""
     text = settings.get("viz.score_threshold")
@@ -87,7 +99,6 @@ def _score_threshold(settings: dict, stored: float | None) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     import torch
-    from omegaconf import OmegaConf
 
     from ..data.datamodule import EVALUATION_SPLITS
     from ..engine.build import ConfigError, build_datamodule
@@ -122,10 +133,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
     # By default the seeds the run was evaluated with after training, so that its table is reproduced.
-    stored_seeds = cfg.get("eval", {}).get("seeds") or PAPER_SEEDS
-    seeds = OmegaConf.from_dotlist([f"seeds={settings['seeds']}"]).seeds if "seeds" in settings else stored_seeds
-    seeds = [int(s) for s in seeds] if not isinstance(seeds, int) else [seeds]
-    device = torch.device(settings.get("device") or ("cuda" if torch.cuda.is_available() else "cpu"))
+    stored_seeds = list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
+    try:
+        seeds = _seeds(settings["seeds"]) if "seeds" in settings else stored_seeds
+        device = torch.device(settings.get("device") or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
+        print(f"mtc-eval: error: {error}", file=sys.stderr)
+        return 2
     default_dir = checkpoint.resolve().parent.parent / f"eval_{datetime.now():%Y-%m-%d_%H-%M-%S}"
     output_dir = Path(settings.get("output_dir") or default_dir)
     datamodule = build_datamodule(cfg)

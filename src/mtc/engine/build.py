@@ -23,6 +23,16 @@ class ConfigError(ValueError):
     """A configuration that composes but cannot be built; the message names the key."""
 
 
+def instantiation_reason(error: Exception) -> str:
+    """The stage's own message inside Hydra's InstantiationException ("Error in call to target
+    'mtc....Refiner': ValueError('Refiner: fusion_test must be one of ...')"), else the error's text."""
+    from hydra.errors import InstantiationException
+
+    while isinstance(error, InstantiationException) and error.__cause__ is not None and str(error.__cause__):
+        error = error.__cause__
+    return str(error)
+
+
 def recipe_kwargs(cfg: DictConfig) -> dict:
     """The optimiser pieces the cascade takes from the ``recipe`` group."""
     recipe = cfg.recipe
@@ -146,6 +156,11 @@ def build_trainer(cfg: DictConfig, **overrides):
     from .resume import resume_callbacks
 
     trainer_cfg = cfg.trainer
+    if str(trainer_cfg.get("accelerator")) in ("gpu", "cuda") and not torch.cuda.is_available():
+        # Lightning's own error ("No supported gpu backend found!") names neither the key nor the way out.
+        raise ConfigError(f"trainer.accelerator={trainer_cfg.accelerator}, but torch sees no CUDA GPU here: the "
+                          "GPU presets (trainer=gpu, experiment=sunrgbd_paper_*, synthetic_benchmark) pick it; "
+                          "add trainer=cpu to run on the CPU")
     if trainer_cfg.get("sync_batchnorm") and str(trainer_cfg.get("accelerator")) == "cpu":
         raise ConfigError("trainer.sync_batchnorm=true needs GPUs (torch's SyncBatchNorm has no CPU kernel): "
                           "add trainer.sync_batchnorm=false to a CPU (gloo) DDP run")

@@ -7,13 +7,15 @@ never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it.
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from hydra.errors import InstantiationException
 from omegaconf.errors import OmegaConfBaseException
 
-from .build import ConfigError, build_model
+from .build import ConfigError, build_model, instantiation_reason
 
 
 class CheckpointError(ValueError):
@@ -27,12 +29,25 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # pickle refuses unsafe content, zip/EOF errors for truncated files
-        raise CheckpointError(f"{path}: cannot read the checkpoint safely ({type(error).__name__}: {error})") from error
+        raise CheckpointError(f"{path}: cannot read the checkpoint safely: {_unreadable_because(path, error)}") from error
     if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
         raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
     if "mtc_config" not in checkpoint:
         raise CheckpointError(f"{path}: has no stored mtc configuration; it was not written by mtc-train")
     return checkpoint
+
+
+def _unreadable_because(path: Path, error: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` failed, in words that fit the file; torch's own message
+    would advise ``weights_only=False``, which mtc never does."""
+    if not zipfile.is_zipfile(path):
+        return "not a zip archive, as every checkpoint torch.save writes is (truncated, corrupt, or another kind of file)"
+    detail = str(error)
+    if "WeightsUnpickler error:" in detail:
+        reason = detail.split("WeightsUnpickler error:", 1)[1].strip().splitlines()[0]
+        return (f"it holds objects that a weights_only load refuses ({reason}); checkpoints of mtc-train hold only "
+                "tensors and plain values, and mtc never loads a file with weights_only=False")
+    return f"{type(error).__name__}: {detail.strip().splitlines()[0] if detail.strip() else 'no message'}"
 
 
 def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None) -> DictConfig:
@@ -64,7 +79,10 @@ def load_model(path: str | Path, overrides: list[str] | None = None):
 def model_with_weights(cfg: DictConfig, state_dict: dict, source: str):
     """The model ``cfg`` describes (no ``<stage>.ckpt`` initialisation) holding exactly ``state_dict``,
     in eval mode; a :class:`CheckpointError` starting with ``source`` when the weights do not fit."""
-    model = build_model(cfg, load_init_weights=False)
+    try:
+        model = build_model(cfg, load_init_weights=False)
+    except InstantiationException as error:  # an override a stage refuses, e.g. refiner.fusion_test=dl4
+        raise ConfigError(f"{source}: cannot build its model with these settings: {instantiation_reason(error)}") from error
     try:
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
     except RuntimeError as error:  # a tensor of another size

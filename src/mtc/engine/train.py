@@ -14,6 +14,7 @@ figures of the base evaluation and of every variant) / failed.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 
@@ -33,6 +34,9 @@ from .pointpainting import needs_painting, prepare_painted_data
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
+LIGHTNING_CHECKPOINT_NAMES = ("hpc",)  # ckpt_path values Lightning resolves itself, besides "last"
+
+log = logging.getLogger(__name__)
 
 
 def train(cfg: DictConfig, summary: bool = True) -> float | None:
@@ -53,6 +57,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
     variants = check_variants(cfg)
+    check_resume_checkpoint(cfg)
     if needs_painting(cfg):
         cfg = prepare_painted_data(cfg, train_painter)
     print_config(cfg)
@@ -78,6 +83,24 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         raise
     finish_loggers(trainer.loggers)
     return figures
+
+
+def check_resume_checkpoint(cfg: DictConfig) -> None:
+    """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (the run folder's
+    newest ``last*.ckpt``; said in the log when there is none, since Lightning then quietly starts
+    from scratch), or a name Lightning resolves itself (``hpc``, ``registry...``)."""
+    ckpt_path = cfg.get("ckpt_path")
+    if ckpt_path is None or str(ckpt_path) in LIGHTNING_CHECKPOINT_NAMES or str(ckpt_path).startswith("registry"):
+        return
+    if str(ckpt_path) == "last":
+        run_dir = Path(cfg.paths.output_dir)
+        if not any(run_dir.rglob("last*.ckpt")):  # the cascade's, or a Painter's of a painted cascade
+            log.warning("ckpt_path=last: %s holds no last.ckpt, so the run starts from scratch (resume a run "
+                        "with hydra.run.dir=<its folder>)", run_dir)
+        return
+    if not Path(ckpt_path).is_file():
+        raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
+                          "hydra.run.dir=<run folder> resumes a run)")
 
 
 def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:
