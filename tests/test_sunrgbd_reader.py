@@ -161,6 +161,21 @@ def test_check_reports_every_bad_file(writable_mini, capsys):
     assert "scene 000004" in out and "calib/000004.txt" in out
 
 
+def test_check_says_where_it_read_the_points_and_no_cache_reads_the_source(writable_mini, capsys):
+    from rich.console import Console
+
+    console = Console(width=200)
+    assert cache_dataset(writable_mini, workers=1) == 0
+    (writable_mini / "depth" / "000002.mat").write_bytes(b"replaced after caching")
+    assert check_dataset(writable_mini, workers=1, console=console) == 0  # as training reads it: the cache
+    out = capsys.readouterr().out
+    assert "points read from" in out and "the cache" in out and "--no-cache: every depth .mat" in out
+    assert check_dataset(writable_mini, workers=1, console=console, use_cache=False) == 1
+    out = capsys.readouterr().out
+    assert "points read from" in out and "the depth .mat files" in out
+    assert "scene 000002" in out and "depth/000002.mat" in out
+
+
 def test_cached_2d_maps_equal_computed_ones_and_follow_the_labels(writable_mini):
     reader = SUNRGBDReader(writable_mini)
     computed = reader.read_scene("000003", with_maps=True)

@@ -2,7 +2,7 @@
 
     mtc-data convert SUNRGBD_DIR OUT [--workers N] [--force]
     mtc-data cache ROOT [--cache-dir DIR] [--workers N]
-    mtc-data check ROOT [--label-version v2|v1] [--workers N]
+    mtc-data check ROOT [--label-version v2|v1] [--workers N] [--no-cache] [--cache-dir DIR]
     mtc-data preview ROOT ID --out FILE.png
     mtc-data synth OUT --train N --val M --seed S [--height H --width W]
 """
@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     check = commands.add_parser("check", help="validate every scene and print a summary")
     _add_root(check)
     check.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    check.add_argument("--no-cache", action="store_true", help="read the .mat files even if cached")
+    check.add_argument("--no-cache", action="store_true", help="read every depth .mat even where the cache has the scene (a cached scene is checked from the cache, as training reads it)")
 
     preview = commands.add_parser("preview", help="image | 2D GT mask | projected 3D GT boxes as one PNG")
     _add_root(preview)

@@ -143,6 +143,10 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
                             f"{len(good)} good, {len(bad)} bad")
     if overlap:
         table.add_row("[yellow]in both splits[/yellow]", f"{len(overlap)} scenes, e.g. {sorted(overlap)[:3]}")
+    cache_root = Path(cache_dir) if cache_dir is not None else Path(root) / "mtc_cache"
+    # A cached scene is checked as training reads it, from the cache: a depth .mat replaced since is not read.
+    table.add_row("points read from", f"the cache {cache_root} where it has a scene (--no-cache: every depth .mat)"
+                  if use_cache and (cache_root / "points").is_dir() else "the depth .mat files")
     if good:
         points = np.array([r.num_points for r in good])
         sizes = Counter(r.image_hw for r in good)
