@@ -40,8 +40,8 @@ $(STAMP): pyproject.toml
 	@mkdir -p $(dir $@) && touch $@
 
 # The main job: mtc-train with the default configuration (conf/train.yaml) -- synthetic data generated
-# on first use, VoteNet trained with the CPU-sized recipe, then the evaluation table. Extra Hydra
-# overrides go in ARGS, e.g. `make train ARGS="trainer.max_epochs=5"`.
+# on first use, the full cascade 2d3d2d3d (its Painter first) on the laptop recipe, then the
+# evaluation table. Extra Hydra overrides go in ARGS, e.g. `make train ARGS="trainer.max_epochs=5"`.
 train: install
 	mtc-train $(ARGS)
 
@@ -55,7 +55,8 @@ data: install
 
 # Two pytest-xdist workers, one torch thread each (tests/conftest.py), a test file per worker so that a
 # module's trained fixtures are built once: 6 min 26-29 s against 11 min 40-49 s for one process of two
-# threads on 2026-12-22's 2-core VM. TEST_WORKERS=1 runs them in one process.
+# threads on 2026-12-22's 2-core Zen 1 VM (3 min 25 s on that day's Zen 3). TEST_WORKERS=1 runs them
+# in one process.
 TEST_WORKERS ?= 2
 PYTEST := $(PYTHON) -m pytest -q $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadfile)
 
