@@ -198,6 +198,12 @@ def test_a_gpu_trainer_without_a_gpu_names_the_way_out(tmp_path, monkeypatch):
         build_trainer(compose_train(tmp_path, ["trainer=gpu", "logger=none"]))
 
 
+def test_help_says_which_listed_entries_are_not_choices(tmp_path):
+    help_text = _cli(["--help"], tmp_path).stdout
+    assert "trainer: cpu, ddp, default, gpu, trainer_schema" in help_text  # Hydra lists the schemas...
+    assert "data_schema, synthetic_data_schema and trainer_schema are the typed" in help_text  # ...we say so
+
+
 def test_configs_are_found_from_any_directory(tmp_path):
     result = _cli(["--cfg", "job", "cascade=3d"], tmp_path)
     assert result.returncode == 0, result.stderr
