@@ -33,6 +33,16 @@ def instantiation_reason(error: Exception) -> str:
     return str(error)
 
 
+def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[str]:
+    """The ``<stage>.key=value`` overrides whose stage the cascade does not build, so that they change
+    nothing (``refiner.fusion_test=dl3`` on a 3d cascade). The painter group is left out: a painted
+    cascade's Painter is a run of its own, configured from that group though not one of the stages."""
+    stages = set(cfg.cascade.stages)
+    return [o for o in overrides
+            if (root := o.lstrip("+~").split("=", 1)[0].split(".", 1)[0]) in STAGE_GROUPS
+            and root != "painter" and root not in stages and "." in o.split("=", 1)[0]]
+
+
 def recipe_kwargs(cfg: DictConfig) -> dict:
     """The optimiser pieces the cascade takes from the ``recipe`` group."""
     recipe = cfg.recipe
