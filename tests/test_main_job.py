@@ -96,6 +96,18 @@ def test_the_run_summary_names_what_landed_and_how_to_reproduce_it(tmp_path):
     out = io.StringIO()
     print_run_summary(run, 754.4, console=Console(file=out, width=120))
     assert "machine      AMD EPYC (family 23 model 1, 1996 MHz), 2 CPUs, torch 2.14.1, 2 threads" in out.getvalue()
+    assert "paint cache" not in out.getvalue()  # no config.yaml: nothing said about paint
+    # A painted cascade that reused a Painter (painter.ckpt=) says which, and where its paint is.
+    (run / "config.yaml").write_text("cascade: {painter: true}\npainter: {ckpt: /runs/p/checkpoints/last.ckpt}\n"
+                                     "data: {painter_cache_dir: /data/mtc_painter/p_last}\n")
+    out = io.StringIO()
+    print_run_summary(run, 754.4, console=Console(file=out, width=200))
+    assert "painter      /runs/p/checkpoints/last.ckpt" in out.getvalue() and "(reused: painter.ckpt=)" in out.getvalue()
+    assert "paint cache  /data/mtc_painter/p_last" in out.getvalue()
+    (run / "painter").mkdir()  # trained its own Painter: the painter run line says it
+    out = io.StringIO()
+    print_run_summary(run, 754.4, console=Console(file=out, width=200))
+    assert "painter run  painter" in out.getvalue() and "paint cache" not in out.getvalue()
 
 
 def test_the_machine_is_read_from_cpuinfo(tmp_path):

@@ -112,6 +112,24 @@ RUN_OUTPUTS = (
 )
 
 
+def _reused_paint(output_dir: Path) -> list[str]:
+    """Where a painted cascade's paint came from when the run trained no Painter of its own
+    (``painter.ckpt=`` or ``data.painter_cache_dir=``): the summary's Painter lines, else none."""
+    config = output_dir / "config.yaml"
+    if (output_dir / "painter").exists() or not config.is_file():
+        return []
+    try:
+        cfg = OmegaConf.load(config)
+    except Exception:  # a config.yaml that does not parse: the summary goes without these lines
+        return []
+    cache = OmegaConf.select(cfg, "data.painter_cache_dir")
+    if not OmegaConf.select(cfg, "cascade.painter") or not cache:
+        return []
+    ckpt = OmegaConf.select(cfg, "painter.ckpt")
+    lines = [f"  {'painter':<12} {ckpt:<32} (reused: painter.ckpt=)"] if ckpt else []
+    return lines + [f"  {'paint cache':<12} {cache}"]
+
+
 def print_run_summary(output_dir: Path, seconds: float, console: Console | None = None) -> None:
     """The last lines of ``mtc-train``: how long it took, where everything landed, the headline
     figures (mean over the evaluation seeds, in %) and the command that evaluates the checkpoint
@@ -130,6 +148,7 @@ def print_run_summary(output_dir: Path, seconds: float, console: Console | None 
     for path, what, description in RUN_OUTPUTS:
         if (output_dir / path).exists():
             lines.append(f"  {what:<12} {path:<32} ({description})")
+    lines += _reused_paint(output_dir)
     if checkpoint.is_file():
         lines.append(f"  reproduce    mtc-eval {checkpoint}")
     machine = _machine_of(output_dir)
