@@ -77,10 +77,10 @@ def _number(settings: dict, key: str, kind: type, default, low: float, high: flo
 
 def _seeds(text: str) -> list[int]:
     """``eval.seeds``: one non-negative integer or a non-empty list of them, e.g. ``[0,1,2]``."""
-    from omegaconf import OmegaConf
+    from omegaconf import ListConfig, OmegaConf
 
     value = OmegaConf.from_dotlist([f"seeds={text}"]).seeds
-    seeds = list(value) if not isinstance(value, (int, str, float, bool)) and value is not None else [value]
+    seeds = list(value) if isinstance(value, ListConfig) else [value]
     if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
         raise ValueError(f"eval.seeds must be a non-negative integer or a list of them, e.g. eval.seeds=[0,1,2], "
                          f"got {text!r}")
@@ -120,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mtc-eval: error: eval.split must be one of {', '.join(EVALUATION_SPLITS)}, got {split!r}",
               file=sys.stderr)
         return 2
+    try:  # before the model is loaded, as the split
+        requested_seeds = _seeds(settings["seeds"]) if "seeds" in settings else None
+        device = torch.device(settings.get("device") or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
+        print(f"mtc-eval: error: {error}", file=sys.stderr)
+        return 2
     try:
         model, cfg = load_model(checkpoint, overrides)
     except (CheckpointError, ConfigError) as error:
@@ -138,13 +144,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
     # By default the seeds the run was evaluated with after training, so that its table is reproduced.
-    stored_seeds = list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
-    try:
-        seeds = _seeds(settings["seeds"]) if "seeds" in settings else stored_seeds
-        device = torch.device(settings.get("device") or ("cuda" if torch.cuda.is_available() else "cpu"))
-    except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
-        print(f"mtc-eval: error: {error}", file=sys.stderr)
-        return 2
+    seeds = requested_seeds or list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
     default_dir = checkpoint.resolve().parent.parent / f"eval_{datetime.now():%Y-%m-%d_%H-%M-%S}"
     output_dir = Path(settings.get("output_dir") or default_dir)
     datamodule = build_datamodule(cfg)

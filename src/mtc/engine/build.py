@@ -38,9 +38,12 @@ def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[st
     nothing (``refiner.fusion_test=dl3`` on a 3d cascade). The painter group is left out: a painted
     cascade's Painter is a run of its own, configured from that group though not one of the stages."""
     stages = set(cfg.cascade.stages)
-    return [o for o in overrides
-            if (root := o.lstrip("+~").split("=", 1)[0].split(".", 1)[0]) in STAGE_GROUPS
-            and root != "painter" and root not in stages and "." in o.split("=", 1)[0]]
+    absent = []
+    for override in overrides:
+        group, dot, _ = override.lstrip("+~").partition("=")[0].partition(".")
+        if dot and group in STAGE_GROUPS and group != "painter" and group not in stages:
+            absent.append(override)
+    return absent
 
 
 def recipe_kwargs(cfg: DictConfig) -> dict:

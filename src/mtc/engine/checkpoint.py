@@ -11,8 +11,8 @@ import zipfile
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
 from hydra.errors import InstantiationException
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from .build import ConfigError, build_model, instantiation_reason

@@ -34,7 +34,7 @@ from .pointpainting import needs_painting, prepare_painted_data
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
-LIGHTNING_CHECKPOINT_NAMES = ("hpc",)  # ckpt_path values Lightning resolves itself, besides "last"
+LIGHTNING_CHECKPOINT_NAMES = ("hpc", "registry")  # ckpt_path values Lightning resolves (registry:<name>:<version>)
 
 log = logging.getLogger(__name__)
 
@@ -90,7 +90,7 @@ def check_resume_checkpoint(cfg: DictConfig) -> None:
     newest ``last*.ckpt``; said in the log when there is none, since Lightning then quietly starts
     from scratch), or a name Lightning resolves itself (``hpc``, ``registry...``)."""
     ckpt_path = cfg.get("ckpt_path")
-    if ckpt_path is None or str(ckpt_path) in LIGHTNING_CHECKPOINT_NAMES or str(ckpt_path).startswith("registry"):
+    if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
         return
     if str(ckpt_path) == "last":
         run_dir = Path(cfg.paths.output_dir)
