@@ -212,6 +212,14 @@ def test_a_gpu_trainer_without_a_gpu_names_the_way_out(tmp_path, monkeypatch):
         build_trainer(compose_train(tmp_path, ["trainer=gpu", "logger=none"]))
 
 
+def test_the_mini_scenes_are_found_from_any_working_directory(tmp_path, sunrgbd_mini):
+    from mtc.engine.resolvers import source_checkout
+
+    assert Path(source_checkout()) == Path(__file__).resolve().parents[1]  # this checkout, not the cwd
+    cfg = compose_train(tmp_path, ["data=sunrgbd_mini"])  # paths.root_dir (the cwd) is tmp_path
+    assert Path(cfg.data.root).resolve() == sunrgbd_mini.resolve()
+
+
 def test_help_says_which_listed_entries_are_not_choices(tmp_path):
     help_text = _cli(["--help"], tmp_path).stdout
     assert "trainer: cpu, ddp, default, gpu, trainer_schema" in help_text  # Hydra lists the schemas...
