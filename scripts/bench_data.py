@@ -212,7 +212,7 @@ def main() -> None:
         scene_ids = source.scene_ids("train") + source.scene_ids("val")
         cache = PointCache(scratch / "points")
         for scene_id in scene_ids:
-            cache.save(scene_id, source.read_points(scene_id))
+            cache.save(scene_id, source.read_points(scene_id), source.depth_path(scene_id))
         reader = SUNRGBDReader(args.root, cache_dir=scratch / "points")
         painter_dir = None
         if args.painter:

@@ -38,7 +38,7 @@ def point_cache(sunrgbd_mini: Path, tmp_path_factory: pytest.TempPathFactory) ->
     reader = SUNRGBDReader(sunrgbd_mini, use_cache=False)
     cache = PointCache(root)
     for scene_id in ALL_SCENES:
-        cache.save(scene_id, reader.read_points(scene_id))
+        cache.save(scene_id, reader.read_points(scene_id), reader.depth_path(scene_id))
     return root
 
 

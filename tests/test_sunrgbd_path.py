@@ -67,10 +67,11 @@ def test_cache_and_check_accept_the_real_scenes(prepared, capsys):
     from mtc.cli.data import main
 
     assert sorted(p.name for p in (prepared / "mtc_cache" / "points").iterdir()) == \
-        [f"00000{i}.npy" for i in range(1, 5)]
+        sorted([f"00000{i}.npy" for i in range(1, 5)] + [f"00000{i}.source.json" for i in range(1, 5)])
     assert len(list((prepared / "mtc_cache" / "maps_v2").glob("*.npz"))) == 4
     assert main(["check", str(prepared), "--workers", "1"]) == 0
-    assert "2 train, 2 val, 4 good, 0 bad" in capsys.readouterr().out
+    out = " ".join(capsys.readouterr().out.split())
+    assert "2 train, 2 val, 4 good, 0 bad" in out and "4 scenes" in out and "out of date" not in out
 
 
 def test_the_paper_cascade_trains_paints_and_evaluates(trained):

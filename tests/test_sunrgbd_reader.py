@@ -133,8 +133,8 @@ def test_image_size_disagreeing_with_calibration(writable_mini):
 
 
 def test_corrupt_cache_file(writable_mini):
+    assert cache_dataset(writable_mini, workers=1) == 0
     reader = SUNRGBDReader(writable_mini)
-    reader.cache.path("000001").parent.mkdir(parents=True)
     reader.cache.path("000001").write_bytes(b"\x93NUMPY broken")
     _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
 
@@ -164,16 +164,92 @@ def test_check_reports_every_bad_file(writable_mini, capsys):
 def test_check_says_where_it_read_the_points_and_no_cache_reads_the_source(writable_mini, capsys):
     from rich.console import Console
 
-    console = Console(width=200)
+    console = Console(width=300)
     assert cache_dataset(writable_mini, workers=1) == 0
+    assert check_dataset(writable_mini, workers=1, console=console) == 0
+    out = capsys.readouterr().out
+    assert "points read from" in out and "the cache" in out and ": 4 scenes" in out and "depth .mat" not in out
+    assert check_dataset(writable_mini, workers=1, console=console, use_cache=False) == 0
+    assert "the depth .mat files (--no-cache)" in capsys.readouterr().out
+    # A .mat corrupted after caching is read, as training would read it, not hidden behind its cache.
     (writable_mini / "depth" / "000002.mat").write_bytes(b"replaced after caching")
-    assert check_dataset(writable_mini, workers=1, console=console) == 0  # as training reads it: the cache
+    assert check_dataset(writable_mini, workers=1, console=console) == 1
     out = capsys.readouterr().out
-    assert "points read from" in out and "the cache" in out and "--no-cache: every depth .mat" in out
-    assert check_dataset(writable_mini, workers=1, console=console, use_cache=False) == 1
+    assert "scene 000002" in out and "depth/000002.mat" in out and "cannot read depth .mat" in out
+
+
+def _replace_points(path, change):
+    points = scipy.io.loadmat(path)["instance"]
+    scipy.io.savemat(path, {"instance": change(points)})
+    return change(points)
+
+
+def test_a_replaced_depth_mat_is_read_instead_of_its_stale_cache(writable_mini, caplog, capsys):
+    from rich.console import Console
+
+    assert cache_dataset(writable_mini, workers=1) == 0
+    reader = SUNRGBDReader(writable_mini)
+    # Same point count (new colours), so the same file size: only the SHA-1 can tell.
+    new = _replace_points(writable_mini / "depth" / "000001.mat", lambda p: np.concatenate([p[:, :3], p[:, 3:] * np.float32(0.5)], 1))
+    old_size = reader.cache.path("000001").stat().st_size
+    with caplog.at_level("WARNING", logger="mtc.data.cache"):
+        np.testing.assert_array_equal(reader.read_points("000001"), new)
+        _replace_points(writable_mini / "depth" / "000003.mat", lambda p: p[:-5])
+        reader.read_points("000003")
+    assert reader.cache.status("000001", reader.depth_path("000001")) == "stale"
+    warnings = [r.getMessage() for r in caplog.records]
+    assert len(warnings) == 1 and "scene 000001" in warnings[0] and "depth .mat changed since" in warnings[0]
+    assert "mtc-data cache" in warnings[0]
+
+    assert check_dataset(writable_mini, workers=1, console=Console(width=300)) == 0
     out = capsys.readouterr().out
-    assert "points read from" in out and "the depth .mat files" in out
-    assert "scene 000002" in out and "depth/000002.mat" in out
+    assert "the cache" in out and ": 2 scenes" in out
+    assert "the depth .mat: 2 scenes whose cache is out of date (2 stale: its depth .mat changed" in out
+
+    assert cache_dataset(writable_mini, workers=1) == 0
+    assert "2 written, 2 already cached, 0 failed" in " ".join(capsys.readouterr().out.split())
+    assert reader.cache.status("000001", reader.depth_path("000001")) == "current"
+    assert reader.cache.path("000001").stat().st_size == old_size
+    np.testing.assert_array_equal(np.load(reader.cache.path("000001")), new)
+
+
+def test_a_copied_depth_mat_keeps_its_cache_and_is_restamped(writable_mini, capsys):
+    """A copy without mtimes (cp -r, a fresh checkout) changes no byte: the cache stays in use."""
+    import os
+
+    assert cache_dataset(writable_mini, workers=1) == 0
+    capsys.readouterr()
+    reader = SUNRGBDReader(writable_mini)
+    source = reader.depth_path("000004")
+    marked = reader.read_points("000004").copy()
+    marked[0, 3] = 0.123  # a cloud that differs from the .mat, to see which one is read
+    reader.cache.save("000004", marked, source)
+    stat = source.stat()
+    os.utime(source, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
+    fresh = SUNRGBDReader(writable_mini)
+    assert fresh.cache.status("000004", source) == "copied"
+    assert fresh.read_points("000004")[0, 3] == np.float32(0.123)
+    assert cache_dataset(writable_mini, workers=1) == 0
+    out = " ".join(capsys.readouterr().out.split())  # rich wraps at the terminal width
+    assert "0 written, 1 re-stamped (depth .mat copied, bytes unchanged), 3 already cached" in out
+    assert SUNRGBDReader(writable_mini).cache.status("000004", source) == "current"
+    assert SUNRGBDReader(writable_mini).read_points("000004")[0, 3] == np.float32(0.123)
+
+
+def test_a_cache_without_its_source_record_is_not_trusted(writable_mini, capsys):
+    assert cache_dataset(writable_mini, workers=1) == 0
+    reader = SUNRGBDReader(writable_mini)
+    reader.cache.source_record_path("000002").unlink()  # as an mtc before 2026-12-22 left it
+    assert reader.cache.status("000002", reader.depth_path("000002")) == "unrecorded"
+    np.save(reader.cache.path("000002"), np.zeros((7, 6), np.float32))
+    assert len(reader.read_points("000002")) > 1000  # the .mat's, not the unverifiable cloud
+    capsys.readouterr()
+    assert cache_dataset(writable_mini, workers=1) == 0
+    assert "1 written, 3 already cached" in " ".join(capsys.readouterr().out.split())
+    assert reader.cache.status("000002", reader.depth_path("000002")) == "current"
+    # A corrupt record is an error naming it.
+    reader.cache.source_record_path("000002").write_text("{not json")
+    _expect(reader, "000002", "mtc_cache/points/000002.source.json", "source record is corrupt")
 
 
 def test_cached_2d_maps_equal_computed_ones_and_follow_the_labels(writable_mini):

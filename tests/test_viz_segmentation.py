@@ -291,7 +291,7 @@ def test_real_scenes_with_gt_derived_logits(sunrgbd_mini: Path, tmp_path: Path, 
     cache = PointCache(tmp_path / "points")
     scene_ids = ["000001", "000002"]
     for scene_id in scene_ids:
-        cache.save(scene_id, reader.read_points(scene_id))
+        cache.save(scene_id, reader.read_points(scene_id), reader.depth_path(scene_id))
     dataset = SUNRGBDDataset(sunrgbd_mini, scene_ids=scene_ids, num_points=2000, point_cache_dir=tmp_path / "points")
     batch = collate_scenes([dataset[0], dataset[1]])
     seg_gt = batch[keys.SEG_GT]

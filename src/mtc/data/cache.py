@@ -1,26 +1,35 @@
 """The scene cache ``mtc-data cache`` writes, so that loading a scene is a few ``np.load`` calls.
 
 * ``CACHE/points/000001.npy`` -- the depth .mat's ``instance`` array unchanged (N x 6 float32).
-  ``scipy.io.loadmat`` of a 250k-point cloud takes ~100 ms, ``np.load`` ~2 ms.
+  ``scipy.io.loadmat`` of a 250k-point cloud takes ~100 ms, ``np.load`` ~2 ms. Beside it,
+  ``000001.source.json`` records the .mat it was read from: size, modification time and SHA-1.
+  The reader uses a cloud only while its .mat is unchanged (see :meth:`PointCache.status`), so a
+  replaced depth file never meets a stale cloud; a cloud whose .mat is gone is the only copy and is
+  used as it is.
 * ``CACHE/maps_v2/000001.npz`` (``maps_v1`` for v1 labels) -- the scene's 2D GT mask (uint8) and
   depth image (float32 metres) at native resolution, which otherwise cost a projection of every
   depth point and a points-in-boxes test (~30 ms). Each file records the SHA-1 of the label file
   and :data:`MAPS_FORMAT` it was computed from; the reader ignores a file whose labels or format
   changed since, so an edited label never meets a stale mask.
 
-The reader uses a cached file when it is there. Files are written atomically (temporary file, then
-rename), so an interrupted run leaves either the old file or the new one, never a truncated one.
+Files are written atomically (temporary file, then rename), so an interrupted run leaves either the
+old file or the new one, never a truncated one.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import logging
+import os
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write
+from ..io import atomic_write, atomic_write_text
+
+log = logging.getLogger(__name__)
 
 
 def atomic_save_npy(path: Path, array: np.ndarray) -> None:
@@ -36,9 +45,32 @@ def label_digest(label_bytes: bytes) -> str:
     return hashlib.sha1(label_bytes).hexdigest()
 
 
+def file_digest(path: Path) -> str:
+    digest = hashlib.sha1()
+    with open(path, "rb") as stream:  # hashlib.file_digest is Python 3.11+
+        for chunk in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+# What PointCache.status says of a scene's cached cloud, and whether the reader uses it.
+CURRENT = "current"        # the .mat has the recorded size and mtime: used
+COPIED = "copied"          # the .mat's mtime changed (a copy, a checkout) but its bytes did not: used
+NO_SOURCE = "no source"    # the .mat is gone; the cloud is the only copy: used
+STALE = "stale"            # the .mat's bytes changed since the cloud was written: not used
+UNRECORDED = "unrecorded"  # no record of its .mat (written before mtc kept one): not used
+ABSENT = "absent"          # no cached cloud
+USABLE = (CURRENT, COPIED, NO_SOURCE)
+
+
 class PointCache:
     def __init__(self, root: str | Path):
         self.root = Path(root)
+        # Per scene, the (size, mtime_ns) of a .mat whose SHA-1 matched the record: a dataset copied
+        # without its mtimes is hashed once per process, not on every epoch's read.
+        self._verified: dict[str, tuple[int, int]] = {}
+        # load() logs the first cloud it cannot use; `mtc-data check` counts them instead.
+        self.warn_unused = True
 
     def maps_path(self, scene_id: str, label_version: str) -> Path:
         return self.root / f"maps_{label_version}" / f"{int(scene_id):06d}.npz"
@@ -71,10 +103,55 @@ class PointCache:
     def path(self, scene_id: str) -> Path:
         return self.root / "points" / f"{int(scene_id):06d}.npy"
 
-    def load(self, scene_id: str) -> np.ndarray | None:
-        path = self.path(scene_id)
-        if not path.is_file():
+    def source_record_path(self, scene_id: str) -> Path:
+        return self.root / "points" / f"{int(scene_id):06d}.source.json"
+
+    def _record(self, scene_id: str) -> dict | None:
+        path = self.source_record_path(scene_id)
+        try:
+            record = json.loads(path.read_text())
+            return {"size": int(record["size"]), "mtime_ns": int(record["mtime_ns"]), "sha1": str(record["sha1"])}
+        except FileNotFoundError:
             return None
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            from .errors import DataError
+
+            raise DataError(f"cached point cloud's source record is corrupt ({error}); delete it or rerun "
+                            "`mtc-data cache`", scene_id, path) from error
+
+    def status(self, scene_id: str, source: Path) -> str:
+        """Whether the cached cloud of ``scene_id`` still is the depth .mat ``source``: one of
+        CURRENT, COPIED, NO_SOURCE (usable), STALE, UNRECORDED, ABSENT (not)."""
+        if not self.path(scene_id).is_file():
+            return ABSENT
+        record = self._record(scene_id)
+        try:
+            stat = os.stat(source)
+        except FileNotFoundError:
+            return NO_SOURCE
+        if record is None:
+            return UNRECORDED
+        stamp = (stat.st_size, stat.st_mtime_ns)
+        if stamp == (record["size"], record["mtime_ns"]):
+            return CURRENT
+        if self._verified.get(scene_id) == stamp:
+            return COPIED
+        if stat.st_size != record["size"] or file_digest(source) != record["sha1"]:
+            return STALE
+        self._verified[scene_id] = stamp
+        return COPIED
+
+    def load(self, scene_id: str, source: Path) -> np.ndarray | None:
+        """The cached cloud of ``scene_id`` if it still is the depth .mat ``source``, else None."""
+        status = self.status(scene_id, source)
+        if status not in USABLE:
+            if status != ABSENT and self.warn_unused:
+                self.warn_unused = False  # once per reader: a whole stale cache is one message, not thousands
+                log.warning("scene %s: not using the cached point cloud %s, since %s; reading the depth .mat "
+                            "instead. Rerun `mtc-data cache` to refresh the cache (`mtc-data check` counts such "
+                            "scenes; this is said once)", scene_id, self.path(scene_id), STATUS_REASONS[status])
+            return None
+        path = self.path(scene_id)
         try:
             return np.load(path, allow_pickle=False)
         except (ValueError, OSError, EOFError) as error:
@@ -83,7 +160,29 @@ class PointCache:
             raise DataError(f"cached point cloud is corrupt ({error}); delete it or rerun `mtc-data cache`",
                             scene_id, path) from error
 
-    def save(self, scene_id: str, points: np.ndarray) -> Path:
+    def save(self, scene_id: str, points: np.ndarray, source: Path) -> Path:
+        """Cache ``points``, read from the depth .mat ``source``, with the record of that file."""
+        stat = os.stat(source)
+        record = {"source": str(source), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
+                  "sha1": file_digest(source)}
+        # Record gone first: a run stopped between the two writes leaves an UNRECORDED cloud, which
+        # is not used, never a new cloud under an old record or the reverse.
+        self.source_record_path(scene_id).unlink(missing_ok=True)
         path = self.path(scene_id)
         atomic_save_npy(path, np.ascontiguousarray(points, dtype=np.float32))
+        atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
+        self._verified.pop(scene_id, None)
         return path
+
+    def refresh_record(self, scene_id: str, source: Path) -> None:
+        """Re-stamp a COPIED cloud's record with its .mat's new mtime, so that reads stop hashing it."""
+        record = self._record(scene_id)
+        stat = os.stat(source)
+        record.update(source=str(source), size=stat.st_size, mtime_ns=stat.st_mtime_ns)
+        atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
+
+
+STATUS_REASONS = {
+    STALE: "its depth .mat changed since it was cached",
+    UNRECORDED: "it does not record its depth .mat (an older mtc wrote it)",
+}

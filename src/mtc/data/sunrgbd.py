@@ -229,7 +229,7 @@ class SUNRGBDReader:
 
     def read_points(self, scene_id: str) -> np.ndarray:
         if self.use_cache:
-            cached = self.cache.load(scene_id)
+            cached = self.cache.load(scene_id, self.depth_path(scene_id))
             if cached is not None:
                 return validate_points(cached, scene_id, self.cache.path(scene_id))
         return load_mat_points(self.depth_path(scene_id), scene_id)

@@ -12,6 +12,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from .cache import ABSENT, COPIED, NO_SOURCE, STALE, STATUS_REASONS, UNRECORDED, USABLE
 from .classes import CLASS_NAMES, SEG_BACKGROUND, SEG_IGNORE
 from .errors import DataError
 from .seg_gt import seg_gt_from_boxes
@@ -43,37 +44,48 @@ class _CacheJob:
     label_version: str
     force: bool
 
-    def __call__(self, scene_id: str) -> tuple[str, str | None, bool]:
-        """(scene, error or None, whether anything was written)."""
+    def __call__(self, scene_id: str) -> tuple[str, str | None, bool, bool]:
+        """(scene, error or None, whether anything was written, whether a point record was re-stamped)."""
         # --force recomputes from the source files, so the reader must not read the cache back.
         reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=not self.force)
-        wrote = False
+        wrote = restamped = False
         try:
-            if self.force or not reader.cache.path(scene_id).is_file():
-                reader.cache.save(scene_id, load_mat_points(reader.depth_path(scene_id), scene_id))
+            depth_path = reader.depth_path(scene_id)
+            status = reader.cache.status(scene_id, depth_path)
+            if self.force or status not in USABLE:
+                reader.cache.save(scene_id, load_mat_points(depth_path, scene_id), depth_path)
                 wrote = True
+            elif status == COPIED:
+                reader.cache.refresh_record(scene_id, depth_path)
+                restamped = True
             digest = reader.read_labels(scene_id).digest
             if self.force or reader.cache.load_maps(scene_id, self.label_version, digest) is None:
                 scene = reader.read_scene(scene_id, with_maps=True)  # computed: no valid maps cached
                 reader.cache.save_maps(scene_id, self.label_version, digest, scene.seg_gt, scene.depth_image)
                 wrote = True
         except DataError as error:
-            return scene_id, str(error), wrote
-        return scene_id, None, wrote
+            return scene_id, str(error), wrote, restamped
+        return scene_id, None, wrote, restamped
 
 
 def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str = "v2",
                   workers: int | None = None, force: bool = False) -> int:
-    """Write the point cache and the 2D maps of every scene of both splits; 1 if any scene failed."""
+    """Write the point cache and the 2D maps of every scene of both splits; 1 if any scene failed.
+
+    Without ``force``, a scene is rewritten only where its cache is missing or no longer matches its
+    files (a replaced depth .mat or label file); a .mat copied with a new mtime but the same bytes
+    only has its record re-stamped."""
     console = Console(stderr=False)
     reader = SUNRGBDReader(root, label_version, cache_dir)
     ids, _ = _all_scene_ids(reader)
     job = _CacheJob(Path(root), cache_dir, label_version, force)
     results = _map(job, ids, _workers(workers, len(ids)))
-    written = sum(1 for _, error, wrote in results if wrote)
-    failures = [error for _, error, _ in results if error]
-    console.print(f"scene cache {reader.cache.root} (labels {label_version}): {written} written, "
-                  f"{len(ids) - written - len(failures)} already cached, {len(failures)} failed")
+    failures = [error for _, error, _, _ in results if error]
+    written = sum(wrote for _, _, wrote, _ in results)
+    restamped = sum(restamped and not wrote for _, _, wrote, restamped in results)
+    restamped_text = f", {restamped} re-stamped (depth .mat copied, bytes unchanged)" if restamped else ""
+    console.print(f"scene cache {reader.cache.root} (labels {label_version}): {written} written{restamped_text}, "
+                  f"{len(ids) - written - restamped - len(failures)} already cached, {len(failures)} failed")
     for error in failures:
         console.print(f"[red]bad[/red] {error}", highlight=False)
     return 1 if failures else 0
@@ -91,6 +103,7 @@ class SceneReport:
     dropped_zero_size: int = 0
     labelled_fraction: float = 0.0   # pixels that are background or a class (not ignore)
     object_fraction: float = 0.0     # pixels of one of the 10 classes
+    cached_points: str = ABSENT      # the PointCache status of its cloud (ABSENT with --no-cache)
 
 
 @dataclass(frozen=True)
@@ -102,7 +115,10 @@ class _CheckJob:
 
     def __call__(self, scene_id: str) -> SceneReport:
         reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=self.use_cache)
+        reader.cache.warn_unused = False  # counted in the summary instead
         try:
+            cached_points = (reader.cache.status(scene_id, reader.depth_path(scene_id)) if self.use_cache
+                             else ABSENT)
             scene = reader.read_scene(scene_id)
             mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
                                      scene.height, scene.width)
@@ -118,6 +134,7 @@ class _CheckJob:
             dropped_zero_size=scene.dropped_zero_size,
             labelled_fraction=float(labelled.mean()),
             object_fraction=float((labelled & (mask != SEG_BACKGROUND)).mean()),
+            cached_points=cached_points,
         )
 
 
@@ -144,9 +161,7 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     if overlap:
         table.add_row("[yellow]in both splits[/yellow]", f"{len(overlap)} scenes, e.g. {sorted(overlap)[:3]}")
     cache_root = Path(cache_dir) if cache_dir is not None else Path(root) / "mtc_cache"
-    # A cached scene is checked as training reads it, from the cache: a depth .mat replaced since is not read.
-    table.add_row("points read from", f"the cache {cache_root} where it has a scene (--no-cache: every depth .mat)"
-                  if use_cache and (cache_root / "points").is_dir() else "the depth .mat files")
+    table.add_row("points read from", _points_read_from([r.cached_points for r in good], cache_root, use_cache))
     if good:
         points = np.array([r.num_points for r in good])
         sizes = Counter(r.image_hw for r in good)
@@ -167,6 +182,28 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     for report in bad:
         console.print(f"[red]bad[/red] {report.error}", highlight=False)
     return 1 if bad else 0
+
+
+def _points_read_from(statuses: list[str], cache_root: Path, use_cache: bool) -> str:
+    """Where the good scenes' points came from: the cache (and how current it is) or the .mat files."""
+    if not use_cache:
+        return "the depth .mat files (--no-cache)"
+    counts = Counter(statuses)
+    from_cache = sum(counts[status] for status in USABLE)
+    parts = [f"the cache {cache_root}: {from_cache} scenes"] if from_cache else []
+    if counts[COPIED]:
+        parts[-1] += f" ({counts[COPIED]} whose .mat has a new mtime but the same bytes)"
+    if counts[NO_SOURCE]:
+        parts[-1] += f" ({counts[NO_SOURCE]} whose .mat is gone)"
+    from_mat = len(statuses) - from_cache
+    if from_mat:
+        text = f"the depth .mat: {from_mat} scenes"
+        unused = [f"{counts[status]} {status}: {STATUS_REASONS[status]}" for status in (STALE, UNRECORDED)
+                  if counts[status]]
+        if unused:  # training reads these from the .mat too: correct, but the cache buys nothing there
+            text = f"[yellow]{text} whose cache is out of date ({'; '.join(unused)}): rerun `mtc-data cache`[/yellow]"
+        parts.append(text)
+    return "; ".join(parts) if parts else "nothing (no good scene)"
 
 
 # -- preview --------------------------------------------------------------------------------------
