@@ -43,6 +43,13 @@ def bilinear_weights(in_size: int, out_size: int, *, dtype: torch.dtype = torch.
     return _bilinear_weights(in_size, out_size).to(dtype=dtype, device=device, copy=True)  # the cache stays intact
 
 
+@lru_cache(maxsize=32)
+def _shared_bilinear_weights(in_size: int, out_size: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """:func:`bilinear_weights` kept on the device, for the stand-in's matrix products, which only read it:
+    a step resizes the same few shapes many times, and each copy would be a host-to-device transfer."""
+    return bilinear_weights(in_size, out_size, dtype=dtype, device=device)
+
+
 @lru_cache(maxsize=64)
 def _bilinear_weights(in_size: int, out_size: int) -> torch.Tensor:
     scale = in_size / out_size
@@ -63,8 +70,8 @@ def resize_bilinear(x: torch.Tensor, size: tuple[int, int] | torch.Size) -> torc
     if not _backward_refused(x):
         return F.interpolate(x, size=tuple(size), mode="bilinear", align_corners=False)
     height, width = int(size[0]), int(size[1])
-    rows = bilinear_weights(x.shape[-2], height, dtype=x.dtype, device=x.device)
-    cols = bilinear_weights(x.shape[-1], width, dtype=x.dtype, device=x.device)
+    rows = _shared_bilinear_weights(x.shape[-2], height, x.dtype, x.device)
+    cols = _shared_bilinear_weights(x.shape[-1], width, x.dtype, x.device)
     return rows @ x @ cols.T
 
 
