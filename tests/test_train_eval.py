@@ -129,19 +129,22 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "cannot build its model with these settings: nms_mode must be 'axis_aligned' or 'rotated', got 'bev'" in error
     assert "Traceback" not in error
     assert main([checkpoint, "refiner.fusion_test=dl3"]) == 2  # cascade 3d: no Refiner, the table would not move
-    assert ("refiner.fusion_test=dl3: the checkpoint's cascade 3d has no such stage (its stages: proposer)"
-            in capsys.readouterr().err)
+    assert ("mtc-eval: error: refiner.fusion_test=dl3: cascade 3d has no such stage (its stages: proposer), "
+            "so this changes nothing" in capsys.readouterr().err)
 
 
 def test_overrides_of_stages_a_cascade_lacks_are_found():
     from omegaconf import OmegaConf
 
-    from mtc.engine.build import overrides_of_absent_stages
+    from mtc.engine.build import absent_stages_message, overrides_of_absent_stages
 
     cfg = OmegaConf.create({"cascade": {"name": "3d2d", "stages": ["proposer", "seg3dto2d"]}})
     overrides = ["refiner.fusion_test=dl3", "+refiner.x=1", "seg3dto2d.fusion.mode=zeros", "refiner=pointnet",
                  "painter.ckpt=p.ckpt", "cascade.recursions=2", "data.root=/d"]
     assert overrides_of_absent_stages(cfg, overrides) == ["refiner.fusion_test=dl3", "+refiner.x=1"]
+    assert absent_stages_message(cfg, ["refiner.fusion_test=dl3", "+refiner.x=1"]) == (
+        "refiner.fusion_test=dl3, +refiner.x=1: cascade 3d2d has no such stage (its stages: proposer, seg3dto2d), "
+        "so this changes nothing")
 
 
 def test_unreadable_checkpoints_say_why_without_advising_an_unsafe_load(tmp_path):

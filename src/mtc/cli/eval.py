@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ..data.datamodule import EVALUATION_SPLITS
-    from ..engine.build import ConfigError, build_datamodule, overrides_of_absent_stages
+    from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, write_cascade_figures
@@ -133,8 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     absent = overrides_of_absent_stages(cfg, overrides)
     if absent:  # they would leave the table as it was, and the user thinking it measured them
-        print(f"mtc-eval: error: {', '.join(absent)}: the checkpoint's cascade {cfg.cascade.name} has no such stage "
-              f"(its stages: {', '.join(cfg.cascade.stages)}), so it would change nothing", file=sys.stderr)
+        print(f"mtc-eval: error: {absent_stages_message(cfg, absent)}", file=sys.stderr)
         return 2
     stored_viz = cfg.get("viz") or {}  # the run's own figure settings are the defaults
     try:

@@ -15,7 +15,7 @@ def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
     from ..data.errors import DataError
-    from ..engine.build import ConfigError, overrides_of_absent_stages
+    from ..engine.build import ConfigError, absent_stages_message, overrides_of_absent_stages
     from ..engine.checkpoint import CheckpointError
     from ..engine.logging import quiet_library_notices
     from ..engine.train import train
@@ -23,8 +23,7 @@ def main(cfg: DictConfig) -> float | None:
     quiet_library_notices()
     absent = overrides_of_absent_stages(cfg, list(HydraConfig.get().overrides.task))
     if absent:  # presets may set keys of stages a row lacks; a command line that does so is likely a slip
-        logging.getLogger("mtc-train").warning("%s: cascade %s has no such stage (its stages: %s); unused",
-                                               ", ".join(absent), cfg.cascade.name, ", ".join(cfg.cascade.stages))
+        logging.getLogger("mtc-train").warning(absent_stages_message(cfg, absent))
     try:
         return train(cfg)
     except (ConfigError, CheckpointError, DataError) as error:

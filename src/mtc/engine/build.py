@@ -46,6 +46,12 @@ def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[st
     return absent
 
 
+def absent_stages_message(cfg: DictConfig, absent: list[str]) -> str:
+    """What mtc-eval (an error) and mtc-train (a warning) say of :func:`overrides_of_absent_stages`."""
+    return (f"{', '.join(absent)}: cascade {cfg.cascade.name} has no such stage "
+            f"(its stages: {', '.join(cfg.cascade.stages)}), so this changes nothing")
+
+
 def recipe_kwargs(cfg: DictConfig) -> dict:
     """The optimiser pieces the cascade takes from the ``recipe`` group."""
     recipe = cfg.recipe
