@@ -272,6 +272,33 @@ def test_cached_2d_maps_equal_computed_ones_and_follow_the_labels(writable_mini)
     np.testing.assert_array_equal(reader.read_scene("000003", with_maps=True).seg_gt, edited.seg_gt)
 
 
+def test_cached_2d_maps_follow_the_depth_and_calibration_files_too(writable_mini):
+    """The maps are projections of the depth points through the calibration: either file replaced
+    (a re-conversion into the same folder) invalidates them, as an edited label does."""
+    assert cache_dataset(writable_mini, workers=1) == 0
+    reader = SUNRGBDReader(writable_mini)
+    assert reader.read_scene("000001", with_maps=True).pixels is None  # served from the cache
+    moved = _replace_points(writable_mini / "depth" / "000001.mat",
+                            lambda p: np.concatenate([p[:, :1], p[:, 1:2] * np.float32(1.01), p[:, 2:]], 1))
+    scene = reader.read_scene("000001", with_maps=True)
+    assert scene.pixels is not None  # recomputed from the new points, not the stale cached mask
+    np.testing.assert_array_equal(scene.points, moved)
+    calib = writable_mini / "calib" / "000002.txt"
+    lines = calib.read_text().splitlines()
+    focal = lines[1].split()
+    focal[0] = f"{float(focal[0]) * 0.99:.6f}"
+    calib.write_text("\n".join([lines[0], " ".join(focal)] + lines[2:]) + "\n")
+    assert reader.read_scene("000002", with_maps=True).pixels is not None
+    assert reader.read_scene("000003", with_maps=True).pixels is None  # untouched scenes keep theirs
+    assert cache_dataset(writable_mini, workers=1) == 0
+    for scene_id in ("000001", "000002"):
+        cached = reader.read_scene(scene_id, with_maps=True)
+        assert cached.pixels is None
+        computed = SUNRGBDReader(writable_mini, use_cache=False).read_scene(scene_id, with_maps=True)
+        np.testing.assert_array_equal(cached.seg_gt, computed.seg_gt)
+        np.testing.assert_array_equal(cached.depth_image, computed.depth_image)
+
+
 def test_corrupt_cached_maps_are_named(writable_mini):
     assert cache_dataset(writable_mini, workers=1) == 0
     reader = SUNRGBDReader(writable_mini)

@@ -8,9 +8,10 @@
   used as it is.
 * ``CACHE/maps_v2/000001.npz`` (``maps_v1`` for v1 labels) -- the scene's 2D GT mask (uint8) and
   depth image (float32 metres) at native resolution, which otherwise cost a projection of every
-  depth point and a points-in-boxes test (~30 ms). Each file records the SHA-1 of the label file
-  and :data:`MAPS_FORMAT` it was computed from; the reader ignores a file whose labels or format
-  changed since, so an edited label never meets a stale mask.
+  depth point and a points-in-boxes test (~30 ms). Each file records :data:`MAPS_FORMAT` and the
+  key of the files it was computed from (:func:`maps_source_key`: the SHA-1s of the label, calibration
+  and depth files); the reader ignores a file whose key or format changed since, so an edited
+  label, calibration or depth file never meets a stale mask.
 
 Files are written atomically (temporary file, then rename), so an interrupted run leaves either the
 old file or the new one, never a truncated one.
@@ -38,11 +39,17 @@ def atomic_save_npy(path: Path, array: np.ndarray) -> None:
 
 
 # Bump when the 2D GT rule (mtc.data.seg_gt) or the map encoding changes: old maps are then ignored.
-MAPS_FORMAT = 1
+# 2: keyed on the label, calibration and depth files (1 was keyed on the label file alone).
+MAPS_FORMAT = 2
 
 
 def label_digest(label_bytes: bytes) -> str:
     return hashlib.sha1(label_bytes).hexdigest()
+
+
+def maps_source_key(label_sha1: str, calib_sha1: str, depth_sha1: str) -> str:
+    """The identity of a scene's 2D maps: they follow from its labels, calibration and depth points."""
+    return hashlib.sha1(f"labels {label_sha1} calib {calib_sha1} depth {depth_sha1}".encode()).hexdigest()
 
 
 def file_digest(path: Path) -> str:
@@ -75,14 +82,15 @@ class PointCache:
     def maps_path(self, scene_id: str, label_version: str) -> Path:
         return self.root / f"maps_{label_version}" / f"{int(scene_id):06d}.npz"
 
-    def load_maps(self, scene_id: str, label_version: str, digest: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """(seg GT uint8 (H, W), depth image float32 (H, W)) if cached for exactly these labels, else None."""
+    def load_maps(self, scene_id: str, label_version: str, key: str | None) -> tuple[np.ndarray, np.ndarray] | None:
+        """(seg GT uint8 (H, W), depth image float32 (H, W)) if cached for exactly the files of
+        :func:`maps_source_key` ``key``, else None (also for a None key: source files of unknown identity)."""
         path = self.maps_path(scene_id, label_version)
-        if not path.is_file():
+        if key is None or not path.is_file():
             return None
         try:
             with np.load(path, allow_pickle=False) as content:
-                if str(content["label_sha1"]) != digest or int(content["format"]) != MAPS_FORMAT:
+                if int(content["format"]) != MAPS_FORMAT or str(content["key"]) != key:
                     return None
                 return content["seg_gt"], content["depth"]
         except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as error:
@@ -91,12 +99,12 @@ class PointCache:
             raise DataError(f"cached 2D maps are corrupt ({error}); delete the file or rerun `mtc-data cache`",
                             scene_id, path) from error
 
-    def save_maps(self, scene_id: str, label_version: str, digest: str, seg_gt: np.ndarray,
+    def save_maps(self, scene_id: str, label_version: str, key: str, seg_gt: np.ndarray,
                   depth: np.ndarray) -> Path:
         path = self.maps_path(scene_id, label_version)
         with atomic_write(path, "wb") as stream:
             np.savez(stream, seg_gt=np.ascontiguousarray(seg_gt, dtype=np.uint8),
-                     depth=np.ascontiguousarray(depth, dtype=np.float32), label_sha1=np.array(digest),
+                     depth=np.ascontiguousarray(depth, dtype=np.float32), key=np.array(key),
                      format=np.array(MAPS_FORMAT))
         return path
 
@@ -140,6 +148,18 @@ class PointCache:
             return STALE
         self._verified[scene_id] = stamp
         return COPIED
+
+    def source_sha1(self, scene_id: str, source: Path) -> str | None:
+        """The SHA-1 of the depth points the scene's cloud holds, from its record where that is current
+        (no hashing), else of the .mat itself; None when neither exists."""
+        status = self.status(scene_id, source)
+        if status in USABLE:
+            record = self._record(scene_id)
+            if record is not None:
+                return record["sha1"]
+        if source.is_file():
+            return file_digest(source)
+        return None
 
     def load(self, scene_id: str, source: Path) -> np.ndarray | None:
         """The cached cloud of ``scene_id`` if it still is the depth .mat ``source``, else None."""

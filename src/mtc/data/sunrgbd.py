@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..geometry import Calibration, CalibrationError
-from .cache import PointCache, label_digest
+from .cache import PointCache, label_digest, maps_source_key
 from .classes import CLASS_TO_INDEX
 from .errors import DataError
 from .seg_gt import rasterize_depth, seg_gt_from_boxes
@@ -256,6 +256,18 @@ class SUNRGBDReader:
         labels.digest = label_digest(raw)
         return labels
 
+    def maps_key(self, scene_id: str, labels: Labels | None = None) -> str | None:
+        """The :func:`~mtc.data.cache.maps_source_key` of the scene's files as they are now (None: its
+        depth points exist nowhere). Costs a stat and two small reads where the point cache is current."""
+        labels = labels if labels is not None else self.read_labels(scene_id)
+        path = self.calib_path(scene_id)
+        try:
+            calib_sha1 = label_digest(path.read_bytes())
+        except OSError as error:
+            raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
+        depth_sha1 = self.cache.source_sha1(scene_id, self.depth_path(scene_id))
+        return None if depth_sha1 is None else maps_source_key(labels.digest, calib_sha1, depth_sha1)
+
     def read_scene(self, scene_id: str, *, with_maps: bool = False) -> Scene:
         """The scene; with ``with_maps`` also its 2D GT mask and depth image (cached ones when valid)."""
         scene_id = scene_file_name(scene_id)
@@ -265,7 +277,7 @@ class SUNRGBDReader:
         labels = self.read_labels(scene_id)
         height, width = image.shape[:2]
         image_path = self.image_path(scene_id)
-        cached = (self.cache.load_maps(scene_id, self.label_version, labels.digest)
+        cached = (self.cache.load_maps(scene_id, self.label_version, self.maps_key(scene_id, labels))
                   if with_maps and self.use_cache else None)
         seg_gt = depth_image = pixels = depth = None
         if cached is not None:

@@ -58,10 +58,11 @@ class _CacheJob:
             elif status == COPIED:
                 reader.cache.refresh_record(scene_id, depth_path)
                 restamped = True
-            digest = reader.read_labels(scene_id).digest
-            if self.force or reader.cache.load_maps(scene_id, self.label_version, digest) is None:
+            key = reader.maps_key(scene_id)
+            # key None: a cloud of unknown origin whose .mat is gone; its maps are computed on each read
+            if key is not None and (self.force or reader.cache.load_maps(scene_id, self.label_version, key) is None):
                 scene = reader.read_scene(scene_id, with_maps=True)  # computed: no valid maps cached
-                reader.cache.save_maps(scene_id, self.label_version, digest, scene.seg_gt, scene.depth_image)
+                reader.cache.save_maps(scene_id, self.label_version, key, scene.seg_gt, scene.depth_image)
                 wrote = True
         except DataError as error:
             return scene_id, str(error), wrote, restamped
