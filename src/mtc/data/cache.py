@@ -43,8 +43,8 @@ def atomic_save_npy(path: Path, array: np.ndarray) -> None:
 MAPS_FORMAT = 2
 
 
-def label_digest(label_bytes: bytes) -> str:
-    return hashlib.sha1(label_bytes).hexdigest()
+def bytes_sha1(data: bytes) -> str:
+    return hashlib.sha1(data).hexdigest()
 
 
 def maps_source_key(label_sha1: str, calib_sha1: str, depth_sha1: str) -> str:

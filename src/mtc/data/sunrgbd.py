@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from ..geometry import Calibration, CalibrationError
-from .cache import PointCache, label_digest, maps_source_key
+from .cache import PointCache, bytes_sha1, maps_source_key
 from .classes import CLASS_TO_INDEX
 from .errors import DataError
 from .seg_gt import rasterize_depth, seg_gt_from_boxes
@@ -72,6 +72,7 @@ class Scene:
     skipped_names: dict[str, int] = field(default_factory=dict)
     seg_gt: np.ndarray | None = None       # (H, W) uint8
     depth_image: np.ndarray | None = None  # (H, W) float32 metres, 0 where no depth
+    image_sha1: str = ""                   # of the image file: the identity painter maps are checked against
 
     @property
     def height(self) -> int:
@@ -219,13 +220,23 @@ class SUNRGBDReader:
         return ids
 
     def read_image(self, scene_id: str) -> np.ndarray:
+        return self.read_image_and_digest(scene_id)[0]
+
+    def read_image_and_digest(self, scene_id: str) -> tuple[np.ndarray, str]:
+        """The (H, W, 3) uint8 RGB image and the SHA-1 of its file, which painter maps are tied to.
+        One read: the bytes are hashed and decoded (``cv2.imdecode`` is what ``cv2.imread`` runs)."""
         path = self.image_path(scene_id)
-        if not path.is_file():
-            raise DataError("image file is missing", scene_id, path)
-        image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError as error:
+            raise DataError("image file is missing", scene_id, path) from error
+        except OSError as error:
+            raise DataError(f"cannot read image file ({error.strerror or error})", scene_id, path) from error
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
         if image is None:
             raise DataError("image cannot be decoded (corrupt or not an image)", scene_id, path)
-        return np.ascontiguousarray(image[:, :, ::-1])
+        # cvtColor, not a copy of image[:, :, ::-1]: 0.06 ms against 2.2 ms for a 730 x 530 image
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), bytes_sha1(data)
 
     def read_points(self, scene_id: str) -> np.ndarray:
         if self.use_cache:
@@ -253,7 +264,7 @@ class SUNRGBDReader:
         except (OSError, UnicodeDecodeError) as error:
             raise DataError(f"cannot read label file ({error})", scene_id, path) from error
         labels = parse_label_lines(text, scene_id, path)
-        labels.digest = label_digest(raw)
+        labels.digest = bytes_sha1(raw)
         return labels
 
     def maps_key(self, scene_id: str, labels: Labels | None = None) -> str | None:
@@ -262,7 +273,7 @@ class SUNRGBDReader:
         labels = labels if labels is not None else self.read_labels(scene_id)
         path = self.calib_path(scene_id)
         try:
-            calib_sha1 = label_digest(path.read_bytes())
+            calib_sha1 = bytes_sha1(path.read_bytes())
         except OSError as error:
             raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
         depth_sha1 = self.cache.source_sha1(scene_id, self.depth_path(scene_id))
@@ -271,7 +282,7 @@ class SUNRGBDReader:
     def read_scene(self, scene_id: str, *, with_maps: bool = False) -> Scene:
         """The scene; with ``with_maps`` also its 2D GT mask and depth image (cached ones when valid)."""
         scene_id = scene_file_name(scene_id)
-        image = self.read_image(scene_id)
+        image, image_sha1 = self.read_image_and_digest(scene_id)
         points = self.read_points(scene_id)
         calib = self.read_calib(scene_id)
         labels = self.read_labels(scene_id)
@@ -297,7 +308,7 @@ class SUNRGBDReader:
         return Scene(scene_id=scene_id, image=image, points=points, calib=calib, boxes=labels.boxes,
                      labels=labels.labels, boxes_2d=labels.boxes_2d, pixels=pixels, depth=depth,
                      dropped_zero_size=labels.dropped_zero_size, skipped_names=labels.skipped_names,
-                     seg_gt=seg_gt, depth_image=depth_image)
+                     seg_gt=seg_gt, depth_image=depth_image, image_sha1=image_sha1)
 
 
 def project_to_image(points: np.ndarray, calib: Calibration, height: int, width: int,
