@@ -286,6 +286,28 @@ def test_resume_skips_painted_scenes_and_overwrite_repaints(mixed_root, tmp_path
     assert any("total: 6 written, 0 skipped" in line for line in report.lines())
 
 
+def test_a_map_of_another_image_is_refused_and_repainted(mixed_root, tmp_path):
+    """A cache reused over a dataset whose image changed but kept its size (a regenerated synthetic
+    set, a re-conversion): the reader refuses the map, and painting again repaints that scene only."""
+    from mtc.data.dataset import SUNRGBDDataset
+
+    root = tmp_path / "sunrgbd_trainval"
+    shutil.copytree(mixed_root, root)
+    cache = tmp_path / "cache"
+    paint(GroundTruthStage(), datamodule(root), cache, progress=False)
+    dataset = SUNRGBDDataset(root, scene_ids=["000001", "000002"], num_points=500, painter_cache_dir=cache)
+    assert dataset[1]["points"].shape == (500, 4 + NUM_SEG_CLASSES)
+    shutil.copy(root / "image" / "000001.jpg", root / "image" / "000002.jpg")  # same 96 x 128 size
+    with pytest.raises(DataError, match="predicted from another image") as info:
+        dataset[1]
+    assert "scene 000002" in str(info.value) and "probs/000002.npz" in str(info.value)
+    assert dataset[0]["points"].shape == (500, 4 + NUM_SEG_CLASSES)  # the untouched scene still reads
+    stage = GroundTruthStage()
+    report = paint(stage, datamodule(root), cache, progress=False)
+    assert sorted(stage.seen) == ["000002"] and (report.written, report.skipped) == (1, 5)
+    assert dataset[1]["points"].shape == (500, 4 + NUM_SEG_CLASSES)
+
+
 def test_scene_ids_paint_only_those_scenes_of_the_splits(mixed_root, tmp_path):
     module = datamodule(mixed_root)
     paint(GroundTruthStage(), module, tmp_path / "all", progress=False)

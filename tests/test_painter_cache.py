@@ -251,3 +251,21 @@ def test_compressed_and_plain_files_read_the_same(tmp_path: Path):
     np.testing.assert_array_equal(PainterCache(tmp_path / "plain").sample("3", pixels, (HEIGHT, WIDTH)),
                                   PainterCache(tmp_path / "packed").sample("3", pixels, (HEIGHT, WIDTH)))
     assert os.path.getsize(packed) < os.path.getsize(plain)
+
+
+def test_a_map_records_its_image_and_refuses_another(tmp_path: Path):
+    writer = PainterCacheWriter(tmp_path, 3)
+    probs = affine_probabilities(24, 32)
+    writer.write("1", probs, image_sha1="a" * 40)
+    writer.write("2", probs)  # as caches before 2026-12-22: no record, checked by size only
+    cache = PainterCache(tmp_path)
+    pixels = np.array([[3.0, 4.0]])
+    np.testing.assert_array_equal(cache.sample("1", pixels, (24, 32), "a" * 40), cache.sample("1", pixels, (24, 32)))
+    with pytest.raises(DataError, match="predicted from another image") as info:
+        cache.sample("1", pixels, (24, 32), "b" * 40)
+    assert "scene 000001" in str(info.value) and "probs/000001.npz" in str(info.value)
+    assert cache.sample("2", pixels, (24, 32), "b" * 40).shape == (1, 3)
+    assert writer.holds("1", "a" * 40) and writer.holds("1") and not writer.holds("1", "b" * 40)
+    assert writer.holds("2", "b" * 40) and not writer.holds("3")
+    writer.path("2").write_bytes(b"PK broken")
+    assert not writer.holds("2", "b" * 40)  # unreadable: painted again

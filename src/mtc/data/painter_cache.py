@@ -21,7 +21,12 @@ Layout::
                                "channel_names": [...], "dtype": "uint8" | "float16",
                                "downsample": 4, "compressed": false, "source": "..."}
     CACHE/probs/000001.npz    "probs": (C, h, w) of the stored dtype, h = ceil(H / downsample),
-                              likewise w; "image_hw": (2,) int64 native (H, W)
+                              likewise w; "image_hw": (2,) int64 native (H, W); "image_sha1": ()
+                              the SHA-1 of the image file the map was predicted from (absent in
+                              caches written before 2026-12-22: those are checked by size only)
+
+A map is the Painter's view of one image: a reader given the image's SHA-1 refuses a map of another
+image (a cache reused over a regenerated or re-converted dataset whose images kept their sizes).
 
 Scene ids are unique across SUN RGB-D's splits, so one folder holds both. A map cell ``(i, j)``
 covers the native pixels around ``((j + 0.5) W / w - 0.5, (i + 0.5) H / h - 0.5)``, the same
@@ -165,8 +170,23 @@ class PainterCacheWriter:
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
 
-    def write(self, scene_id: str, probs: np.ndarray) -> Path:
-        """Store a (C, H, W) float probability map at native image resolution; returns the file."""
+    def holds(self, scene_id: str, image_sha1: str | None = None) -> bool:
+        """Whether the cache has a complete map of the scene, predicted from the image of SHA-1
+        ``image_sha1`` where both are known (a map of another image is to be repainted)."""
+        path = self.path(scene_id)
+        if not path.is_file():
+            return False
+        if not image_sha1:
+            return True
+        try:
+            with np.load(path, allow_pickle=False) as content:
+                return "image_sha1" not in content.files or str(content["image_sha1"]) == image_sha1
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile):
+            return False  # unreadable: paint it again
+
+    def write(self, scene_id: str, probs: np.ndarray, image_sha1: str | None = None) -> Path:
+        """Store a (C, H, W) float probability map at native image resolution, predicted from the
+        image file of SHA-1 ``image_sha1`` (recorded so that readers can tell); returns the file."""
         scene_id = scene_file_name(scene_id)
         probs = np.asarray(probs)
         channels = self.meta["num_channels"]
@@ -191,6 +211,8 @@ class PainterCacheWriter:
         else:
             stored = small.astype(np.float16)
         arrays = {"probs": stored, "image_hw": np.asarray(image_hw, dtype=np.int64)}
+        if image_sha1:
+            arrays["image_sha1"] = np.array(str(image_sha1))
         save = np.savez_compressed if self.meta["compressed"] else np.savez
         path = self.path(scene_id)
         _atomic_write(path, lambda stream: save(stream, **arrays))
@@ -226,8 +248,9 @@ class PainterCache:
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
 
-    def read_map(self, scene_id: str, image_hw: tuple[int, int]) -> np.ndarray:
-        """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size."""
+    def read_map(self, scene_id: str, image_hw: tuple[int, int], image_sha1: str | None = None) -> np.ndarray:
+        """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size
+        and, where both the map and the caller know it, the image file's SHA-1."""
         scene_id = scene_file_name(scene_id)
         path = self.path(scene_id)
         if not path.is_file():
@@ -247,6 +270,7 @@ class PainterCache:
                 raise DataError(f"painter cache file lacks the array(s) {missing}; {advice}", scene_id, path)
             try:
                 probs, stored_hw = content["probs"], content["image_hw"]
+                stored_sha1 = str(content["image_sha1"]) if "image_sha1" in content.files else None
             except corrupt as error:
                 raise DataError(f"painter cache file is corrupt ({type(error).__name__}: {error}); {advice}",
                                 scene_id, path) from error
@@ -259,16 +283,23 @@ class PainterCache:
         if stored_hw.shape != (2,) or tuple(int(v) for v in stored_hw) != tuple(image_hw):
             raise DataError(f"map was written for a {tuple(stored_hw.tolist())} (H, W) image but the scene's "
                             f"image is {tuple(image_hw)}", scene_id, path)
+        if image_sha1 and stored_sha1 and stored_sha1 != image_sha1:
+            raise DataError(f"map was predicted from another image (SHA-1 {stored_sha1[:12]}..., the scene's image "
+                            f"is {image_sha1[:12]}...): the cache belongs to another version of the dataset; "
+                            "repaint (rerun the Painter stage) or name the cache painted from these images",
+                            scene_id, path)
         if probs.shape[1:] != stored_shape(image_hw, self.meta["downsample"]):
             raise DataError(f"map is {probs.shape[1:]} but a {tuple(image_hw)} image at downsample "
                             f"{self.meta['downsample']} gives {stored_shape(image_hw, self.meta['downsample'])}",
                             scene_id, path)
         return probs
 
-    def sample(self, scene_id: str, pixels: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    def sample(self, scene_id: str, pixels: np.ndarray, image_hw: tuple[int, int],
+               image_sha1: str | None = None) -> np.ndarray:
         """(N, 2) 0-based native pixels (u, v) of a scene with a native (H, W) image -> (N, C) float32.
 
-        Bilinear in the stored map, dequantised to probabilities.
+        Bilinear in the stored map, dequantised to probabilities. ``image_sha1``: the image file's,
+        checked against the map's record (:meth:`read_map`).
         """
         scene_id = scene_file_name(scene_id)
         pixels = np.asarray(pixels, dtype=np.float64)
@@ -283,7 +314,7 @@ class PainterCache:
                             or u.max() > width - 1 + PIXEL_TOLERANCE or v.max() > height - 1 + PIXEL_TOLERANCE):
             raise ValueError(f"scene {scene_id}: pixels lie outside the {width}x{height} (WxH) image "
                              f"(u in [{u.min():.1f}, {u.max():.1f}], v in [{v.min():.1f}, {v.max():.1f}])")
-        probs = self.read_map(scene_id, (height, width))
+        probs = self.read_map(scene_id, (height, width), image_sha1)
         values = bilinear_sample(probs, pixels, (height, width))
         if self.meta["dtype"] == "uint8":
             values *= np.float32(1.0 / UINT8_SCALE)

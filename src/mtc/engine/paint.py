@@ -25,7 +25,8 @@ batch: every scene is padded exactly as it would be alone. With BatchNorm in eva
 mixes the scenes of a batch, so the maps match a batch-size-1 painting within float rounding.
 
 Resuming. A scene whose map is already in the cache is skipped unless ``overwrite`` (the writer's
-atomic renames guarantee a present file is complete), so an interrupted painting resumes. A cache
+atomic renames guarantee a present file is complete), so an interrupted painting resumes; a map
+predicted from another image than the scene's (its recorded SHA-1 differs) is painted again. A cache
 written with other channels, names, dtype or downsampling is refused (DataError naming its
 meta.json); so is one written by another ``source`` (another checkpoint or head), unless
 ``overwrite`` -- a folder never silently mixes two networks' maps.
@@ -51,6 +52,7 @@ from ..data import batch as keys
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
+from ..data.cache import bytes_sha1
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, scene_file_name
 from .evaluate import move_batch
@@ -107,9 +109,10 @@ class PaintReport:
 
 # -- loading: unaugmented samples, grouped by padded size ---------------------------------------------
 class _NativeSizeSamples(Dataset):
-    """``(sample, native (H, W))`` of the chosen scenes of a dataset: the sample may be resized
-    (``eval_short_side``) and the map must go back to the native size, which only the dataset's
-    :class:`~mtc.data.dataset.PreparedSample` knows without reading the image again."""
+    """``(sample, native (H, W), image SHA-1)`` of the chosen scenes of a dataset: the sample may be
+    resized (``eval_short_side``) and the map must go back to the native size and record its image,
+    which only the dataset's :class:`~mtc.data.dataset.PreparedSample` knows without reading the
+    image again."""
 
     def __init__(self, dataset, indices: Sequence[int]):
         self.dataset = dataset
@@ -118,27 +121,29 @@ class _NativeSizeSamples(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, position: int) -> tuple[dict, tuple[int, int]]:
+    def __getitem__(self, position: int) -> tuple[dict, tuple[int, int], str]:
         prepared = self.dataset.prepare(self.indices[position])
-        return prepared.sample, tuple(int(v) for v in prepared.resize.source_hw)
+        return prepared.sample, tuple(int(v) for v in prepared.resize.source_hw), prepared.scene.image_sha1
 
 
 class _PaddedSizeGroups:
-    """DataLoader ``collate_fn``: a list of ``(batch, native sizes)``, one per distinct padded image
-    size among the samples (first-appearance order), each collated by the datamodule's collator so
-    every scene gets exactly the padding it would get alone (see the module docstring)."""
+    """DataLoader ``collate_fn``: a list of ``(batch, native sizes, image SHA-1s)``, one per distinct
+    padded image size among the samples (first-appearance order), each collated by the datamodule's
+    collator so every scene gets exactly the padding it would get alone (see the module docstring)."""
 
     def __init__(self, collate):
         self.collate = collate
         self.pad_multiple = int(getattr(collate, "pad_multiple", 1))
 
-    def __call__(self, items: Sequence[tuple[dict, tuple[int, int]]]) -> list[tuple[dict, list[tuple[int, int]]]]:
-        groups: dict[tuple[int, int], list[tuple[dict, tuple[int, int]]]] = {}
-        for sample, native_hw in items:
-            height, width = sample[SAMPLE_IMAGE_RGB].shape[:2]
+    def __call__(self, items: Sequence[tuple[dict, tuple[int, int], str]]
+                 ) -> list[tuple[dict, list[tuple[int, int]], list[str]]]:
+        groups: dict[tuple[int, int], list[tuple[dict, tuple[int, int], str]]] = {}
+        for item in items:
+            height, width = item[0][SAMPLE_IMAGE_RGB].shape[:2]
             size = (padded_size(height, self.pad_multiple), padded_size(width, self.pad_multiple))
-            groups.setdefault(size, []).append((sample, native_hw))
-        return [(self.collate([sample for sample, _ in group]), [hw for _, hw in group]) for group in groups.values()]
+            groups.setdefault(size, []).append(item)
+        return [(self.collate([sample for sample, _, _ in group]), [hw for _, hw, _ in group],
+                 [sha1 for _, _, sha1 in group]) for group in groups.values()]
 
 
 def evaluation_dataset(datamodule, split: str):
@@ -237,14 +242,23 @@ class GroundTruthPainter(torch.nn.Module):
 
 
 # -- painting -----------------------------------------------------------------------------------------
+def _image_sha1(dataset, scene_id: str) -> str | None:
+    """The SHA-1 of the scene's image file, which its map records (None if it cannot be read: the
+    painting itself then names the file)."""
+    try:
+        return bytes_sha1(dataset.reader.image_path(scene_id).read_bytes())
+    except OSError:
+        return None
+
+
 def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device: torch.device, head: str | None,
                  batch_size: int, overwrite: bool, done: set[str], progress,
                  wanted: set[str] | None = None) -> SplitPaintReport:
     start = time.perf_counter()
     chosen = [index for index, scene_id in enumerate(dataset.scene_ids) if wanted is None or scene_id in wanted]
     report = SplitPaintReport(dataset.split, scenes=len(chosen))
-    todo = [index for index in chosen
-            if dataset.scene_ids[index] not in done and (overwrite or not writer.path(dataset.scene_ids[index]).is_file())]
+    todo = [index for index in chosen if dataset.scene_ids[index] not in done
+            and (overwrite or not writer.holds(dataset.scene_ids[index], _image_sha1(dataset, dataset.scene_ids[index])))]
     report.skipped = report.scenes - len(todo)
     task = progress.add_task(f"painting {dataset.split}", total=len(todo)) if progress is not None else None
     if todo:
@@ -253,13 +267,14 @@ def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device:
                             num_workers=workers, collate_fn=_PaddedSizeGroups(datamodule.collate),
                             pin_memory=device.type == "cuda")
         for groups in loader:
-            for batch, native_sizes in groups:
+            for batch, native_sizes, image_sha1s in groups:
                 batch = move_batch(batch, device)
                 probs = stage.probabilities({**batch, **stage(batch)}, head)
                 _check_probabilities(probs, batch, writer.meta["num_channels"])
                 image_sizes = batch[keys.IMAGE_SIZE].tolist()
                 for i, scene_id in enumerate(batch[keys.SCENE_ID]):
-                    writer.write(scene_id, _scene_probabilities(probs[i], image_sizes[i], native_sizes[i]))
+                    writer.write(scene_id, _scene_probabilities(probs[i], image_sizes[i], native_sizes[i]),
+                                 image_sha1s[i])
                     done.add(scene_id)
                     report.written += 1
                 if task is not None:
