@@ -286,7 +286,8 @@ class PainterCache:
         if image_sha1 and stored_sha1 and stored_sha1 != image_sha1:
             raise DataError(f"map was predicted from another image (SHA-1 {stored_sha1[:12]}..., the scene's image "
                             f"is {image_sha1[:12]}...): the cache belongs to another version of the dataset; "
-                            "repaint (rerun the Painter stage) or name the cache painted from these images",
+                            "`mtc-paint <Painter checkpoint> paint.out=<this cache>` repaints such scenes, or "
+                            "name the cache painted from these images",
                             scene_id, path)
         if probs.shape[1:] != stored_shape(image_hw, self.meta["downsample"]):
             raise DataError(f"map is {probs.shape[1:]} but a {tuple(image_hw)} image at downsample "

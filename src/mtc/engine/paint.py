@@ -49,10 +49,10 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from ..data import batch as keys
+from ..data.cache import bytes_sha1
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
-from ..data.cache import bytes_sha1
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, scene_file_name
 from .evaluate import move_batch
