@@ -56,9 +56,12 @@ def test_cache_is_used_and_equal(writable_mini):
     assert cache_dataset(writable_mini, workers=1) == 0
     assert reader.cache.path("000002").is_file()
     np.testing.assert_array_equal(reader.read_points("000002"), from_mat)
-    # The reader really reads the cache: with the .mat gone it still loads.
+    # The reader really reads the cache: with the .mat gone it still loads, the cloud being the only
+    # copy, and so do its 2D maps, keyed on the SHA-1 the cloud recorded.
     (writable_mini / "depth" / "000002.mat").unlink()
     np.testing.assert_array_equal(reader.read_points("000002"), from_mat)
+    assert reader.cache.status("000002", reader.depth_path("000002")) == "no source"
+    assert reader.read_scene("000002", with_maps=True).pixels is None
     assert not list(reader.cache.root.rglob("*.tmp"))
 
 
