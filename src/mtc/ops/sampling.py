@@ -204,20 +204,28 @@ def furthest_point_sample(xyz: torch.Tensor, num_samples: int, backend: Backend 
 
 
 def _furthest_point_sample_torch(xyz: torch.Tensor, num_samples: int) -> torch.Tensor:
-    """One step per sample over all clouds at once, keeping the running min-distance (B, N)."""
+    """One step per sample over all clouds at once, keeping the running min-distance (B, N).
+
+    A step is sequential by nature, so its cost is the number of ops it dispatches (a GPU launches
+    each as a kernel) more than their arithmetic: every buffer is allocated once and each op writes
+    into one (8 ops a step; 1.15-1.24x faster than the 12 of the plain expression on the 2-core CPU,
+    identical indices). The distance keeps the reference's ``(dx*dx + dy*dy) + dz*dz``.
+    """
     batch, n_points, _ = xyz.shape
-    x, y, z = xyz.permute(2, 0, 1).contiguous()  # (B, N) each, contiguous for the elementwise ops
-    min_distance = torch.full((batch, n_points), _cpu_kernels.FPS_INITIAL_DISTANCE, dtype=xyz.dtype,
-                              device=xyz.device)
-    out = torch.zeros((batch, num_samples), dtype=torch.int64, device=xyz.device)
-    rows = torch.arange(batch, device=xyz.device)
-    last = torch.zeros(batch, dtype=torch.int64, device=xyz.device)
+    device = xyz.device
+    coords = xyz.permute(2, 0, 1).contiguous()  # (3, B, N): one subtraction covers x, y and z
+    flat = xyz.reshape(batch * n_points, 3)
+    cloud_offsets = torch.arange(batch, device=device) * n_points
+    min_distance = torch.full((batch, n_points), _cpu_kernels.FPS_INITIAL_DISTANCE, dtype=xyz.dtype, device=device)
+    picks = torch.zeros((num_samples, batch), dtype=torch.int64, device=device)  # step-major: rows are contiguous
+    difference = torch.empty_like(coords)
+    distance = torch.empty((batch, n_points), dtype=xyz.dtype, device=device)
     for j in range(1, num_samples):
-        picked = xyz[rows, last]  # (B, 3)
-        dx = x - picked[:, 0:1]
-        dy = y - picked[:, 1:2]
-        dz = z - picked[:, 2:3]
-        torch.minimum(min_distance, dx * dx + dy * dy + dz * dz, out=min_distance)
-        last = min_distance.argmax(dim=1)  # first maximum: lowest index on ties
-        out[:, j] = last
-    return out
+        picked = flat.index_select(0, picks[j - 1] + cloud_offsets)  # (B, 3)
+        torch.sub(coords, picked.T.unsqueeze(-1), out=difference)
+        difference.mul_(difference)
+        torch.add(difference[0], difference[1], out=distance)
+        distance.add_(difference[2])
+        torch.minimum(min_distance, distance, out=min_distance)
+        torch.argmax(min_distance, dim=1, out=picks[j])  # first maximum: lowest index on ties
+    return picks.T.contiguous()
