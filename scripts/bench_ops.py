@@ -5,6 +5,14 @@ query (radius 0.2, k = 64, 2,048 centres over 20,000 points, batch 8) <= 0.5 s; 
 than a naive pure-torch per-centre Python loop, measured side by side in this one run.
 
     python scripts/bench_ops.py [--root ROOT] [--repeats 3] [--no-compile]
+    python scripts/bench_ops.py --paper-layers [--device cuda|cpu] [--repeats 3]
+
+``--paper-layers``: the torch path (the one CUDA tensors take) at each sampling and grouping call of
+the paper's VoteNet forward (conf/proposer/votenet.yaml, batch 8 x 20,000 points), on ``--device``:
+milliseconds per call and microseconds per furthest-point step, and on CUDA the same sampling
+replayed as one captured CUDA graph, and the kernels a step launches. A step is a handful of tiny
+kernels over B x N values, so on a GPU their launch cost, not the arithmetic, may set the time:
+the graph replay shows how much of the eager time that is.
 
 Clouds: the four real SUN RGB-D scenes, each subsampled twice (without replacement) to 20,000
 points -- real neighbour counts, unlike uniform random clouds. Ball-query centres are the FPS
@@ -190,12 +198,112 @@ def compile_times() -> None:
             print(f"  {label:<32} {result.stdout.strip()}  (seconds)")
 
 
+# The paper VoteNet's furthest-point sampling calls: the backbone's four set abstractions
+# (num_points of conf/proposer/votenet.yaml, each over the previous level's picks) and the
+# proposal head's 256 from the 1,024 votes -- 4,096 sequential steps a forward.
+PAPER_SAMPLING = [(20_000, 2_048), (2_048, 1_024), (1_024, 512), (512, 256), (1_024, 256)]
+PAPER_GROUPING = [(20_000, 2_048, 0.2, 64), (2_048, 1_024, 0.4, 32), (1_024, 512, 0.8, 16), (512, 256, 1.2, 16),
+                  (1_024, 256, 0.3, 16)]
+
+
+def timed_device(function, repeats: int, device: torch.device) -> tuple[list[float], object]:
+    def synchronised():
+        result = function()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        return result
+    return timed(synchronised, repeats)
+
+
+def captured_sampling(xyz: torch.Tensor, num_samples: int):
+    """The torch sampling path captured as one CUDA graph: (replay function, its output tensor)."""
+    from mtc.ops.sampling import _furthest_point_sample_torch
+
+    static = xyz.clone()
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):  # warm-up on a side stream, as torch.cuda.graphs asks
+        _furthest_point_sample_torch(static, num_samples)
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        out = _furthest_point_sample_torch(static, num_samples)
+    return graph.replay, out
+
+
+def kernels_per_step(xyz: torch.Tensor) -> float:
+    """CUDA kernels one furthest-point step launches (profiled over 64 steps)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from mtc.ops.sampling import _furthest_point_sample_torch
+
+    _furthest_point_sample_torch(xyz, 65)
+    torch.cuda.synchronize()
+    with profile(activities=[ProfilerActivity.CUDA]) as prof:
+        _furthest_point_sample_torch(xyz, 65)
+        torch.cuda.synchronize()
+    kernels = [event for event in prof.events() if event.device_type == torch.autograd.DeviceType.CUDA]
+    return len(kernels) / 64
+
+
+def paper_layers(xyz_np: np.ndarray, device: torch.device, repeats: int) -> None:
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"the paper VoteNet's sampling and grouping, torch path, batch {BATCH}, on {device} ({name})")
+    clouds = torch.from_numpy(xyz_np).to(device)
+    total_eager = total_graph = 0.0
+    print("\nfurthest_point_sample (N -> samples): eager ms, us a step"
+          + ("; one CUDA graph replayed: ms, x faster, same indices" if device.type == "cuda" else ""))
+    for points, samples in PAPER_SAMPLING:
+        x = clouds[:, :points].contiguous()
+        times, eager = timed_device(lambda: furthest_point_sample(x, samples, backend="torch"), repeats, device)
+        best = min(times)
+        total_eager += best
+        text = f"  {points:>6} -> {samples:>5}  {best * 1e3:9.1f} ms  {best / (samples - 1) * 1e6:7.1f} us a step"
+        if device.type == "cuda":
+            try:
+                replay, out = captured_sampling(x, samples)
+                graph_times, _ = timed_device(replay, repeats, device)
+                graph_best = min(graph_times)
+                total_graph += graph_best
+                text += f"  | graph {graph_best * 1e3:8.1f} ms  x{best / graph_best:5.1f}  {torch.equal(out, eager)}"
+            except Exception as error:  # a figure, not a test: say why and go on
+                text += f"  | graph capture failed: {type(error).__name__}: {error}"
+        print(text)
+    print(f"  a forward's 4,096 steps: {total_eager * 1e3:.1f} ms eager"
+          + (f", {total_graph * 1e3:.1f} ms as graphs" if total_graph else ""))
+    if device.type == "cuda":
+        try:
+            print(f"  kernels a step launches: {kernels_per_step(clouds):.1f}")
+        except Exception as error:
+            print(f"  kernels a step: the profiler failed ({type(error).__name__}: {error})")
+    print("\nball_query (N points, centres, radius, k): ms")
+    total = 0.0
+    for points, centres, radius, k in PAPER_GROUPING:
+        x = clouds[:, :points].contiguous()
+        c = clouds[:, :centres].contiguous()
+        times, _ = timed_device(lambda: ball_query(x, c, radius, k, backend="torch"), repeats, device)
+        total += min(times)
+        print(f"  {points:>6} {centres:>5} {radius:4.1f} {k:3d}  {min(times) * 1e3:9.1f} ms")
+    print(f"  a forward's five: {total * 1e3:.1f} ms")
+    times, _ = timed_device(lambda: three_nn(clouds[:, :1024].contiguous(), clouds[:, :512].contiguous(),
+                                             backend="torch"), repeats, device)
+    print(f"\nthree_nn (1,024 unknown x 512 known, the larger feature propagation): {min(times) * 1e3:.1f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--root", type=Path, default=DEFAULT_ROOT)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--no-compile", action="store_true", help="skip the compile-time subprocesses")
+    parser.add_argument("--paper-layers", action="store_true",
+                        help="the torch path at the paper VoteNet's call sizes on --device (see the docstring)")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="for --paper-layers")
     args = parser.parse_args()
+    if args.paper_layers:
+        if args.device == "cuda" and not torch.cuda.is_available():
+            parser.error("--device cuda: no CUDA device here")
+        paper_layers(load_clouds(args.root), torch.device(args.device), args.repeats)
+        return
 
     print(f"torch {torch.__version__}, numba {numba.__version__}, torch threads {torch.get_num_threads()}, "
           f"CPU cores {os.cpu_count()}, load average at start {os.getloadavg()[0]:.2f}")

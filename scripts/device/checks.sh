@@ -8,13 +8,16 @@
 #   1. environment: GPU, torch, the carried wheels, `import mtc`
 #   2. bench_cascade --preset paper: training / inference scenes/s of every cascade and the
 #      per-stage split at the paper's settings (targets: 2d3d2d3d inference >= 10, training >= 16)
-#   3. bench_loader --preset paper --workers 4: loader throughput vs the training step (target >= 3x)
-#   4. the main job's path on the GPU: mtc-train cascade=2d3d2d3d trainer=gpu on a few synthetic rooms
+#   3. bench_ops --paper-layers: the torch path of furthest-point sampling and ball query at the paper
+#      VoteNet's call sizes, eager against one replayed CUDA graph, and the kernels a sampling step
+#      launches (4,096 sequential steps a forward: is the Proposer launch-bound?); into bench_cascade.log
+#   4. bench_loader --preset paper --workers 4: loader throughput vs the training step (target >= 3x)
+#   5. the main job's path on the GPU: mtc-train cascade=2d3d2d3d trainer=gpu on a few synthetic rooms
 #      (the Painter, the painting, the cascade, the evaluation and its figures), then mtc-eval of its
 #      checkpoint
-#   5. trainer.deterministic=true on the GPU: two short trainings must run and end with the same weights
+#   6. trainer.deterministic=true on the GPU: two short trainings must run and end with the same weights
 # ONLY="NAME ..." runs just the steps whose names start with one of those words, e.g. a second call's
-# ONLY=deterministic when the first one's budget ran out before step 5.
+# ONLY=deterministic when the first one's budget ran out before step 6.
 # DRY_RUN=1 runs the same plumbing on a CPU with tiny settings (OUT defaults to outputs/device_checks).
 set -uo pipefail
 cd "$(dirname "$0")/../.."
@@ -75,6 +78,7 @@ step environment environment 60 bash -c 'nvidia-smi --query-gpu=name,memory.tota
     \"cuda\", torch.cuda.is_available(), \"lightning\", pytorch_lightning.__version__, \"hydra\", hydra.__version__)"'
 step bench_cascade bench_cascade 300 python3 scripts/bench_cascade.py --device "$device" "${cascade_args[@]}" --markdown \
     --json "$out/bench_cascade.json"
+step bench_ops bench_cascade 60 python3 scripts/bench_ops.py --paper-layers --device "$device" --repeats 3
 step bench_loader bench_loader 150 python3 scripts/bench_loader.py --device "$device" "${loader_args[@]}"
 step train_2d3d2d3d train 150 python3 -m mtc.cli.train cascade=2d3d2d3d trainer=$trainer "paths.data_dir=$scratch/data" \
     data.synthesize.train=16 data.synthesize.val=8 trainer.max_epochs=2 trainer.check_val_every_n_epoch=2 \
