@@ -150,8 +150,8 @@ class PointCache:
         return COPIED
 
     def source_sha1(self, scene_id: str, source: Path) -> str | None:
-        """The SHA-1 of the depth points the scene's cloud holds, from its record where that is current
-        (no hashing), else of the .mat itself; None when neither exists."""
+        """The SHA-1 of the depth .mat the scene's points come from: the cached cloud's record where the
+        cloud is usable (no hashing), else a hash of the .mat itself; None when neither is known."""
         status = self.status(scene_id, source)
         if status in USABLE:
             record = self._record(scene_id)
