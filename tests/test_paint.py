@@ -308,6 +308,19 @@ def test_a_map_of_another_image_is_refused_and_repainted(mixed_root, tmp_path):
     assert dataset[1]["points"].shape == (500, 4 + NUM_SEG_CLASSES)
 
 
+def test_a_painted_dataset_with_unpainted_scenes_fails_when_built(mixed_root, tmp_path):
+    """Before any loading: a gap found by a loader worker would stop a training mid-epoch."""
+    from mtc.data.dataset import SUNRGBDDataset
+
+    cache = tmp_path / "cache"
+    paint(GroundTruthStage(), datamodule(mixed_root), cache, progress=False)
+    (cache / "probs" / "000006.npz").unlink()
+    assert len(SUNRGBDDataset(mixed_root, "train", painter_cache_dir=cache)) == 4
+    with pytest.raises(DataError, match=r"no map for 1 of the 2 val scenes \(000006\): paint them") as info:
+        SUNRGBDDataset(mixed_root, "val", painter_cache_dir=cache)
+    assert str(cache) in str(info.value)
+
+
 def test_scene_ids_paint_only_those_scenes_of_the_splits(mixed_root, tmp_path):
     module = datamodule(mixed_root)
     paint(GroundTruthStage(), module, tmp_path / "all", progress=False)

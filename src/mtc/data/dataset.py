@@ -55,6 +55,7 @@ from torch.utils.data import Dataset, DistributedSampler
 from ..geometry import depth_to_pixel
 from . import batch as keys
 from .collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB
+from .errors import DataError
 from .painter_cache import PainterCache
 from .sunrgbd import Scene, SUNRGBDReader, scene_file_name
 from .transforms import (
@@ -269,10 +270,23 @@ class SUNRGBDDataset(Dataset):
         self.augmentation = AugmentationConfig.from_value(augmentation)
         self.eval_short_side = eval_short_side
         self.painter = PainterCache(painter_cache_dir, painter_channels) if painter_cache_dir is not None else None
+        if self.painter is not None:
+            self._check_painted()
         self.seed = int(seed)
         self.sampling_seed = int(sampling_seed)
         self.max_depth = float(max_depth)
         self.epoch = 0
+
+    def _check_painted(self) -> None:
+        """Every scene has its map, checked here (a stat each) rather than when a loader worker first
+        meets the gap, maybe hours into training."""
+        unpainted = [scene_id for scene_id in self.scene_ids if not self.painter.path(scene_id).is_file()]
+        if unpainted:
+            shown = ", ".join(unpainted[:5]) + (f" and {len(unpainted) - 5} more" if len(unpainted) > 5 else "")
+            raise DataError(f"the painter cache has no map for {len(unpainted)} of the {len(self.scene_ids)} "
+                            f"{self.split} scenes ({shown}): paint them "
+                            "(`mtc-paint <Painter checkpoint> paint.out=<this cache>`) or name the cache painted "
+                            "for this dataset", path=self.painter.root)
 
     def __len__(self) -> int:
         return len(self.scene_ids)
