@@ -208,8 +208,9 @@ def _furthest_point_sample_torch(xyz: torch.Tensor, num_samples: int) -> torch.T
 
     A step is sequential by nature, so its cost is the number of ops it dispatches (a GPU launches
     each as a kernel) more than their arithmetic: every buffer is allocated once and each op writes
-    into one (8 ops a step; 1.15-1.24x faster than the 12 of the plain expression on the 2-core CPU,
-    identical indices). The distance keeps the reference's ``(dx*dx + dy*dy) + dz*dz``.
+    into one. 8 ops a step, against 12 for the plain expression: 1.18-1.34x a step at 512-2,048
+    points on the 2-core CPU, identical indices. The distance keeps the reference's
+    ``(dx*dx + dy*dy) + dz*dz``.
     """
     batch, n_points, _ = xyz.shape
     device = xyz.device
