@@ -130,40 +130,43 @@ class PointCache:
     def status(self, scene_id: str, source: Path) -> str:
         """Whether the cached cloud of ``scene_id`` still is the depth .mat ``source``: one of
         CURRENT, COPIED, NO_SOURCE (usable), STALE, UNRECORDED, ABSENT (not)."""
+        return self._lookup(scene_id, source)[0]
+
+    def _lookup(self, scene_id: str, source: Path) -> tuple[str, dict | None]:
+        """(status, the cloud's source record or None)."""
         if not self.path(scene_id).is_file():
-            return ABSENT
+            return ABSENT, None
         record = self._record(scene_id)
         try:
             stat = os.stat(source)
         except FileNotFoundError:
-            return NO_SOURCE
+            return NO_SOURCE, record
         if record is None:
-            return UNRECORDED
+            return UNRECORDED, None
         stamp = (stat.st_size, stat.st_mtime_ns)
         if stamp == (record["size"], record["mtime_ns"]):
-            return CURRENT
+            return CURRENT, record
         if self._verified.get(scene_id) == stamp:
-            return COPIED
+            return COPIED, record
         if stat.st_size != record["size"] or file_digest(source) != record["sha1"]:
-            return STALE
+            return STALE, record
         self._verified[scene_id] = stamp
-        return COPIED
+        return COPIED, record
 
     def source_sha1(self, scene_id: str, source: Path) -> str | None:
         """The SHA-1 of the depth .mat the scene's points come from: the cached cloud's record where the
         cloud is usable (no hashing), else a hash of the .mat itself; None when neither is known."""
-        status = self.status(scene_id, source)
-        if status in USABLE:
-            record = self._record(scene_id)
-            if record is not None:
-                return record["sha1"]
+        status, record = self._lookup(scene_id, source)
+        if status in USABLE and record is not None:
+            return record["sha1"]
         if source.is_file():
             return file_digest(source)
         return None
 
-    def load(self, scene_id: str, source: Path) -> np.ndarray | None:
-        """The cached cloud of ``scene_id`` if it still is the depth .mat ``source``, else None."""
-        status = self.status(scene_id, source)
+    def load(self, scene_id: str, source: Path) -> tuple[np.ndarray, str | None] | None:
+        """(the cached cloud of ``scene_id``, the SHA-1 of the .mat it came from or None if unrecorded)
+        if the cloud still is the depth .mat ``source``, else None."""
+        status, record = self._lookup(scene_id, source)
         if status not in USABLE:
             if status != ABSENT and self.warn_unused:
                 self.warn_unused = False  # once per reader: a whole stale cache is one message, not thousands
@@ -173,7 +176,7 @@ class PointCache:
             return None
         path = self.path(scene_id)
         try:
-            return np.load(path, allow_pickle=False)
+            return np.load(path, allow_pickle=False), (record["sha1"] if record is not None else None)
         except (ValueError, OSError, EOFError) as error:
             from .errors import DataError
 

@@ -239,11 +239,16 @@ class SUNRGBDReader:
         return cv2.cvtColor(image, cv2.COLOR_BGR2RGB), bytes_sha1(data)
 
     def read_points(self, scene_id: str) -> np.ndarray:
+        return self._read_points(scene_id)[0]
+
+    def _read_points(self, scene_id: str) -> tuple[np.ndarray, str | None]:
+        """(points, the SHA-1 of their depth .mat where the cache recorded it, else None)."""
         if self.use_cache:
             cached = self.cache.load(scene_id, self.depth_path(scene_id))
             if cached is not None:
-                return validate_points(cached, scene_id, self.cache.path(scene_id))
-        return load_mat_points(self.depth_path(scene_id), scene_id)
+                points, depth_sha1 = cached
+                return validate_points(points, scene_id, self.cache.path(scene_id)), depth_sha1
+        return load_mat_points(self.depth_path(scene_id), scene_id), None
 
     def read_calib(self, scene_id: str) -> Calibration:
         path = self.calib_path(scene_id)
@@ -267,28 +272,29 @@ class SUNRGBDReader:
         labels.digest = bytes_sha1(raw)
         return labels
 
-    def maps_key(self, scene_id: str, labels: Labels | None = None) -> str | None:
+    def maps_key(self, scene_id: str, labels: Labels | None = None, depth_sha1: str | None = None) -> str | None:
         """The :func:`~mtc.data.cache.maps_source_key` of the scene's files as they are now (None: its
-        depth points exist nowhere). Costs a stat and two small reads where the point cache is current."""
+        depth points exist nowhere); ``depth_sha1``, when the caller read it with the points, saves
+        looking it up (a stat and a small read where the point cache is current, else a hash)."""
         labels = labels if labels is not None else self.read_labels(scene_id)
         path = self.calib_path(scene_id)
         try:
             calib_sha1 = bytes_sha1(path.read_bytes())
         except OSError as error:
             raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
-        depth_sha1 = self.cache.source_sha1(scene_id, self.depth_path(scene_id))
+        depth_sha1 = depth_sha1 or self.cache.source_sha1(scene_id, self.depth_path(scene_id))
         return None if depth_sha1 is None else maps_source_key(labels.digest, calib_sha1, depth_sha1)
 
     def read_scene(self, scene_id: str, *, with_maps: bool = False) -> Scene:
         """The scene; with ``with_maps`` also its 2D GT mask and depth image (cached ones when valid)."""
         scene_id = scene_file_name(scene_id)
         image, image_sha1 = self.read_image_and_digest(scene_id)
-        points = self.read_points(scene_id)
+        points, depth_sha1 = self._read_points(scene_id)
         calib = self.read_calib(scene_id)
         labels = self.read_labels(scene_id)
         height, width = image.shape[:2]
         image_path = self.image_path(scene_id)
-        cached = (self.cache.load_maps(scene_id, self.label_version, self.maps_key(scene_id, labels))
+        cached = (self.cache.load_maps(scene_id, self.label_version, self.maps_key(scene_id, labels, depth_sha1))
                   if with_maps and self.use_cache else None)
         seg_gt = depth_image = pixels = depth = None
         if cached is not None:
