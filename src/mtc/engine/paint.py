@@ -242,13 +242,16 @@ class GroundTruthPainter(torch.nn.Module):
 
 
 # -- painting -----------------------------------------------------------------------------------------
-def _image_sha1(dataset, scene_id: str) -> str | None:
-    """The SHA-1 of the scene's image file, which its map records (None if it cannot be read: the
-    painting itself then names the file)."""
+def _already_painted(writer: PainterCacheWriter, dataset, scene_id: str) -> bool:
+    """The cache holds the scene's map, of the scene's image as it is now (the image is read only
+    where a map exists: a fresh painting reads none twice)."""
+    if not writer.path(scene_id).is_file():
+        return False
     try:
-        return bytes_sha1(dataset.reader.image_path(scene_id).read_bytes())
+        image_sha1 = bytes_sha1(dataset.reader.image_path(scene_id).read_bytes())
     except OSError:
-        return None
+        return False  # unreadable: the painting itself names the file
+    return writer.holds(scene_id, image_sha1)
 
 
 def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device: torch.device, head: str | None,
@@ -258,7 +261,7 @@ def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device:
     chosen = [index for index, scene_id in enumerate(dataset.scene_ids) if wanted is None or scene_id in wanted]
     report = SplitPaintReport(dataset.split, scenes=len(chosen))
     todo = [index for index in chosen if dataset.scene_ids[index] not in done
-            and (overwrite or not writer.holds(dataset.scene_ids[index], _image_sha1(dataset, dataset.scene_ids[index])))]
+            and (overwrite or not _already_painted(writer, dataset, dataset.scene_ids[index]))]
     report.skipped = report.scenes - len(todo)
     task = progress.add_task(f"painting {dataset.split}", total=len(todo)) if progress is not None else None
     if todo:
