@@ -185,25 +185,24 @@ class PointCache:
 
     def save(self, scene_id: str, points: np.ndarray, source: Path) -> Path:
         """Cache ``points``, read from the depth .mat ``source``, with the record of that file."""
-        stat = os.stat(source)
-        record = {"source": str(source), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns,
-                  "sha1": file_digest(source)}
+        sha1 = file_digest(source)
         # Record gone first: a run stopped between the two writes leaves an UNRECORDED cloud, which
         # is not used, never a new cloud under an old record or the reverse.
         self.source_record_path(scene_id).unlink(missing_ok=True)
         path = self.path(scene_id)
         atomic_save_npy(path, np.ascontiguousarray(points, dtype=np.float32))
-        atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
-        self._verified.pop(scene_id, None)
+        self._write_record(scene_id, source, sha1)
         return path
 
     def refresh_record(self, scene_id: str, source: Path) -> None:
         """Re-stamp a COPIED cloud's record with its .mat's new mtime, so that reads stop hashing it."""
-        record = self._record(scene_id)
-        stat = os.stat(source)
-        record.update(source=str(source), size=stat.st_size, mtime_ns=stat.st_mtime_ns)
-        atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
+        self._write_record(scene_id, source, self._record(scene_id)["sha1"])
 
+    def _write_record(self, scene_id: str, source: Path, sha1: str) -> None:
+        stat = os.stat(source)
+        record = {"source": str(source), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha1": sha1}
+        atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
+        self._verified.pop(scene_id, None)
 
 STATUS_REASONS = {
     STALE: "its depth .mat changed since it was cached",
