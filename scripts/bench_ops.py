@@ -10,7 +10,8 @@ than a naive pure-torch per-centre Python loop, measured side by side in this on
 ``--paper-layers``: the torch path (the one CUDA tensors take) at each sampling and grouping call of
 the paper's VoteNet forward (conf/proposer/votenet.yaml, batch 8 x 20,000 points), on ``--device``:
 milliseconds per call and microseconds per furthest-point step, and on CUDA the same sampling
-replayed as one captured CUDA graph, and the kernels a step launches. A step is a handful of tiny
+by ``backend="cuda_graph"`` (one captured CUDA graph replayed a call; same indices?), and the kernels
+a step launches. A step is a handful of tiny
 kernels over B x N values, so on a GPU their launch cost, not the arithmetic, may set the time:
 the graph replay shows how much of the eager time that is.
 
@@ -215,22 +216,6 @@ def timed_device(function, repeats: int, device: torch.device) -> tuple[list[flo
     return timed(synchronised, repeats)
 
 
-def captured_sampling(xyz: torch.Tensor, num_samples: int):
-    """The torch sampling path captured as one CUDA graph: (replay function, its output tensor)."""
-    from mtc.ops.sampling import _furthest_point_sample_torch
-
-    static = xyz.clone()
-    side = torch.cuda.Stream()
-    side.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(side):  # warm-up on a side stream, as torch.cuda.graphs asks
-        _furthest_point_sample_torch(static, num_samples)
-    torch.cuda.current_stream().wait_stream(side)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        out = _furthest_point_sample_torch(static, num_samples)
-    return graph.replay, out
-
-
 def kernels_per_step(xyz: torch.Tensor) -> float:
     """CUDA kernels one furthest-point step launches (profiled over 64 steps)."""
     from torch.profiler import ProfilerActivity, profile
@@ -252,7 +237,7 @@ def paper_layers(xyz_np: np.ndarray, device: torch.device, repeats: int) -> None
     clouds = torch.from_numpy(xyz_np).to(device)
     total_eager = total_graph = 0.0
     print("\nfurthest_point_sample (N -> samples): eager ms, us a step"
-          + ("; one CUDA graph replayed: ms, x faster, same indices" if device.type == "cuda" else ""))
+          + ("; backend cuda_graph: ms, x faster, same indices" if device.type == "cuda" else ""))
     for points, samples in PAPER_SAMPLING:
         x = clouds[:, :points].contiguous()
         times, eager = timed_device(lambda: furthest_point_sample(x, samples, backend="torch"), repeats, device)
@@ -260,9 +245,9 @@ def paper_layers(xyz_np: np.ndarray, device: torch.device, repeats: int) -> None
         total_eager += best
         text = f"  {points:>6} -> {samples:>5}  {best * 1e3:9.1f} ms  {best / (samples - 1) * 1e6:7.1f} us a step"
         if device.type == "cuda":
-            try:
-                replay, out = captured_sampling(x, samples)
-                graph_times, _ = timed_device(replay, repeats, device)
+            try:  # the library's backend: a copy in, the replay, a copy out (its capture in the warm-up)
+                graph_times, out = timed_device(lambda: furthest_point_sample(x, samples, backend="cuda_graph"),
+                                                repeats, device)
                 graph_best = min(graph_times)
                 total_graph += graph_best
                 text += f"  | graph {graph_best * 1e3:8.1f} ms  x{best / graph_best:5.1f}  {torch.equal(out, eager)}"

@@ -178,6 +178,32 @@ def test_fps_leaf_size_does_not_change_the_answer(leaf_size):
     np.testing.assert_array_equal(out[0, :60], naive_fps(grid[0], 60))
 
 
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="backend 'cuda_graph' needs a CUDA device")
+def test_fps_cuda_graph_replays_the_torch_paths_indices():
+    from mtc.ops import cuda_graphs
+
+    cuda_graphs.clear_graphs()
+    rng = np.random.default_rng(3)
+    clouds = [torch.from_numpy(rng.uniform(0, 4, size=(2, n, 3)).astype(np.float32)).cuda() for n in (100, 2048)]
+    for xyz in clouds:
+        expected = furthest_point_sample(xyz, 64, backend="torch")
+        first = furthest_point_sample(xyz, 64, backend="cuda_graph")
+        again = furthest_point_sample(xyz * 2, 64, backend="cuda_graph")  # same shape: the graph is reused
+        assert torch.equal(first, expected)
+        assert torch.equal(again, furthest_point_sample(xyz * 2, 64, backend="torch"))
+        assert first.data_ptr() != again.data_ptr()  # a copy, not the graph's output buffer
+    assert len(cuda_graphs._GRAPHS) == 2
+    # captured inside inference mode (Lightning's validation), then used where autograd records
+    xyz = clouds[0].clone()
+    with torch.inference_mode():
+        furthest_point_sample(xyz[:1], 16, backend="cuda_graph")
+    features = torch.ones(1, 100, 4, device="cuda", requires_grad=True)
+    picks = furthest_point_sample(xyz[:1], 16, backend="cuda_graph")
+    gather_points(features, picks).sum().backward()
+    assert float(features.grad.sum()) == 16 * 4
+    cuda_graphs.clear_graphs()
+
+
 def test_fps_rejects_bad_input_naming_it():
     good = torch.zeros(1, 5, 3)
     with pytest.raises(ValueError, match="xyz must have shape"):
@@ -202,6 +228,10 @@ def test_fps_rejects_bad_input_naming_it():
         furthest_point_sample(good, 2, backend="cuda")
     with pytest.raises(ValueError, match="backend 'numba' needs CPU tensors"):
         resolve_backend("numba", torch.device("cuda"), "furthest_point_sample")
+    with pytest.raises(ValueError, match="backend 'cuda_graph' needs CUDA tensors, got tensors on cpu"):
+        furthest_point_sample(good, 2, backend="cuda_graph")
+    with pytest.raises(ValueError, match="backend must be one of"):  # a sampling-only backend
+        ball_query(good, good[:, :2], 0.2, 4, backend="cuda_graph")
     assert resolve_backend("auto", torch.device("cuda"), "op") == "torch"
     assert resolve_backend("auto", torch.device("cpu"), "op") == "numba"
 

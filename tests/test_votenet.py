@@ -152,3 +152,30 @@ def test_training_steps_lower_the_loss():
         objectness.append(float(out["objectness"].detach()))
     assert sum(votes[10:]) / len(votes[10:]) < 0.75 * votes[0], votes
     assert sum(objectness[-3:]) / 3 < 0.75 * sum(objectness[:3]) / 3, objectness
+
+
+def test_the_configs_fps_backend_reaches_every_sampling_call(monkeypatch):
+    """conf/proposer/votenet.yaml's one fps_backend key sets the backbone's four levels and the head."""
+    from hydra import compose, initialize_config_module
+    from hydra.utils import instantiate
+
+    import mtc.models.pointnet2 as pointnet2
+
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["proposer=votenet_small", "proposer.network.backbone.fps_backend=torch"])
+    net = instantiate(cfg.proposer.network, backbone={"input_feature_dim": 1})
+    backends = []
+    real = pointnet2.furthest_point_sample
+
+    def recording(xyz, num_samples, backend="auto"):
+        backends.append(backend)
+        return real(xyz, num_samples, backend=backend)
+
+    monkeypatch.setattr(pointnet2, "furthest_point_sample", recording)
+    points, *_ = room_with_boxes(torch.Generator().manual_seed(0), batch=1, points=1024)
+    net.eval()
+    with torch.no_grad():
+        net(points)
+    assert backends == ["torch"] * 5
+    with pytest.raises(ValueError, match="fps_backend must be one of"):
+        PointNet2Backbone(fps_backend="graph")

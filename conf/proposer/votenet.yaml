@@ -10,6 +10,9 @@ network:
     num_neighbours: [64, 32, 16, 16]
     sa_mlps: [[64, 64, 128], [128, 128, 256], [128, 128, 256], [128, 128, 256]]
     fp_mlps: [[256, 256], [256, 256]]
+    # furthest point sampling: auto (numba on CPU, torch on GPU) | torch | numba | cuda_graph (GPU only:
+    # the torch path replayed as CUDA graphs, fewer launches, the same centres)
+    fps_backend: auto
   voting:
     _target_: mtc.models.votenet.VotingModule
     seed_feature_dim: 256
@@ -20,6 +23,7 @@ network:
     radius: 0.3
     num_neighbours: 16
     seed_feature_dim: 256
+    fps_backend: ${..backbone.fps_backend}
 loss:
   _target_: mtc.models.votenet_loss.VoteNetLoss
   near_threshold: 0.3

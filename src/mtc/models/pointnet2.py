@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from ..ops import ball_query, furthest_point_sample, gather_points, group_points, interpolate_features
+from ..ops import (FPS_BACKENDS, FPSBackend, ball_query, furthest_point_sample, gather_points, group_points,
+                   interpolate_features)
 
 
 def shared_mlp(channels: list[int], dims: int = 2) -> nn.Sequential:
@@ -28,11 +29,16 @@ class SetAbstraction(nn.Module):
     """Sample ``num_points`` centres by FPS, group ``num_neighbours`` within ``radius``, MLP, max-pool.
 
     ``normalize_xyz`` divides the neighbours' offsets by the radius (VoteNet's setting).
+    ``fps_backend``: the sampling's backend (:data:`mtc.ops.FPS_BACKENDS`); every choice gives the
+    same centres, ``"cuda_graph"`` at fewer kernel launches on a GPU.
     """
 
     def __init__(self, num_points: int, radius: float, num_neighbours: int, mlp: list[int],
-                 use_xyz: bool = True, normalize_xyz: bool = True):
+                 use_xyz: bool = True, normalize_xyz: bool = True, fps_backend: FPSBackend = "auto"):
         super().__init__()
+        if fps_backend not in FPS_BACKENDS:
+            raise ValueError(f"fps_backend must be one of {FPS_BACKENDS}, got {fps_backend!r}")
+        self.fps_backend = fps_backend
         self.num_points = num_points
         self.radius = radius
         self.num_neighbours = num_neighbours
@@ -45,7 +51,7 @@ class SetAbstraction(nn.Module):
     def forward(self, xyz: torch.Tensor, features: torch.Tensor | None,
                 centre_indices: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if centre_indices is None:
-            centre_indices = furthest_point_sample(xyz.detach(), self.num_points)
+            centre_indices = furthest_point_sample(xyz.detach(), self.num_points, backend=self.fps_backend)
         centres = gather_points(xyz, centre_indices)
         neighbours = ball_query(xyz.detach(), centres.detach(), self.radius, self.num_neighbours)
         offsets = group_points(xyz, neighbours) - centres[:, :, None, :]
@@ -90,6 +96,7 @@ class PointNet2Backbone(nn.Module):
     Defaults are VoteNet's: 2048/1024/512/256 points, radii 0.2/0.4/0.8/1.2, 64/32/16/16
     neighbours; the seeds are the 1024 points of the second level with 256-d features.
     ``input_feature_dim`` counts the channels after xyz (1 for height, + C when painted).
+    ``fps_backend`` is every level's sampling backend (see :class:`SetAbstraction`).
     """
 
     def __init__(self, input_feature_dim: int = 1,
@@ -98,7 +105,8 @@ class PointNet2Backbone(nn.Module):
                  num_neighbours: tuple[int, ...] = (64, 32, 16, 16),
                  sa_mlps: tuple[tuple[int, ...], ...] = ((64, 64, 128), (128, 128, 256), (128, 128, 256),
                                                          (128, 128, 256)),
-                 fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 256))):
+                 fp_mlps: tuple[tuple[int, ...], ...] = ((256, 256), (256, 256)),
+                 fps_backend: FPSBackend = "auto"):
         super().__init__()
         if not (len(num_points) == len(radii) == len(num_neighbours) == len(sa_mlps) == 4):
             raise ValueError("the backbone has 4 set-abstraction levels: give 4 num_points, radii, "
@@ -109,7 +117,7 @@ class PointNet2Backbone(nn.Module):
         levels = []
         channels = self.input_feature_dim
         for points, radius, neighbours, mlp in zip(num_points, radii, num_neighbours, sa_mlps):
-            levels.append(SetAbstraction(points, radius, neighbours, [channels, *mlp]))
+            levels.append(SetAbstraction(points, radius, neighbours, [channels, *mlp], fps_backend=fps_backend))
             channels = mlp[-1]
         self.set_abstractions = nn.ModuleList(levels)
         sa_channels = [level.out_channels for level in levels]

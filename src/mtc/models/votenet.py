@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data.classes import NUM_CLASSES
+from ..ops import FPSBackend
 from .box_coder import BoxCoder
 from .pointnet2 import PointNet2Backbone, SetAbstraction
 
@@ -49,16 +50,19 @@ class ProposalHead(nn.Module):
 
     Per proposal it predicts objectness (2), a centre offset (3), heading bin scores and normalised
     residuals (2 x bins), size class scores and normalised residuals (4 x size classes), and class
-    scores -- VoteNet's output layout.
+    scores -- VoteNet's output layout. ``fps_backend``: the clustering's sampling backend (see
+    :class:`~mtc.models.pointnet2.SetAbstraction`).
     """
 
     def __init__(self, num_classes: int = NUM_CLASSES, num_proposals: int = 256, radius: float = 0.3,
-                 num_neighbours: int = 16, seed_feature_dim: int = 256, box_coder: BoxCoder | None = None):
+                 num_neighbours: int = 16, seed_feature_dim: int = 256, box_coder: BoxCoder | None = None,
+                 fps_backend: FPSBackend = "auto"):
         super().__init__()
         self.num_classes = int(num_classes)
         self.num_proposals = int(num_proposals)
         self.box_coder = box_coder or BoxCoder()
-        self.aggregation = SetAbstraction(num_proposals, radius, num_neighbours, [seed_feature_dim, 128, 128, 128])
+        self.aggregation = SetAbstraction(num_proposals, radius, num_neighbours, [seed_feature_dim, 128, 128, 128],
+                                          fps_backend=fps_backend)
         nh, ns = self.box_coder.num_heading_bins, self.box_coder.num_size_classes
         self.layers = nn.Sequential(
             nn.Conv1d(128, 128, 1), nn.BatchNorm1d(128), nn.ReLU(inplace=True),

@@ -8,7 +8,10 @@ Backends (argument ``backend`` of every op that computes indices):
 
 * ``"torch"`` -- vectorised torch, runs on any device (the path CUDA tensors take);
 * ``"numba"`` -- compiled CPU kernels (:mod:`mtc.ops._cpu_kernels`), CPU tensors only;
-* ``"auto"`` (default) -- ``"numba"`` for CPU tensors, ``"torch"`` otherwise.
+* ``"auto"`` (default) -- ``"numba"`` for CPU tensors, ``"torch"`` otherwise;
+* ``"cuda_graph"`` -- furthest point sampling only, CUDA tensors only: the torch path captured once
+  per shape and replayed as a CUDA graph (:mod:`mtc.ops.cuda_graphs`), the same kernels and indices
+  at one launch per call instead of a few per step.
 
 Both give identical indices: they evaluate the reference's float expression
 ``dx * dx + dy * dy + dz * dz`` in the input dtype with IEEE rounding at every step. (nvcc
@@ -32,9 +35,12 @@ import torch
 from mtc.geometry import accepts_numpy
 
 from . import _cpu_kernels
+from .cuda_graphs import furthest_point_sample_graph
 
 Backend = Literal["auto", "torch", "numba"]
 BACKENDS = ("auto", "torch", "numba")
+FPSBackend = Literal["auto", "torch", "numba", "cuda_graph"]
+FPS_BACKENDS = BACKENDS + ("cuda_graph",)
 
 # Points per k-d leaf of the CPU sampler: the best of 32 / 64 / 128 / 256 in scripts/bench_ops.py.
 _FPS_LEAF_SIZE = 128
@@ -94,14 +100,16 @@ def compute_dtype(*tensors: torch.Tensor) -> torch.dtype:
     return dtype if dtype in (torch.float32, torch.float64) else torch.float32
 
 
-def resolve_backend(backend: str, device: torch.device, op: str) -> str:
-    """``"torch"`` or ``"numba"`` for tensors on ``device``; ValueError for unknown or impossible."""
-    if backend not in BACKENDS:
-        raise ValueError(f"{op}: backend must be one of {BACKENDS}, got {backend!r}")
+def resolve_backend(backend: str, device: torch.device, op: str, choices: tuple[str, ...] = BACKENDS) -> str:
+    """The backend ``backend`` means for tensors on ``device``; ValueError for unknown or impossible."""
+    if backend not in choices:
+        raise ValueError(f"{op}: backend must be one of {choices}, got {backend!r}")
     if backend == "auto":
         return "numba" if device.type == "cpu" else "torch"
     if backend == "numba" and device.type != "cpu":
         raise ValueError(f"{op}: backend 'numba' needs CPU tensors, got tensors on {device}")
+    if backend == "cuda_graph" and device.type != "cuda":
+        raise ValueError(f"{op}: backend 'cuda_graph' needs CUDA tensors, got tensors on {device}")
     return backend
 
 
@@ -161,7 +169,7 @@ def tasks_per_cloud(batch: int) -> int:
 # --------------------------------------------------------------------------------------------
 
 @accepts_numpy
-def furthest_point_sample(xyz: torch.Tensor, num_samples: int, backend: Backend = "auto") -> torch.Tensor:
+def furthest_point_sample(xyz: torch.Tensor, num_samples: int, backend: FPSBackend = "auto") -> torch.Tensor:
     """Iterative furthest point sampling: (B, N, 3) -> (B, num_samples) int64 indices.
 
     Semantics of the reference CUDA kernel (VoteNet ``pointnet2`` / MMCV
@@ -190,15 +198,18 @@ def furthest_point_sample(xyz: torch.Tensor, num_samples: int, backend: Backend 
     if num_samples > n_points:
         raise ValueError(f"{op}: num_samples ({num_samples}) exceeds the number of points ({n_points})")
     dtype = compute_dtype(xyz)
+    resolved = resolve_backend(backend, xyz.device, op, FPS_BACKENDS)
     if num_samples == 0 or batch == 0:
         return torch.zeros((batch, num_samples), dtype=torch.int64, device=xyz.device)
-    if resolve_backend(backend, xyz.device, op) == "numba":
+    if resolved == "numba":
         # one task per cloud: a cloud's steps are sequential by nature
         points = as_kernel_array(xyz, dtype)
         out = np.zeros((batch, num_samples), dtype=np.int64)
         run_tasks([functools.partial(_cpu_kernels.fps_cloud, points[b], _FPS_LEAF_SIZE, out[b])
                    for b in range(batch)])
         return torch.from_numpy(out)
+    if resolved == "cuda_graph":
+        return furthest_point_sample_graph(xyz.to(dtype), num_samples)
     with torch.no_grad():
         return _furthest_point_sample_torch(xyz.to(dtype), num_samples)
 
