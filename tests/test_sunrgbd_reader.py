@@ -181,6 +181,33 @@ def test_check_says_where_it_read_the_points_and_no_cache_reads_the_source(writa
     assert "scene 000002" in out and "depth/000002.mat" in out and "cannot read depth .mat" in out
 
 
+def test_check_painted_reads_every_map_as_a_painted_dataset_would(writable_mini, tmp_path, capsys):
+    from rich.console import Console
+
+    from mtc.data.painter_cache import PainterCacheWriter
+
+    paint = tmp_path / "paint"
+    writer = PainterCacheWriter(paint, 2, source="test painter")
+    reader = SUNRGBDReader(writable_mini)
+    for scene_id in ("1", "2", "3", "4"):
+        scene = reader.read_scene(scene_id)
+        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32), scene.image_sha1)
+    console = Console(width=300)
+    assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 0
+    out = capsys.readouterr().out
+    assert "painter maps" in out and "(2 channels, from test painter): 4 of 4 scenes read" in out
+    writer.path("2").unlink()
+    scene = reader.read_scene("3")
+    writer.write("3", np.full((2, scene.height, scene.width), 0.5, np.float32), "0" * 40)  # another image's map
+    assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 1
+    out = " ".join(capsys.readouterr().out.split())
+    assert "2 good, 2 bad" in out and "2 of 4 scenes read" in out
+    assert "scene 000002" in out and "painter cache has no map for this scene" in out
+    assert "scene 000003" in out and "map was predicted from another image" in out
+    assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=tmp_path / "none") == 1
+    assert "painter cache folder does not exist" in capsys.readouterr().out
+
+
 def _replace_points(path, change):
     points = scipy.io.loadmat(path)["instance"]
     scipy.io.savemat(path, {"instance": change(points)})

@@ -2,7 +2,7 @@
 
     mtc-data convert SUNRGBD_DIR OUT [--workers N] [--force]
     mtc-data cache ROOT [--cache-dir DIR] [--workers N]
-    mtc-data check ROOT [--label-version v2|v1] [--workers N] [--no-cache] [--cache-dir DIR]
+    mtc-data check ROOT [--label-version v2|v1] [--workers N] [--no-cache] [--cache-dir DIR] [--painted DIR]
     mtc-data preview ROOT ID --out FILE.png
     mtc-data synth OUT --train N --val M --seed S [--height H --width W]
 """
@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_root(check)
     check.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     check.add_argument("--no-cache", action="store_true", help="read every depth .mat even where the cache has the scene (a cached scene is checked from the cache, as training reads it)")
+    check.add_argument("--painted", type=Path, default=None, metavar="DIR",
+                       help="also check this painter cache (mtc-paint's paint.out, data.painter_cache_dir): every "
+                            "scene's map present, readable and predicted from the scene's image")
 
     preview = commands.add_parser("preview", help="image | 2D GT mask | projected 3D GT boxes as one PNG")
     _add_root(preview)
@@ -80,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
             from ..data.tools import check_dataset
 
             return check_dataset(args.root, args.cache_dir, args.label_version, args.workers,
-                                 use_cache=not args.no_cache)
+                                 use_cache=not args.no_cache, painter_cache_dir=args.painted)
         if args.command == "preview":
             from ..data.tools import preview_scene
 

@@ -15,6 +15,7 @@ from rich.table import Table
 from .cache import ABSENT, COPIED, NO_SOURCE, STALE, STATUS_REASONS, UNRECORDED, USABLE
 from .classes import CLASS_NAMES, SEG_BACKGROUND, SEG_IGNORE
 from .errors import DataError
+from .painter_cache import PainterCache
 from .seg_gt import seg_gt_from_boxes
 from .sunrgbd import SPLITS, SUNRGBDReader, load_mat_points
 
@@ -105,6 +106,7 @@ class SceneReport:
     labelled_fraction: float = 0.0   # pixels that are background or a class (not ignore)
     object_fraction: float = 0.0     # pixels of one of the 10 classes
     cached_points: str = ABSENT      # the PointCache status of its cloud (ABSENT with --no-cache)
+    painted: bool = False            # its map in the painter cache was read and matches its image
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,7 @@ class _CheckJob:
     cache_dir: Path | None
     label_version: str
     use_cache: bool
+    painter_cache_dir: Path | None = None
 
     def __call__(self, scene_id: str) -> SceneReport:
         reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=self.use_cache)
@@ -123,6 +126,8 @@ class _CheckJob:
             scene = reader.read_scene(scene_id)
             mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
                                      scene.height, scene.width)
+            if self.painter_cache_dir is not None:  # the checks a painted dataset's read makes
+                PainterCache(self.painter_cache_dir).read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
         except DataError as error:
             return SceneReport(scene_id, error=str(error))
         labelled = mask != SEG_IGNORE
@@ -136,20 +141,28 @@ class _CheckJob:
             labelled_fraction=float(labelled.mean()),
             object_fraction=float((labelled & (mask != SEG_BACKGROUND)).mean()),
             cached_points=cached_points,
+            painted=self.painter_cache_dir is not None,
         )
 
 
 def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str = "v2",
-                  workers: int | None = None, use_cache: bool = True, console: Console | None = None) -> int:
-    """Read every scene of both splits as training would; print a summary; 1 if any scene is bad."""
+                  workers: int | None = None, use_cache: bool = True, console: Console | None = None,
+                  painter_cache_dir: Path | None = None) -> int:
+    """Read every scene of both splits as training would; print a summary; 1 if any scene is bad.
+
+    ``painter_cache_dir``: also read every scene's map from that painter cache as a painted
+    dataset would (present, readable, of this image); a scene failing that is bad."""
     console = console or Console()
     try:
         reader = SUNRGBDReader(root, label_version, cache_dir, use_cache=use_cache)
         ids, per_split = _all_scene_ids(reader)
+        painter = PainterCache(painter_cache_dir) if painter_cache_dir is not None else None
     except DataError as error:
         console.print(f"[red]bad[/red] {error}", highlight=False)
         return 1
-    reports = _map(_CheckJob(Path(root), cache_dir, label_version, use_cache), ids, _workers(workers, len(ids)))
+    job = _CheckJob(Path(root), cache_dir, label_version, use_cache,
+                    Path(painter_cache_dir) if painter_cache_dir is not None else None)
+    reports = _map(job, ids, _workers(workers, len(ids)))
     good = [r for r in reports if r.error is None]
     bad = [r for r in reports if r.error is not None]
 
@@ -163,6 +176,10 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
         table.add_row("[yellow]in both splits[/yellow]", f"{len(overlap)} scenes, e.g. {sorted(overlap)[:3]}")
     cache_root = Path(cache_dir) if cache_dir is not None else Path(root) / "mtc_cache"
     table.add_row("points read from", _points_read_from([r.cached_points for r in good], cache_root, use_cache))
+    if painter is not None:
+        source = f", from {painter.meta['source']}" if painter.meta.get("source") else ""
+        table.add_row("painter maps", f"{painter.root} ({painter.num_channels} channels{source}): "
+                                      f"{sum(r.painted for r in good)} of {len(ids)} scenes read and match their image")
     if good:
         points = np.array([r.num_points for r in good])
         sizes = Counter(r.image_hw for r in good)
