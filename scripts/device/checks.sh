@@ -16,6 +16,8 @@
 #      (the Painter, the painting, the cascade, the evaluation and its figures), then mtc-eval of its
 #      checkpoint
 #   6. trainer.deterministic=true on the GPU: two short trainings must run and end with the same weights
+#   7. bench_graph: bench_cascade of 3d and 2d3d2d3d again with fps_backend=cuda_graph (mtc.ops's CUDA-graph
+#      sampling): what it buys a whole step, against step 2's eager figures; into bench_cascade.log
 # ONLY="NAME ..." runs just the steps whose names start with one of those words, e.g. a second call's
 # ONLY=deterministic when the first one's budget ran out before step 6.
 # DRY_RUN=1 runs the same plumbing on a CPU with tiny settings (OUT defaults to outputs/device_checks).
@@ -66,9 +68,10 @@ fi
 
 if [[ "${DRY_RUN:-0}" == 1 ]]; then
     device=cpu; cascade_args=(--preset small --cascades 3d --steps 1 --warmup 0)
-    loader_args=(--preset small --workers 1 --batches 4 --steps 1); trainer=cpu
+    loader_args=(--preset small --workers 1 --batches 4 --steps 1); trainer=cpu; fps_backend=torch
 else
     device=cuda; cascade_args=(--preset paper); loader_args=(--preset paper --workers 4); trainer=gpu
+    fps_backend=cuda_graph
 fi
 scratch=$(mktemp -d)
 run_dir=$scratch/run
@@ -101,5 +104,8 @@ a, b = (torch.load(p, map_location='cpu', weights_only=True)['state_dict'] for p
 differ = [k for k in a if not torch.equal(a[k], b[k])]
 print(len(a), 'tensors,', len(differ), 'differ:', differ[:10]); sys.exit(1 if differ or a.keys() != b.keys() else 0)" \
     "$scratch/deterministic_1/checkpoints/last.ckpt" "$scratch/deterministic_2/checkpoints/last.ckpt"
+# Last, as an optimisation to weigh rather than a target to check: the cascade with the CUDA-graph sampling.
+step bench_graph bench_cascade 120 python3 scripts/bench_cascade.py --device "$device" "${cascade_args[@]}" --markdown \
+    --cascades 3d 2d3d2d3d --override "proposer.network.backbone.fps_backend=$fps_backend"
 echo "- total: $(( SECONDS - start )) s of a $budget s budget" >> "$summary"
 cat "$summary"
