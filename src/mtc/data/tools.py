@@ -106,7 +106,6 @@ class SceneReport:
     labelled_fraction: float = 0.0   # pixels that are background or a class (not ignore)
     object_fraction: float = 0.0     # pixels of one of the 10 classes
     cached_points: str = ABSENT      # the PointCache status of its cloud (ABSENT with --no-cache)
-    painted: bool = False            # its map in the painter cache was read and matches its image
 
 
 @dataclass(frozen=True)
@@ -126,7 +125,7 @@ class _CheckJob:
             scene = reader.read_scene(scene_id)
             mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
                                      scene.height, scene.width)
-            if self.painter_cache_dir is not None:  # the checks a painted dataset's read makes
+            if self.painter_cache_dir is not None:  # what a painted dataset checks: a good scene has its map
                 PainterCache(self.painter_cache_dir).read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
         except DataError as error:
             return SceneReport(scene_id, error=str(error))
@@ -141,7 +140,6 @@ class _CheckJob:
             labelled_fraction=float(labelled.mean()),
             object_fraction=float((labelled & (mask != SEG_BACKGROUND)).mean()),
             cached_points=cached_points,
-            painted=self.painter_cache_dir is not None,
         )
 
 
@@ -179,7 +177,7 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     if painter is not None:
         source = f", from {painter.meta['source']}" if painter.meta.get("source") else ""
         table.add_row("painter maps", f"{painter.root} ({painter.num_channels} channels{source}): "
-                                      f"{sum(r.painted for r in good)} of {len(ids)} scenes read and match their image")
+                                      f"{len(good)} of {len(ids)} scenes read and match their image")
     if good:
         points = np.array([r.num_points for r in good])
         sizes = Counter(r.image_hw for r in good)

@@ -13,6 +13,6 @@ from .interpolate import interpolate_features, three_interpolate, three_nn
 from .sampling import BACKENDS, FPS_BACKENDS, Backend, FPSBackend, furthest_point_sample
 
 __all__ = [
-    "BACKENDS", "FPS_BACKENDS", "Backend", "FPSBackend", "ball_query", "furthest_point_sample", "gather_points", "group_points",
-    "interpolate_features", "three_interpolate", "three_nn",
+    "BACKENDS", "FPS_BACKENDS", "Backend", "FPSBackend", "ball_query", "furthest_point_sample", "gather_points",
+    "group_points", "interpolate_features", "three_interpolate", "three_nn",
 ]
