@@ -37,13 +37,15 @@ class _CapturedSampling:
         current = torch.cuda.current_stream(xyz.device)
         side = torch.cuda.Stream(device=xyz.device)
         side.wait_stream(current)
-        with torch.cuda.stream(side):  # warm-up away from the capture, as torch.cuda.graphs asks
+        # Warm up on a side stream, as torch.cuda.graphs asks, and capture on that same stream:
+        # whatever a library creates lazily per stream then exists before the capture.
+        with torch.cuda.stream(side):
             _furthest_point_sample_torch(self.input, num_samples)
-        current.wait_stream(side)
         self.graph = torch.cuda.CUDAGraph()
         # thread_local: a data loader's pin-memory thread may call into CUDA during the capture
-        with torch.cuda.graph(self.graph, capture_error_mode="thread_local"):
+        with torch.cuda.graph(self.graph, stream=side, capture_error_mode="thread_local"):
             self.output = _furthest_point_sample_torch(self.input, num_samples)
+        current.wait_stream(side)
 
     def __call__(self, xyz: torch.Tensor) -> torch.Tensor:
         self.input.copy_(xyz)
