@@ -219,25 +219,25 @@ def _furthest_point_sample_torch(xyz: torch.Tensor, num_samples: int) -> torch.T
 
     A step is sequential by nature, so its cost is the number of ops it dispatches (a GPU launches
     each as a kernel) more than their arithmetic: every buffer is allocated once and each op writes
-    into one. 8 ops a step, against 12 for the plain expression: 1.18-1.34x a step at 512-2,048
-    points on the 2-core CPU, identical indices. The distance keeps the reference's
-    ``(dx*dx + dy*dy) + dz*dz``.
+    into one. 7 ops a step, against 12 for the plain expression (the last pick's coordinates are
+    gathered straight from the (3, B, N) layout the subtraction reads). Identical indices; on the
+    2-core CPU 8 ops instead of 12 gave 1.18-1.34x a step at 512-2,048 points, 7 instead of 8 a further
+    1.15-1.27x (1.05x at 20,000). The distance keeps the reference's ``(dx*dx + dy*dy) + dz*dz``.
     """
     batch, n_points, _ = xyz.shape
     device = xyz.device
     coords = xyz.permute(2, 0, 1).contiguous()  # (3, B, N): one subtraction covers x, y and z
-    flat = xyz.reshape(batch * n_points, 3)
-    cloud_offsets = torch.arange(batch, device=device) * n_points
     min_distance = torch.full((batch, n_points), _cpu_kernels.FPS_INITIAL_DISTANCE, dtype=xyz.dtype, device=device)
-    picks = torch.zeros((num_samples, batch), dtype=torch.int64, device=device)  # step-major: rows are contiguous
+    picks = torch.zeros((num_samples, batch, 1), dtype=torch.int64, device=device)  # step-major: rows are contiguous
+    picked = torch.empty((3, batch, 1), dtype=xyz.dtype, device=device)
     difference = torch.empty_like(coords)
     distance = torch.empty((batch, n_points), dtype=xyz.dtype, device=device)
     for j in range(1, num_samples):
-        picked = flat.index_select(0, picks[j - 1] + cloud_offsets)  # (B, 3)
-        torch.sub(coords, picked.T.unsqueeze(-1), out=difference)
+        torch.gather(coords, 2, picks[j - 1].expand(3, batch, 1), out=picked)
+        torch.sub(coords, picked, out=difference)
         difference.mul_(difference)
         torch.add(difference[0], difference[1], out=distance)
         distance.add_(difference[2])
         torch.minimum(min_distance, distance, out=min_distance)
-        torch.argmax(min_distance, dim=1, out=picks[j])  # first maximum: lowest index on ties
-    return picks.T.contiguous()
+        torch.argmax(min_distance, dim=1, keepdim=True, out=picks[j])  # first maximum: lowest index on ties
+    return picks[..., 0].T.contiguous()
