@@ -393,3 +393,26 @@ def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades
     assert boxes.shape[1] == 2 * first["refined_boxes"].shape[1]
     torch.testing.assert_close(boxes[:, :first["refined_boxes"].shape[1]], first["refined_boxes"])
     assert len(model.detections(outputs)) == len(batch[keys.SCENE_ID])
+
+
+def test_mixed_precision_trains_every_stage_under_autocast(tmp_path):
+    """trainer.precision=bf16-mixed, the setting a GPU user reaches for, through CPU autocast: every
+    stage's networks compute in bfloat16, the losses stay finite and the weights float32."""
+    from torch import nn
+
+    from mtc.engine.build import build_datamodule, build_model, build_trainer
+
+    cfg = compose_train(tmp_path, TINY_2D + ["cascade=3d2d3d", "trainer.precision=bf16-mixed"])
+    datamodule, model, trainer = build_datamodule(cfg), build_model(cfg), build_trainer(cfg)
+    computed_in: dict[str, set] = {name: set() for name in model.stages}
+    for name, stage in model.stages.items():
+        for module in stage.modules():
+            if isinstance(module, (nn.Conv1d, nn.Conv2d, nn.Linear)):
+                module.register_forward_hook(lambda _m, _i, out, name=name: computed_in[name].add(out.dtype))
+    losses = []
+    training_step = model.training_step
+    model.training_step = lambda *args: losses.append(training_step(*args)) or losses[-1]
+    trainer.fit(model, datamodule=datamodule)
+    assert computed_in == {"proposer": {torch.bfloat16}, "seg3dto2d": {torch.bfloat16}, "refiner": {torch.bfloat16}}
+    assert len(losses) == 2 and all(bool(torch.isfinite(loss)) for loss in losses), losses  # 4 rooms, batch 2
+    assert all(p.dtype == torch.float32 and bool(torch.isfinite(p).all()) for p in model.parameters())
