@@ -54,9 +54,9 @@ class _CapturedSampling:
 
 
 def furthest_point_sample_graph(xyz: torch.Tensor, num_samples: int) -> torch.Tensor:
-    """The torch path's indices for CUDA ``xyz`` (B, N, 3) in float32/64, from a replayed graph."""
-    if xyz.device.type != "cuda":
-        raise ValueError(f"furthest_point_sample: backend 'cuda_graph' needs CUDA tensors, got tensors on {xyz.device}")
+    """The torch path's indices for CUDA ``xyz`` (B, N, 3) in float32/64, from a replayed graph.
+
+    Reached through ``furthest_point_sample(..., backend="cuda_graph")``, which checks the input."""
     # The graph's buffers are ordinary tensors whatever mode the caller is in: inside Lightning's
     # validation (inference mode) a buffer made there could not be written by a later training call.
     with torch.inference_mode(False), torch.no_grad(), torch.autocast("cuda", enabled=False), \

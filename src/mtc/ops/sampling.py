@@ -13,7 +13,7 @@ Backends (argument ``backend`` of every op that computes indices):
   per shape and replayed as a CUDA graph (:mod:`mtc.ops.cuda_graphs`), the same kernels and indices
   at one launch per call instead of a few per step.
 
-Both give identical indices: they evaluate the reference's float expression
+All give identical indices: they evaluate the reference's float expression
 ``dx * dx + dy * dy + dz * dz`` in the input dtype with IEEE rounding at every step. (nvcc
 contracts that expression into fused multiply-adds by default, so the compiled CUDA reference
 itself can differ in the last bit, and so decide differently on a distance exactly at a
