@@ -11,9 +11,8 @@ than a naive pure-torch per-centre Python loop, measured side by side in this on
 the paper's VoteNet forward (conf/proposer/votenet.yaml, batch 8 x 20,000 points), on ``--device``:
 milliseconds per call and microseconds per furthest-point step, and on CUDA the same sampling
 by ``backend="cuda_graph"`` (one captured CUDA graph replayed a call; same indices?), and the kernels
-a step launches. A step is a handful of tiny
-kernels over B x N values, so on a GPU their launch cost, not the arithmetic, may set the time:
-the graph replay shows how much of the eager time that is.
+a step launches. A step is a handful of tiny kernels over B x N values, so on a GPU their launch
+cost, not the arithmetic, may set the time: the graph replay shows how much of the eager time that is.
 
 Clouds: the four real SUN RGB-D scenes, each subsampled twice (without replacement) to 20,000
 points -- real neighbour counts, unlike uniform random clouds. Ball-query centres are the FPS

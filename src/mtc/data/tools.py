@@ -114,7 +114,7 @@ class _CheckJob:
     cache_dir: Path | None
     label_version: str
     use_cache: bool
-    painter_cache_dir: Path | None = None
+    painter: PainterCache | None = None  # opened once by check_dataset (meta.json read and validated)
 
     def __call__(self, scene_id: str) -> SceneReport:
         reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=self.use_cache)
@@ -125,8 +125,8 @@ class _CheckJob:
             scene = reader.read_scene(scene_id)
             mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
                                      scene.height, scene.width)
-            if self.painter_cache_dir is not None:  # what a painted dataset checks: a good scene has its map
-                PainterCache(self.painter_cache_dir).read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
+            if self.painter is not None:  # what a painted dataset checks: a good scene has its map
+                self.painter.read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
         except DataError as error:
             return SceneReport(scene_id, error=str(error))
         labelled = mask != SEG_IGNORE
@@ -158,9 +158,8 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     except DataError as error:
         console.print(f"[red]bad[/red] {error}", highlight=False)
         return 1
-    job = _CheckJob(Path(root), cache_dir, label_version, use_cache,
-                    Path(painter_cache_dir) if painter_cache_dir is not None else None)
-    reports = _map(job, ids, _workers(workers, len(ids)))
+    reports = _map(_CheckJob(Path(root), cache_dir, label_version, use_cache, painter), ids,
+                   _workers(workers, len(ids)))
     good = [r for r in reports if r.error is None]
     bad = [r for r in reports if r.error is not None]
 
