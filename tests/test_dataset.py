@@ -15,7 +15,6 @@ from hypothesis import strategies as st
 from torch.utils.data import DataLoader
 
 from mtc.data import batch as keys
-from mtc.data.cache import PointCache
 from mtc.data.classes import SEG_IGNORE
 from mtc.data.collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB, collate_scenes
 from mtc.data.datamodule import SUNRGBDDataModule
@@ -35,10 +34,9 @@ NO_PHOTOMETRIC = AugmentationConfig(photometric=False, short_side_range=(400, 70
 def point_cache(sunrgbd_mini: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The point clouds as .npy (np.load instead of loadmat keeps the tests fast)."""
     root = tmp_path_factory.mktemp("point_cache")
-    reader = SUNRGBDReader(sunrgbd_mini, use_cache=False)
-    cache = PointCache(root)
+    reader = SUNRGBDReader(sunrgbd_mini, cache_dir=root)
     for scene_id in ALL_SCENES:
-        cache.save(scene_id, reader.read_points(scene_id), reader.depth_path(scene_id))
+        reader.cache_points(scene_id)
     return root
 
 

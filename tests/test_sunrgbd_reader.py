@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 import scipy.io
 
+from mtc.data.cache import file_digest
 from mtc.data.classes import CLASS_TO_INDEX
 from mtc.data.errors import DataError
-from mtc.data.sunrgbd import SUNRGBDReader, parse_label_lines
+from mtc.data.sunrgbd import SUNRGBDReader, parse_label_lines, read_mat_points
 from mtc.data.tools import cache_dataset, check_dataset
 
 
@@ -253,7 +254,7 @@ def test_a_copied_depth_mat_keeps_its_cache_and_is_restamped(writable_mini, caps
     source = reader.depth_path("000004")
     marked = reader.read_points("000004").copy()
     marked[0, 3] = 0.123  # a cloud that differs from the .mat, to see which one is read
-    reader.cache.save("000004", marked, source)
+    reader.cache.save("000004", source, lambda path: (marked, file_digest(path)))
     stat = source.stat()
     os.utime(source, ns=(stat.st_atime_ns, stat.st_mtime_ns + 10**9))
     fresh = SUNRGBDReader(writable_mini)
@@ -264,6 +265,74 @@ def test_a_copied_depth_mat_keeps_its_cache_and_is_restamped(writable_mini, caps
     assert "0 written, 1 re-stamped (depth .mat copied, bytes unchanged), 3 already cached" in out
     assert SUNRGBDReader(writable_mini).cache.status("000004", source) == "current"
     assert SUNRGBDReader(writable_mini).read_points("000004")[0, 3] == np.float32(0.123)
+
+
+def _halve_colours(points):
+    return np.concatenate([points[:, :3], points[:, 3:] * np.float32(0.5)], 1)
+
+
+def _replace_keeping_stamp(path, change):
+    """New bytes of the same size under the old mtime: a change within one timestamp tick."""
+    import os
+
+    stat = path.stat()
+    new = _replace_points(path, change)
+    assert path.stat().st_size == stat.st_size
+    os.utime(path, ns=(stat.st_atime_ns, stat.st_mtime_ns))
+    return new
+
+
+def test_a_depth_mat_changed_within_a_tick_of_caching_is_hashed_not_trusted(writable_mini, monkeypatch):
+    """git's "racy clean": a .mat modified right after it was cached can keep its size and mtime.
+    A record taken within RACY_WINDOW_NS of the file's mtime is verified by hash, once per process;
+    an older one is trusted on its stamp, with no hashing."""
+    import mtc.data.cache as cache_module
+
+    hashed = []
+    digest = cache_module.file_digest
+    monkeypatch.setattr(cache_module, "file_digest", lambda path: hashed.append(path.name) or digest(path))
+    racy, settled = writable_mini / "depth" / "000001.mat", writable_mini / "depth" / "000002.mat"
+    _replace_points(racy, lambda p: p)  # written just now (uncompressed); 000002.mat keeps its old mtime
+    assert cache_dataset(writable_mini, workers=1) == 0
+    reader = SUNRGBDReader(writable_mini)
+    hashed.clear()
+    for _ in range(3):
+        assert reader.cache.status("000001", racy) == reader.cache.status("000002", settled) == "current"
+    assert hashed == ["000001.mat"]  # the racy one, once; the settled one never
+
+    new = _replace_keeping_stamp(racy, _halve_colours)
+    fresh = SUNRGBDReader(writable_mini)
+    assert fresh.cache.status("000001", racy) == "stale"
+    np.testing.assert_array_equal(fresh.read_points("000001"), new)
+
+
+def test_the_cache_records_the_bytes_it_parsed_even_if_the_mat_changes_meanwhile(writable_mini):
+    """The stat is taken before the one read that gives both the points and the SHA-1, so a writer
+    that replaces the .mat during caching leaves a record that no longer matches: the cloud is stale."""
+    source = writable_mini / "depth" / "000003.mat"
+    reader = SUNRGBDReader(writable_mini)
+    replaced = []
+
+    def read_then_replace(path):
+        points_and_sha1 = read_mat_points(path, "000003")
+        replaced.append(_replace_points(path, _halve_colours))  # a concurrent writer, after our read
+        return points_and_sha1
+
+    reader.cache.save("000003", source, read_then_replace)
+    assert reader.cache.status("000003", source) == "stale"
+    np.testing.assert_array_equal(reader.read_points("000003"), replaced[0])
+    points, sha1 = read_mat_points(source, "000003")
+    assert sha1 == file_digest(source)
+    np.testing.assert_array_equal(points, replaced[0])
+
+
+def test_a_cache_run_names_a_scene_whose_depth_mat_is_missing(writable_mini, capsys):
+    (writable_mini / "depth" / "000002.mat").unlink()
+    assert cache_dataset(writable_mini, workers=1) == 1
+    out = "".join(capsys.readouterr().out.split())  # rich wraps even inside a path
+    assert "3written,0alreadycached,1failed" in out
+    assert "badscene000002:" in out and "depth/000002.mat:depthfileismissing" in out
+    assert not SUNRGBDReader(writable_mini).cache.path("000002").exists()  # nothing half-written
 
 
 def test_a_cache_without_its_source_record_is_not_trusted(writable_mini, capsys):

@@ -15,7 +15,6 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from mtc.data import batch as keys
-from mtc.data.cache import PointCache
 from mtc.data.classes import NUM_SEG_CLASSES, SEG_IGNORE
 from mtc.data.collate import collate_scenes
 from mtc.data.dataset import SUNRGBDDataset
@@ -287,11 +286,10 @@ def test_write_pictures_stops_at_max_scenes(tmp_path: Path, single_torch_thread)
 
 # -- real data -------------------------------------------------------------------------------
 def test_real_scenes_with_gt_derived_logits(sunrgbd_mini: Path, tmp_path: Path, single_torch_thread):
-    reader = SUNRGBDReader(sunrgbd_mini, use_cache=False)
-    cache = PointCache(tmp_path / "points")
+    reader = SUNRGBDReader(sunrgbd_mini, cache_dir=tmp_path / "points")
     scene_ids = ["000001", "000002"]
     for scene_id in scene_ids:
-        cache.save(scene_id, reader.read_points(scene_id), reader.depth_path(scene_id))
+        reader.cache_points(scene_id)
     dataset = SUNRGBDDataset(sunrgbd_mini, scene_ids=scene_ids, num_points=2000, point_cache_dir=tmp_path / "points")
     batch = collate_scenes([dataset[0], dataset[1]])
     seg_gt = batch[keys.SEG_GT]

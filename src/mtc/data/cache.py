@@ -2,10 +2,10 @@
 
 * ``CACHE/points/000001.npy`` -- the depth .mat's ``instance`` array unchanged (N x 6 float32).
   ``scipy.io.loadmat`` of a 250k-point cloud takes ~100 ms, ``np.load`` ~2 ms. Beside it,
-  ``000001.source.json`` records the .mat it was read from: size, modification time and SHA-1.
-  The reader uses a cloud only while its .mat is unchanged (see :meth:`PointCache.status`), so a
-  replaced depth file never meets a stale cloud; a cloud whose .mat is gone is the only copy and is
-  used as it is.
+  ``000001.source.json`` records the .mat it was read from: size, modification time and SHA-1, and
+  when that was taken. The reader uses a cloud only while its .mat is unchanged (see
+  :meth:`PointCache.status`), so a replaced depth file never meets a stale cloud; a cloud whose .mat
+  is gone is the only copy and is used as it is.
 * ``CACHE/maps_v2/000001.npz`` (``maps_v1`` for v1 labels) -- the scene's 2D GT mask (uint8) and
   depth image (float32 metres) at native resolution, which otherwise cost a projection of every
   depth point and a points-in-boxes test (~30 ms). Each file records :data:`MAPS_FORMAT` and the
@@ -23,7 +23,9 @@ import hashlib
 import json
 import logging
 import os
+import time
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -69,13 +71,20 @@ UNRECORDED = "unrecorded"  # no record of its .mat (written before mtc kept one)
 ABSENT = "absent"          # no cached cloud
 USABLE = (CURRENT, COPIED, NO_SOURCE)
 
+# A .mat modified within a file-timestamp tick of when its record was taken can keep the recorded
+# size and mtime with other bytes (git's "racy clean" entries). Such a record's stamp is not trusted:
+# the file is hashed, once per process (a handful of scenes: those cached within 2 s of being
+# written). 2 s is the coarsest common granularity (FAT); ext4 and NFS tick in milliseconds.
+RACY_WINDOW_NS = 2 * 10**9
+
 
 class PointCache:
     def __init__(self, root: str | Path):
         self.root = Path(root)
-        # Per scene, the (size, mtime_ns) of a .mat whose SHA-1 matched the record: a dataset copied
-        # without its mtimes is hashed once per process, not on every epoch's read.
-        self._verified: dict[str, tuple[int, int]] = {}
+        # Per scene, the (size, mtime_ns) of a .mat whose SHA-1 matched the record, and when that stat
+        # was taken: a dataset copied without its mtimes is hashed once per process, not on every
+        # epoch's read, and refresh_record re-stamps the record with what was verified.
+        self._verified: dict[str, tuple[tuple[int, int], int]] = {}
         # load() logs the first cloud it cannot use; `mtc-data check` counts them instead.
         self.warn_unused = True
 
@@ -118,7 +127,9 @@ class PointCache:
         path = self.source_record_path(scene_id)
         try:
             record = json.loads(path.read_text())
-            return {"size": int(record["size"]), "mtime_ns": int(record["mtime_ns"]), "sha1": str(record["sha1"])}
+            # checked_ns: records written before it was kept lack it; 0 trusts their stamps, as then
+            return {"size": int(record["size"]), "mtime_ns": int(record["mtime_ns"]), "sha1": str(record["sha1"]),
+                    "checked_ns": int(record.get("checked_ns", 0))}
         except FileNotFoundError:
             return None
         except (OSError, ValueError, KeyError, TypeError) as error:
@@ -137,6 +148,7 @@ class PointCache:
         if not self.path(scene_id).is_file():
             return ABSENT, None
         record = self._record(scene_id)
+        checked_ns = time.time_ns()  # before the stat: a later change can only look racier
         try:
             stat = os.stat(source)
         except FileNotFoundError:
@@ -144,14 +156,16 @@ class PointCache:
         if record is None:
             return UNRECORDED, None
         stamp = (stat.st_size, stat.st_mtime_ns)
-        if stamp == (record["size"], record["mtime_ns"]):
+        recorded = stamp == (record["size"], record["mtime_ns"])
+        if recorded and record["mtime_ns"] < record["checked_ns"] - RACY_WINDOW_NS:
             return CURRENT, record
-        if self._verified.get(scene_id) == stamp:
-            return COPIED, record
+        verified = self._verified.get(scene_id)
+        if verified is not None and verified[0] == stamp:
+            return (CURRENT if recorded else COPIED), record
         if stat.st_size != record["size"] or file_digest(source) != record["sha1"]:
             return STALE, record
-        self._verified[scene_id] = stamp
-        return COPIED, record
+        self._verified[scene_id] = stamp, checked_ns
+        return (CURRENT if recorded else COPIED), record
 
     def source_sha1(self, scene_id: str, source: Path) -> str | None:
         """The SHA-1 of the depth .mat the scene's points come from: the cached cloud's record where the
@@ -183,24 +197,42 @@ class PointCache:
             raise DataError(f"cached point cloud is corrupt ({error}); delete it or rerun `mtc-data cache`",
                             scene_id, path) from error
 
-    def save(self, scene_id: str, points: np.ndarray, source: Path) -> Path:
-        """Cache ``points``, read from the depth .mat ``source``, with the record of that file."""
-        sha1 = file_digest(source)
+    def save(self, scene_id: str, source: Path, read_source: Callable[[Path], tuple[np.ndarray, str]]) -> Path:
+        """Cache the points of the depth .mat ``source``, with the record of that file.
+
+        ``read_source(source)`` gives (points, SHA-1 of the bytes they were parsed from), from one read
+        of the file (:func:`mtc.data.sunrgbd.read_mat_points`), so that the record is the very bytes
+        cached. The stat is taken before that read: a change after it moves the mtime, or falls in
+        the racy window, and either way the .mat is hashed again before the cloud is used."""
+        checked_ns = time.time_ns()
+        try:
+            stat = os.stat(source)
+        except OSError as error:  # the same words as read_source's
+            from .errors import DataError
+
+            reason = "depth file is missing" if isinstance(error, FileNotFoundError) else \
+                f"cannot read depth .mat ({error.strerror or error})"
+            raise DataError(reason, scene_id, source) from error
+        points, sha1 = read_source(source)
         # Record gone first: a run stopped between the two writes leaves an UNRECORDED cloud, which
         # is not used, never a new cloud under an old record or the reverse.
         self.source_record_path(scene_id).unlink(missing_ok=True)
         path = self.path(scene_id)
         atomic_save_npy(path, np.ascontiguousarray(points, dtype=np.float32))
-        self._write_record(scene_id, source, sha1)
+        self._write_record(scene_id, source, (stat.st_size, stat.st_mtime_ns), sha1, checked_ns)
         return path
 
     def refresh_record(self, scene_id: str, source: Path) -> None:
-        """Re-stamp a COPIED cloud's record with its .mat's new mtime, so that reads stop hashing it."""
-        self._write_record(scene_id, source, self._record(scene_id)["sha1"])
+        """Re-stamp a COPIED cloud's record with the stamp its .mat was verified at, so that reads stop
+        hashing it."""
+        if scene_id not in self._verified and self.status(scene_id, source) != COPIED:
+            raise ValueError(f"scene {scene_id}: only a cloud whose .mat was verified as copied is re-stamped")
+        stamp, checked_ns = self._verified[scene_id]
+        self._write_record(scene_id, source, stamp, self._record(scene_id)["sha1"], checked_ns)
 
-    def _write_record(self, scene_id: str, source: Path, sha1: str) -> None:
-        stat = os.stat(source)
-        record = {"source": str(source), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns, "sha1": sha1}
+    def _write_record(self, scene_id: str, source: Path, stamp: tuple[int, int], sha1: str, checked_ns: int) -> None:
+        record = {"source": str(source), "size": stamp[0], "mtime_ns": stamp[1], "sha1": sha1,
+                  "checked_ns": checked_ns}
         atomic_write_text(self.source_record_path(scene_id), json.dumps(record))
         self._verified.pop(scene_id, None)
 

@@ -134,14 +134,22 @@ def parse_label_lines(text: str, scene_id: str, path: Path) -> Labels:
     )
 
 
-def load_mat_points(path: Path, scene_id: str) -> np.ndarray:
-    """The ``instance`` array of a depth .mat, validated: (N, 6) float32, finite."""
+def read_mat_points(path: Path, scene_id: str) -> tuple[np.ndarray, str]:
+    """The ``instance`` array of a depth .mat, validated ((N, 6) float32, finite), and the SHA-1 of
+    the file. Both come from one read of its bytes, so the hash is that of the points returned even
+    when the file is replaced meanwhile (what the point cache records and the 2D maps are keyed on)."""
+    import io
+
     import scipy.io
 
     try:
-        content = scipy.io.loadmat(str(path), variable_names=["instance"])
+        data = path.read_bytes()
     except FileNotFoundError as error:
         raise DataError("depth file is missing", scene_id, path) from error
+    except OSError as error:
+        raise DataError(f"cannot read depth .mat ({error.strerror or error})", scene_id, path) from error
+    try:
+        content = scipy.io.loadmat(io.BytesIO(data), variable_names=["instance"])
     except NotImplementedError as error:  # MATLAB v7.3 (HDF5) files
         raise DataError("MATLAB v7.3 files are not supported; re-save with -v7 or run "
                         "`mtc-data cache` from an environment with h5py", scene_id, path) from error
@@ -149,7 +157,7 @@ def load_mat_points(path: Path, scene_id: str) -> np.ndarray:
         raise DataError(f"cannot read depth .mat ({type(error).__name__}: {error})", scene_id, path) from error
     if "instance" not in content:
         raise DataError("depth .mat has no 'instance' array", scene_id, path)
-    return validate_points(content["instance"], scene_id, path)
+    return validate_points(content["instance"], scene_id, path), bytes_sha1(data)
 
 
 def validate_points(points: np.ndarray, scene_id: str, path: Path) -> np.ndarray:
@@ -242,13 +250,17 @@ class SUNRGBDReader:
         return self._read_points(scene_id)[0]
 
     def _read_points(self, scene_id: str) -> tuple[np.ndarray, str | None]:
-        """(points, the SHA-1 of their depth .mat where the cache recorded it, else None)."""
+        """(points, the SHA-1 of their depth .mat; None for a cached cloud that does not record it)."""
         if self.use_cache:
             cached = self.cache.load(scene_id, self.depth_path(scene_id))
             if cached is not None:
                 points, depth_sha1 = cached
                 return validate_points(points, scene_id, self.cache.path(scene_id)), depth_sha1
-        return load_mat_points(self.depth_path(scene_id), scene_id), None
+        return read_mat_points(self.depth_path(scene_id), scene_id)
+
+    def cache_points(self, scene_id: str) -> Path:
+        """Cache the scene's depth points (``mtc-data cache`` does this for every scene)."""
+        return self.cache.save(scene_id, self.depth_path(scene_id), lambda path: read_mat_points(path, scene_id))
 
     def read_calib(self, scene_id: str) -> Calibration:
         path = self.calib_path(scene_id)

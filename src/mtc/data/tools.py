@@ -17,7 +17,7 @@ from .classes import CLASS_NAMES, SEG_BACKGROUND, SEG_IGNORE
 from .errors import DataError
 from .painter_cache import PainterCache
 from .seg_gt import seg_gt_from_boxes
-from .sunrgbd import SPLITS, SUNRGBDReader, load_mat_points
+from .sunrgbd import SPLITS, SUNRGBDReader
 
 
 def _all_scene_ids(reader: SUNRGBDReader) -> tuple[list[str], dict[str, list[str]]]:
@@ -54,7 +54,7 @@ class _CacheJob:
             depth_path = reader.depth_path(scene_id)
             status = reader.cache.status(scene_id, depth_path)
             if self.force or status not in USABLE:
-                reader.cache.save(scene_id, load_mat_points(depth_path, scene_id), depth_path)
+                reader.cache_points(scene_id)
                 wrote = True
             elif status == COPIED:
                 reader.cache.refresh_record(scene_id, depth_path)
