@@ -207,6 +207,35 @@ def test_check_painted_reads_every_map_as_a_painted_dataset_would(writable_mini,
     assert "scene 000003" in out and "map was predicted from another image" in out
     assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=tmp_path / "none") == 1
     assert "painter cache folder does not exist" in capsys.readouterr().out
+    # A cache of other images: every scene is bad for one reason, said in full once.
+    for scene_id in ("1", "2", "3", "4"):
+        scene = reader.read_scene(scene_id)
+        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32), "0" * 40)
+    assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 1
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("bad")]
+    assert len(lines) == 2 and lines[0].startswith("bad scene 000001:") and "mtc-paint" in lines[0]
+    assert lines[1] == "bad 3 more scenes like scene 000001 (map was predicted from another image): 000002-000004"
+
+
+def test_bad_scenes_of_one_kind_are_named_in_ranges(capsys):
+    from rich.console import Console
+
+    from mtc.data.tools import format_scene_ids, print_bad_scenes
+
+    assert format_scene_ids(["000007", "000001", "000002", "000003", "000005", "000008"]) == \
+        "000001-000003, 000005, 000007, 000008"
+    assert format_scene_ids(["b", "a"]) == "b, a"  # not numbers: as given
+    missing = [DataError("label file is missing", f"{k:06d}", f"label/{k:06d}.txt") for k in range(1, 6)]
+    other = [DataError(f"map is (3, {k}, 4)", "000009", "probs/000009.npz", kind="map of another shape")
+             for k in (1, 2)]
+    print_bad_scenes(Console(width=300), [missing[0], other[0], *missing[1:], other[1], DataError("no root")])
+    assert capsys.readouterr().out.splitlines() == [
+        "bad scene 000001: label/000001.txt: label file is missing",
+        "bad 4 more scenes like scene 000001 (label file is missing): 000002-000005",
+        "bad scene 000009: probs/000009.npz: map is (3, 1, 4)",  # 2 of a kind: each in full
+        "bad scene 000009: probs/000009.npz: map is (3, 2, 4)",
+        "bad no root",
+    ]
 
 
 def _replace_points(path, change):

@@ -6,12 +6,18 @@ from pathlib import Path
 
 
 class DataError(ValueError):
-    """A scene that cannot be used as it is. ``str()`` reads ``scene 000123: path/to/file: what is wrong``."""
+    """A scene that cannot be used as it is. ``str()`` reads ``scene 000123: path/to/file: what is wrong``.
 
-    def __init__(self, message: str, scene_id: str | None = None, path: str | Path | None = None):
+    ``kind``: what is wrong without this scene's particulars (hashes, sizes), so that a report can
+    say once what many scenes share (``mtc-data check`` over a cache of another dataset); default
+    the message."""
+
+    def __init__(self, message: str, scene_id: str | None = None, path: str | Path | None = None,
+                 kind: str | None = None):
         self.scene_id = scene_id
         self.path = Path(path) if path is not None else None
         self.reason = message
+        self.kind = kind or message
         parts = []
         if scene_id is not None:
             parts.append(f"scene {scene_id}")
@@ -23,4 +29,4 @@ class DataError(ValueError):
     def __reduce__(self):
         # Pickled by the process pools of mtc-data (cache, convert, check): the default would rebuild
         # the error from its formatted message alone, losing scene_id and path.
-        return (type(self), (self.reason, self.scene_id, self.path))
+        return (type(self), (self.reason, self.scene_id, self.path, self.kind))

@@ -282,13 +282,14 @@ class PainterCache:
             raise DataError(f"map is {probs.dtype}, meta.json says {dtype}", scene_id, path)
         if stored_hw.shape != (2,) or tuple(int(v) for v in stored_hw) != tuple(image_hw):
             raise DataError(f"map was written for a {tuple(stored_hw.tolist())} (H, W) image but the scene's "
-                            f"image is {tuple(image_hw)}", scene_id, path)
+                            f"image is {tuple(image_hw)}", scene_id, path,
+                            kind="map was written for an image of another size")
         if image_sha1 and stored_sha1 and stored_sha1 != image_sha1:
+            advice = ("the cache belongs to another version of the dataset; `mtc-paint <Painter checkpoint> "
+                      "paint.out=<this cache>` repaints such scenes, or name the cache painted from these images")
             raise DataError(f"map was predicted from another image (SHA-1 {stored_sha1[:12]}..., the scene's image "
-                            f"is {image_sha1[:12]}...): the cache belongs to another version of the dataset; "
-                            "`mtc-paint <Painter checkpoint> paint.out=<this cache>` repaints such scenes, or "
-                            "name the cache painted from these images",
-                            scene_id, path)
+                            f"is {image_sha1[:12]}...): {advice}", scene_id, path,
+                            kind="map was predicted from another image")
         if probs.shape[1:] != stored_shape(image_hw, self.meta["downsample"]):
             raise DataError(f"map is {probs.shape[1:]} but a {tuple(image_hw)} image at downsample "
                             f"{self.meta['downsample']} gives {stored_shape(image_hw, self.meta['downsample'])}",

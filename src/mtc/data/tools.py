@@ -37,6 +37,42 @@ def _map(function, items: list, workers: int):
         return list(pool.map(function, items, chunksize=max(1, len(items) // (workers * 8))))
 
 
+# -- reporting bad scenes -----------------------------------------------------------------------
+# A kind of error shared by more scenes than this (a wrong folder, a cache of another dataset) is printed
+# once, with the other scenes' ids as ranges: still every bad scene named, in a few lines, not 10k.
+GROUP_BAD_SCENES_OVER = 3
+
+
+def print_bad_scenes(console: Console, errors: list[DataError]) -> None:
+    """One line per bad scene; a :attr:`DataError.kind` shared by many scenes once, in full for its
+    first scene, then the ids of the others."""
+    by_kind: dict[str | int, list[DataError]] = {}
+    for number, error in enumerate(errors):  # an error of no scene is a group of its own
+        by_kind.setdefault(error.kind if error.scene_id is not None else number, []).append(error)
+    for group in by_kind.values():
+        shown = group if len(group) <= GROUP_BAD_SCENES_OVER else group[:1]
+        for error in shown:
+            console.print(f"[red]bad[/red] {error}", highlight=False)
+        if len(shown) < len(group):
+            others = format_scene_ids([str(error.scene_id) for error in group[1:]])
+            console.print(f"[red]bad[/red] {len(group) - 1} more scenes like scene {group[0].scene_id} "
+                          f"({group[0].kind}): {others}", highlight=False)
+
+
+def format_scene_ids(scene_ids: list[str]) -> str:
+    """``000001-000250, 000300, 000302`` -- runs of 3 or more consecutive numeric ids as ranges."""
+    if not all(scene_id.isdigit() for scene_id in scene_ids):
+        return ", ".join(scene_ids)
+    ordered = sorted(scene_ids, key=int)
+    parts, start = [], 0
+    for end in range(1, len(ordered) + 1):
+        if end == len(ordered) or int(ordered[end]) != int(ordered[end - 1]) + 1:
+            run = ordered[start:end]
+            parts.append(f"{run[0]}-{run[-1]}" if len(run) >= 3 else ", ".join(run))
+            start = end
+    return ", ".join(parts)
+
+
 # -- cache ----------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _CacheJob:
@@ -45,7 +81,7 @@ class _CacheJob:
     label_version: str
     force: bool
 
-    def __call__(self, scene_id: str) -> tuple[str, str | None, bool, bool]:
+    def __call__(self, scene_id: str) -> tuple[str, DataError | None, bool, bool]:
         """(scene, error or None, whether anything was written, whether a point record was re-stamped)."""
         # --force recomputes from the source files, so the reader must not read the cache back.
         reader = SUNRGBDReader(self.root, self.label_version, self.cache_dir, use_cache=not self.force)
@@ -66,7 +102,7 @@ class _CacheJob:
                 reader.cache.save_maps(scene_id, self.label_version, key, scene.seg_gt, scene.depth_image)
                 wrote = True
         except DataError as error:
-            return scene_id, str(error), wrote, restamped
+            return scene_id, error, wrote, restamped
         return scene_id, None, wrote, restamped
 
 
@@ -88,8 +124,7 @@ def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     restamped_text = f", {restamped} re-stamped (depth .mat copied, bytes unchanged)" if restamped else ""
     console.print(f"scene cache {reader.cache.root} (labels {label_version}): {written} written{restamped_text}, "
                   f"{len(ids) - written - restamped - len(failures)} already cached, {len(failures)} failed")
-    for error in failures:
-        console.print(f"[red]bad[/red] {error}", highlight=False)
+    print_bad_scenes(console, failures)
     return 1 if failures else 0
 
 
@@ -97,7 +132,7 @@ def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
 @dataclass
 class SceneReport:
     scene_id: str
-    error: str | None = None
+    error: DataError | None = None
     num_points: int = 0
     image_hw: tuple[int, int] = (0, 0)
     class_counts: Counter = field(default_factory=Counter)
@@ -128,7 +163,7 @@ class _CheckJob:
             if self.painter is not None:  # what a painted dataset checks: a good scene has its map
                 self.painter.read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
         except DataError as error:
-            return SceneReport(scene_id, error=str(error))
+            return SceneReport(scene_id, error=error)
         labelled = mask != SEG_IGNORE
         return SceneReport(
             scene_id,
@@ -194,8 +229,7 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
                       f"{np.mean([r.labelled_fraction for r in good]):.1%} / "
                       f"{np.mean([r.object_fraction for r in good]):.1%} (mean over scenes)")
     console.print(table)
-    for report in bad:
-        console.print(f"[red]bad[/red] {report.error}", highlight=False)
+    print_bad_scenes(console, [report.error for report in bad])
     return 1 if bad else 0
 
 
