@@ -395,14 +395,14 @@ def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades
     assert len(model.detections(outputs)) == len(batch[keys.SCENE_ID])
 
 
-def test_mixed_precision_trains_every_stage_under_autocast(tmp_path):
-    """trainer.precision=bf16-mixed, the setting a GPU user reaches for, through CPU autocast: every
-    stage's networks compute in bfloat16, the losses stay finite and the weights float32."""
+def _train_under_autocast(tmp_path, overrides: list[str], dtype: torch.dtype):
+    """Train 3d2d3d briefly with ``overrides``; check that every stage's networks computed in
+    ``dtype``, that the losses stayed finite and the weights float32; the trainer."""
     from torch import nn
 
     from mtc.engine.build import build_datamodule, build_model, build_trainer
 
-    cfg = compose_train(tmp_path, TINY_2D + ["cascade=3d2d3d", "trainer.precision=bf16-mixed"])
+    cfg = compose_train(tmp_path, TINY_2D + ["cascade=3d2d3d", *overrides])
     datamodule, model, trainer = build_datamodule(cfg), build_model(cfg), build_trainer(cfg)
     computed_in: dict[str, set] = {name: set() for name in model.stages}
     for name, stage in model.stages.items():
@@ -413,6 +413,26 @@ def test_mixed_precision_trains_every_stage_under_autocast(tmp_path):
     training_step = model.training_step
     model.training_step = lambda *args: losses.append(training_step(*args)) or losses[-1]
     trainer.fit(model, datamodule=datamodule)
-    assert computed_in == {"proposer": {torch.bfloat16}, "seg3dto2d": {torch.bfloat16}, "refiner": {torch.bfloat16}}
+    assert computed_in == {"proposer": {dtype}, "seg3dto2d": {dtype}, "refiner": {dtype}}
     assert len(losses) == 2 and all(bool(torch.isfinite(loss)) for loss in losses), losses  # 4 rooms, batch 2
     assert all(p.dtype == torch.float32 and bool(torch.isfinite(p).all()) for p in model.parameters())
+    return trainer
+
+
+def test_mixed_precision_trains_every_stage_under_autocast(tmp_path):
+    """trainer.precision=bf16-mixed, the setting a GPU user reaches for, through CPU autocast: every
+    stage's networks compute in bfloat16, the losses stay finite and the weights float32. (Lightning
+    turns 16-mixed into bf16-mixed on a CPU; the CUDA test below runs it.)"""
+    _train_under_autocast(tmp_path, ["trainer.precision=bf16-mixed"], torch.bfloat16)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="16-mixed on a GPU needs a CUDA device")
+@pytest.mark.parametrize("precision, dtype", [("16-mixed", torch.float16), ("bf16-mixed", torch.bfloat16)])
+def test_mixed_precision_trains_every_stage_on_cuda(tmp_path, precision, dtype):
+    """The GPU settings themselves, with fps_backend=cuda_graph: 16-mixed with its gradient scaler
+    (and the norm-10 clipping it must unscale first), and bf16-mixed. Run by scripts/device/checks.sh."""
+    overrides = ["trainer=gpu", f"trainer.precision={precision}", "++trainer.gradient_clip_val=10",
+                 "++trainer.gradient_clip_algorithm=norm", "proposer.network.backbone.fps_backend=cuda_graph"]
+    trainer = _train_under_autocast(tmp_path, overrides, dtype)
+    assert trainer.gradient_clip_val == 10
+    assert (getattr(trainer.precision_plugin, "scaler", None) is not None) == (precision == "16-mixed")

@@ -5,7 +5,8 @@
 # Each step runs under `timeout` within what is left of the budget and appends a line to
 # $OUT/summary.md; its output goes to a log in $OUT (seven files in all: a call brings back at most 8).
 # Steps, most wanted first:
-#   1. environment: GPU, torch, the carried wheels, `import mtc`
+#   1. environment: GPU, torch, the carried wheels, `import mtc`; then cuda_tests, the tests that
+#      need CUDA (CUDA-graph sampling, 16-mixed and bf16-mixed training), into environment.log
 #   2. bench_cascade --preset paper: training / inference scenes/s of every cascade and the
 #      per-stage split at the paper's settings (targets: 2d3d2d3d inference >= 10, training >= 16)
 #   3. bench_ops --paper-layers: the torch path of furthest-point sampling and ball query at the paper
@@ -79,6 +80,9 @@ run_dir=$scratch/run
 step environment environment 60 bash -c 'nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv 2>&1 || true;
     python3 -c "import torch, pytorch_lightning, hydra, omegaconf, numba, cv2, mtc; print(\"torch\", torch.__version__,
     \"cuda\", torch.cuda.is_available(), \"lightning\", pytorch_lightning.__version__, \"hydra\", hydra.__version__)"'
+# The CUDA-only tests (skipped on CPUs): the graph sampling's indices, and 16-mixed / bf16-mixed training.
+step cuda_tests environment 90 python3 -m pytest -q -ra -p no:cacheprovider -o addopts="" tests/test_ops.py \
+    tests/test_train_eval.py -k "cuda_graph_replays or trains_every_stage_on_cuda"
 step bench_cascade bench_cascade 300 python3 scripts/bench_cascade.py --device "$device" "${cascade_args[@]}" --markdown \
     --json "$out/bench_cascade.json"
 step bench_ops bench_cascade 60 python3 scripts/bench_ops.py --paper-layers --device "$device" --repeats 3
