@@ -207,12 +207,10 @@ class PointCache:
         checked_ns = time.time_ns()
         try:
             stat = os.stat(source)
-        except OSError as error:  # the same words as read_source's
-            from .errors import DataError
+        except OSError as error:
+            from .errors import depth_file_error
 
-            reason = "depth file is missing" if isinstance(error, FileNotFoundError) else \
-                f"cannot read depth .mat ({error.strerror or error})"
-            raise DataError(reason, scene_id, source) from error
+            raise depth_file_error(error, scene_id, source) from error
         points, sha1 = read_source(source)
         # Record gone first: a run stopped between the two writes leaves an UNRECORDED cloud, which
         # is not used, never a new cloud under an old record or the reverse.

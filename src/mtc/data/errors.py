@@ -30,3 +30,11 @@ class DataError(ValueError):
         # Pickled by the process pools of mtc-data (cache, convert, check): the default would rebuild
         # the error from its formatted message alone, losing scene_id and path.
         return (type(self), (self.reason, self.scene_id, self.path, self.kind))
+
+
+def depth_file_error(error: OSError, scene_id: str, path: Path) -> DataError:
+    """A depth .mat that cannot be opened or stat-ed, in the same words wherever that happens (the
+    reader's read, the point cache's stat before it)."""
+    if isinstance(error, FileNotFoundError):
+        return DataError("depth file is missing", scene_id, path)
+    return DataError(f"cannot read depth .mat ({error.strerror or error})", scene_id, path)

@@ -36,7 +36,7 @@ import numpy as np
 from ..geometry import Calibration, CalibrationError
 from .cache import PointCache, bytes_sha1, maps_source_key
 from .classes import CLASS_TO_INDEX
-from .errors import DataError
+from .errors import DataError, depth_file_error
 from .seg_gt import rasterize_depth, seg_gt_from_boxes
 
 LABEL_FIELDS = 13
@@ -144,10 +144,8 @@ def read_mat_points(path: Path, scene_id: str) -> tuple[np.ndarray, str]:
 
     try:
         data = path.read_bytes()
-    except FileNotFoundError as error:
-        raise DataError("depth file is missing", scene_id, path) from error
     except OSError as error:
-        raise DataError(f"cannot read depth .mat ({error.strerror or error})", scene_id, path) from error
+        raise depth_file_error(error, scene_id, path) from error
     try:
         content = scipy.io.loadmat(io.BytesIO(data), variable_names=["instance"])
     except NotImplementedError as error:  # MATLAB v7.3 (HDF5) files
