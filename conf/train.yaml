@@ -57,6 +57,7 @@ eval:
 # predicted boxes with their wireframes (evaluation/figures/).
 viz:
   num_scenes: 4
+  ply: true              # the PLY beside each PNG (open3d); false: the PNGs only
   # Detections drawn: score >= this. null: each 3D stage's own threshold, its best-F1 operating point
   # on the validation split (figures/operating_points.json): the Refiner's scores (x its IoU
   # estimate) run lower than the Proposer's, and one fixed number would draw one of them empty.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -225,6 +227,9 @@ def test_write_cascade_figures_draws_every_stage_of_the_cascade(tiny_cascade):
     with pytest.raises(ValueError, match="score_threshold"):
         write_cascade_figures(model, datamodule, tmp_path / "x", 1, "cpu", score_threshold=1.5)
     assert not (tmp_path / "figures" / "operating_points.json").exists()  # a fixed threshold needs none
+    png_only = write_cascade_figures(model, datamodule, tmp_path / "png_only", num_scenes=1, device="cpu",
+                                     score_threshold=0.0, painter=painter, ply=False)
+    assert [p.suffix for p in png_only] == [".png"] and not list((tmp_path / "png_only").glob("*.ply"))
 
 
 def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
@@ -258,7 +263,7 @@ def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
                                                                                      "iou_threshold": 0.25}
 
 
-def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys):
+def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys, monkeypatch):
     from mtc.cli.eval import main
 
     tmp_path, _, _, _, _, checkpoint = tiny_cascade
@@ -274,8 +279,20 @@ def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, caps
     assert (tmp_path / "eval_best_f1" / "figures" / "operating_points.json").is_file()
     assert main(common + ["viz.score_threshold=high"]) == 2
     assert "viz.score_threshold must be a number in [0, 1]" in capsys.readouterr().err
-    with pytest.raises(SystemExit, match="viz.num_scenes, viz.score_threshold"):
+    with pytest.raises(SystemExit, match="viz.num_scenes, viz.ply, viz.score_threshold"):
         main(common + ["viz.scenes=2"])
+    # viz.ply=false: the PNGs only; where open3d does not import, viz.ply=true is refused before the evaluation.
+    assert main(common + ["viz.num_scenes=1", "viz.ply=false", f"eval.output_dir={out}_png"]) == 0
+    assert [p.suffix for p in (tmp_path / "eval_png" / "figures").glob("*_cascade.*")] == [".png"]
+    assert not list((tmp_path / "eval_png" / "figures").glob("*.ply"))
+    assert main(common + ["viz.ply=maybe"]) == 2
+    assert "viz.ply must be true or false, got 'maybe'" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "open3d", None)  # what `import open3d` meets without it: ModuleNotFoundError
+    assert main(common + ["viz.num_scenes=1", f"eval.output_dir={out}_no_open3d"]) == 2
+    err = capsys.readouterr().err
+    assert "open3d, which does not import here (ModuleNotFoundError" in err and "viz.ply=false" in err
+    assert not (tmp_path / "eval_no_open3d").exists()  # refused before anything was written
+    assert main(common + ["viz.num_scenes=1", "viz.ply=false", f"eval.output_dir={out}_no_open3d"]) == 0
 
 
 def test_cascade_painter_loads_the_painter_of_a_painted_cascade(tiny_cascade, caplog):

@@ -87,9 +87,12 @@ step bench_cascade bench_cascade 300 python3 scripts/bench_cascade.py --device "
     --json "$out/bench_cascade.json"
 step bench_ops bench_cascade 60 python3 scripts/bench_ops.py --paper-layers --device "$device" --repeats 3
 step bench_loader bench_loader 150 python3 scripts/bench_loader.py --device "$device" "${loader_args[@]}"
+# viz.ply=false: the GPU image has no open3d (400 MB of wheel, for CPython 3.11 here and 3.12 there); the
+# PNG figures still run the cascade on the GPU, and the PLY writer is CPU code that `make test` covers.
 step train_2d3d2d3d train 150 python3 -m mtc.cli.train cascade=2d3d2d3d trainer=$trainer "paths.data_dir=$scratch/data" \
     data.synthesize.train=16 data.synthesize.val=8 trainer.max_epochs=2 trainer.check_val_every_n_epoch=2 \
-    +painter_run.trainer.max_epochs=1 eval.seeds=[0,1] eval.pictures=1 viz.num_scenes=1 "hydra.run.dir=$run_dir"
+    +painter_run.trainer.max_epochs=1 eval.seeds=[0,1] eval.pictures=1 viz.num_scenes=1 viz.ply=false \
+    "hydra.run.dir=$run_dir"
 step eval_2d3d2d3d train 60 python3 -m mtc.cli.eval "$run_dir/checkpoints/last.ckpt" eval.seeds=[0,1] eval.pictures=0 \
     viz.num_scenes=0 "eval.output_dir=$scratch/eval" "eval.device=$device"
 # mtc-eval must reproduce the training run's own evaluation (the same weights, seeds and scenes).

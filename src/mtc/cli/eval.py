@@ -19,6 +19,7 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
     viz.num_scenes=N           validation scenes drawn (default: the run's, 4; 0: none), each as <scene>_cascade.png
                                (every stage's prediction in cascade order | GT 2D | GT 3D) and
                                <scene>.ply (points coloured by the final boxes, edges sampled as points)
+    viz.ply=true|false         write the PLYs (open3d; default: the run's, true); false: the PNGs only
     viz.score_threshold=S      detections drawn: score >= S; null: each 3D stage's best-F1 score on the
                                validation split (figures/operating_points.json). Default: the run's
                                (null unless its configuration says)
@@ -32,7 +33,7 @@ from pathlib import Path
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures"}
-VIZ_KEYS = {"num_scenes", "score_threshold"}
+VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
@@ -75,6 +76,16 @@ def _number(settings: dict, key: str, kind: type, default, low: float, high: flo
     return value
 
 
+def _flag(settings: dict, key: str, default: bool) -> bool:
+    """``settings[key]`` as true / false; ValueError naming the key otherwise."""
+    text = settings.get(key)
+    if text is None:
+        return bool(default)
+    if text.lower() not in ("true", "false"):
+        raise ValueError(f"{key} must be true or false, got {text!r}")
+    return text.lower() == "true"
+
+
 def _seeds(text: str) -> list[int]:
     """``eval.seeds``: one non-negative integer or a non-empty list of them, e.g. ``[0,1,2]``."""
     from omegaconf import ListConfig, OmegaConf
@@ -104,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import evaluate_model, write_pictures
-    from ..engine.figures import cascade_painter, write_cascade_figures
+    from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
     from ..engine.report import report_model_evaluation
     quiet_library_notices()
@@ -139,8 +150,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         num_figures = _number(settings, "viz.num_scenes", int, stored_viz.get("num_scenes", 4), 0)
         score_threshold = _score_threshold(settings, stored_viz.get("score_threshold"))
+        ply = _flag(settings, "viz.ply", stored_viz.get("ply", True))
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
+        return 2
+    problem = figure_writer_problem(num_figures, ply)
+    if problem:  # before the evaluation: the figures come last
+        print(f"mtc-eval: error: {problem}", file=sys.stderr)
         return 2
     # By default the seeds the run was evaluated with after training, so that its table is reproduced.
     seeds = requested_seeds or list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
@@ -157,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         # The figures draw validation scenes: another split's operating points are not theirs.
         write_cascade_figures(model, datamodule, output_dir / "figures", num_figures, device=device,
                               score_threshold=score_threshold, painter=cascade_painter(cfg),
-                              operating_points=result.operating_points if split == "val" else None)
+                              operating_points=result.operating_points if split == "val" else None, ply=ply)
     print(f"report written to {output_dir}")
     return 0
 

@@ -41,13 +41,14 @@ from ..models.segmenter import SegmentationStage
 from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, SegmentationPrediction,
                                   confident_detections, scene_figure, threshold_of)
 from ..viz.draw import save_png
-from ..viz.ply import DEFAULT_EDGE_STEP, write_scene_ply
+from ..viz.ply import DEFAULT_EDGE_STEP, ply_writer_missing, write_scene_ply
 from ..viz.segmentation import argmax_labels
 from .evaluate import best_f1_per_stage, stage_detections, validation_outputs
 
 log = logging.getLogger(__name__)
 
-__all__ = ["cascade_painter", "stage_operating_points", "stage_predictions", "write_cascade_figures"]
+__all__ = ["cascade_painter", "figure_writer_problem", "stage_operating_points", "stage_predictions",
+           "write_cascade_figures"]
 
 
 def cascade_painter(cfg: DictConfig | dict):
@@ -140,13 +141,24 @@ def _resolved_thresholds(model, datamodule, folder: Path, device: torch.device, 
 
 
 @torch.no_grad()
+def figure_writer_problem(num_scenes: int, ply: bool) -> str | None:
+    """Why :func:`write_cascade_figures` would fail here with these settings, or None: asked by
+    mtc-train and mtc-eval before their work, since the figures come last."""
+    problem = ply_writer_missing() if num_scenes and ply else None
+    if problem is None:
+        return None
+    return (f"viz.ply=true writes each figure's PLY with open3d, which does not import here ({problem}); "
+            "install it (`make install`) or set viz.ply=false (the PNGs only)")
+
+
 def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: torch.device | str, seed: int = 0,
                           score_threshold: float | None = None, painter=None,
                           edge_step: float = DEFAULT_EDGE_STEP,
-                          operating_points: Mapping[str, OperatingPoint | None] | None = None) -> list[Path]:
-    """Write ``<folder>/<scene>_cascade.png`` and ``<folder>/<scene>.ply`` (atomically) for the first
-    ``num_scenes`` validation scenes, point sampling seeded by ``seed``; returns the paths, PNG then PLY
-    per scene. Boxes below the threshold are neither drawn nor coloured into the points: ``score_threshold``
+                          operating_points: Mapping[str, OperatingPoint | None] | None = None,
+                          ply: bool = True) -> list[Path]:
+    """Write ``<folder>/<scene>_cascade.png`` and (``ply``) ``<folder>/<scene>.ply`` (atomically) for the
+    first ``num_scenes`` validation scenes, point sampling seeded by ``seed``; returns the paths, PNG then
+    PLY per scene. Boxes below the threshold are neither drawn nor coloured into the points: ``score_threshold``
     for every 3D stage, or with None each stage's best-F1 score on the validation split
     (``<folder>/operating_points.json``): ``operating_points`` (those of an evaluation of the split,
     :attr:`EvaluatedResult.operating_points`), or without them from one more pass over it."""
@@ -171,7 +183,8 @@ def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: to
             boxes, labels, scores = (confident_detections(final, threshold_of(final, thresholds)) if final is not None
                                      else (np.zeros((0, 7)), np.zeros(0, dtype=np.int64), None))
             points = outputs[keys.POINTS][index, :, :3].cpu().numpy()
-            written.append(write_scene_ply(folder / f"{stem}.ply", points, boxes, labels, scores, edge_step))
+            if ply:
+                written.append(write_scene_ply(folder / f"{stem}.ply", points, boxes, labels, scores, edge_step))
             done += 1
         if done >= num_scenes:
             break

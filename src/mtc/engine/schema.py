@@ -150,6 +150,7 @@ class EvalSchema:
 @dataclasses.dataclass
 class VizSchema:
     num_scenes: int = 4
+    ply: bool = True  # also the PLY of each figure (open3d)
     # Boxes drawn: score >= this; null: each 3D stage's best-F1 score on the validation split.
     score_threshold: Optional[float] = None
 

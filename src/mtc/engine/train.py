@@ -26,7 +26,7 @@ from ..io import atomic_write_text
 from .build import ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
 from .evaluate import TRAIN_SPLIT_EVALUATION, evaluate_model, headline, write_pictures
-from .figures import cascade_painter, write_cascade_figures
+from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
@@ -58,6 +58,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
     variants = check_variants(cfg)
     check_resume_checkpoint(cfg)
+    check_figure_writer(cfg)
     if needs_painting(cfg):
         cfg = prepare_painted_data(cfg, train_painter)
     print_config(cfg)
@@ -103,6 +104,14 @@ def check_resume_checkpoint(cfg: DictConfig) -> None:
                           "hydra.run.dir=<run folder> resumes a run)")
 
 
+def check_figure_writer(cfg: DictConfig) -> None:
+    """Before anything is trained: the figures' PLY needs open3d, which not every machine has."""
+    viz = cfg.get("viz") or {}
+    problem = cfg.get("evaluate", True) and figure_writer_problem(viz.get("num_scenes", 0), viz.get("ply", True))
+    if problem:
+        raise ConfigError(problem)
+
+
 def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:
     """The paper's evaluation of the fitted model, its pictures (also sent to the loggers that take
     images) and the variants; the headline figures (empty when not evaluated or not global rank 0)."""
@@ -119,7 +128,7 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
                               device=device)
     drawn = write_cascade_figures(model, datamodule, output_dir / "evaluation" / "figures", cfg.viz.num_scenes,
                                   device=device, score_threshold=cfg.viz.score_threshold, painter=cascade_painter(cfg),
-                                  operating_points=result.operating_points)
+                                  operating_points=result.operating_points, ply=cfg.viz.get("ply", True))
     log_pictures(trainer.loggers, pictures, "pictures", step=trainer.global_step)
     log_pictures(trainer.loggers, [path for path in drawn if path.suffix == ".png"], "figures",
                  step=trainer.global_step)

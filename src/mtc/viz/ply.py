@@ -25,7 +25,8 @@ from ..geometry import BOX_EDGES, box_corners, points_in_boxes
 from ..io import atomic_write_bytes
 from .draw import class_colour
 
-__all__ = ["OUTSIDE_GREY", "DEFAULT_EDGE_STEP", "point_colours", "box_wireframe_points", "write_scene_ply"]
+__all__ = ["OUTSIDE_GREY", "DEFAULT_EDGE_STEP", "point_colours", "box_wireframe_points", "ply_writer_missing",
+           "write_scene_ply"]
 
 OUTSIDE_GREY = (128, 128, 128)
 DEFAULT_EDGE_STEP = 0.01  # metres between the points that draw a box edge
@@ -74,6 +75,17 @@ def box_wireframe_points(boxes: np.ndarray, edge_step: float = DEFAULT_EDGE_STEP
     if not xyz:
         return np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
     return np.concatenate(xyz), np.concatenate(owner)
+
+
+def ply_writer_missing() -> str | None:
+    """Why :func:`write_scene_ply` cannot run here (open3d does not import), or None. Asked before a
+    training, so that a machine without open3d (its wheels lag new Pythons; it needs libusb-1.0)
+    learns it in seconds, not at the figures after the fit."""
+    try:
+        import open3d  # noqa: F401
+    except (ImportError, OSError) as error:  # OSError: a shared library it links is missing
+        return f"{type(error).__name__}: {error}"
+    return None
 
 
 def write_scene_ply(path: str | Path, points: np.ndarray, boxes: np.ndarray, labels: np.ndarray,
