@@ -227,9 +227,13 @@ def test_write_cascade_figures_draws_every_stage_of_the_cascade(tiny_cascade):
     with pytest.raises(ValueError, match="score_threshold"):
         write_cascade_figures(model, datamodule, tmp_path / "x", 1, "cpu", score_threshold=1.5)
     assert not (tmp_path / "figures" / "operating_points.json").exists()  # a fixed threshold needs none
+    grad_enabled = []  # the figures' forward passes record no autograd graph
+    hook = model.register_forward_pre_hook(lambda *_: grad_enabled.append(torch.is_grad_enabled()))
     png_only = write_cascade_figures(model, datamodule, tmp_path / "png_only", num_scenes=1, device="cpu",
                                      score_threshold=0.0, painter=painter, ply=False)
+    hook.remove()
     assert [p.suffix for p in png_only] == [".png"] and not list((tmp_path / "png_only").glob("*.ply"))
+    assert grad_enabled and not any(grad_enabled)
 
 
 def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):

@@ -140,7 +140,6 @@ def _resolved_thresholds(model, datamodule, folder: Path, device: torch.device, 
     return {name: (point.score if point else DEFAULT_SCORE_THRESHOLD) for name, point in points.items()}
 
 
-@torch.no_grad()
 def figure_writer_problem(num_scenes: int, ply: bool) -> str | None:
     """Why :func:`write_cascade_figures` would fail here with these settings, or None: asked by
     mtc-train and mtc-eval before their work, since the figures come last."""
@@ -151,6 +150,7 @@ def figure_writer_problem(num_scenes: int, ply: bool) -> str | None:
             "install it (`make install`) or set viz.ply=false (the PNGs only)")
 
 
+@torch.no_grad()
 def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: torch.device | str, seed: int = 0,
                           score_threshold: float | None = None, painter=None,
                           edge_step: float = DEFAULT_EDGE_STEP,
