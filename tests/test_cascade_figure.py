@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
 import torch
@@ -267,7 +265,7 @@ def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
                                                                                      "iou_threshold": 0.25}
 
 
-def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys, monkeypatch):
+def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys, request):
     from mtc.cli.eval import main
 
     tmp_path, _, _, _, _, checkpoint = tiny_cascade
@@ -291,10 +289,11 @@ def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, caps
     assert not list((tmp_path / "eval_png" / "figures").glob("*.ply"))
     assert main(common + ["viz.ply=maybe"]) == 2
     assert "viz.ply must be true or false, got 'maybe'" in capsys.readouterr().err
-    monkeypatch.setitem(sys.modules, "open3d", None)  # what `import open3d` meets without it: ModuleNotFoundError
+    request.getfixturevalue("without_open3d")
     assert main(common + ["viz.num_scenes=1", f"eval.output_dir={out}_no_open3d"]) == 2
     err = capsys.readouterr().err
-    assert "open3d, which does not import here (ModuleNotFoundError" in err and "viz.ply=false" in err
+    assert "open3d, which does not import here (ImportError: open3d is not installed here)" in err
+    assert "viz.ply=false" in err
     assert not (tmp_path / "eval_no_open3d").exists()  # refused before anything was written
     assert main(common + ["viz.num_scenes=1", "viz.ply=false", f"eval.output_dir={out}_no_open3d"]) == 0
 

@@ -16,6 +16,9 @@ scene's points, unchanged in order (float64 xyz as open3d writes them).
 
 from __future__ import annotations
 
+import functools
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -77,15 +80,22 @@ def box_wireframe_points(boxes: np.ndarray, edge_step: float = DEFAULT_EDGE_STEP
     return np.concatenate(xyz), np.concatenate(owner)
 
 
+@functools.lru_cache(maxsize=1)
 def ply_writer_missing() -> str | None:
     """Why :func:`write_scene_ply` cannot run here (open3d does not import), or None. Asked before a
     training, so that a machine without open3d (its wheels lag new Pythons; it needs libusb-1.0)
-    learns it in seconds, not at the figures after the fit."""
+    learns it in seconds, not at the figures after the fit. The import is tried in a child process,
+    once per process: open3d's native libraries (and ~1 s of import) stay out of a training that
+    forks its data loaders next."""
     try:
-        import open3d  # noqa: F401
-    except (ImportError, OSError) as error:  # OSError: a shared library it links is missing
+        result = subprocess.run([sys.executable, "-c", "import open3d"], capture_output=True, text=True,
+                                timeout=300)
+    except (OSError, subprocess.SubprocessError) as error:
         return f"{type(error).__name__}: {error}"
-    return None
+    if result.returncode == 0:
+        return None
+    lines = result.stderr.strip().splitlines()
+    return lines[-1] if lines else f"`import open3d` exited with status {result.returncode}"
 
 
 def write_scene_ply(path: str | Path, points: np.ndarray, boxes: np.ndarray, labels: np.ndarray,
