@@ -50,7 +50,7 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
         elif key in ("checkpoint", "ckpt_path"):
             checkpoint = Path(argument.split("=", 1)[1])
         elif key.startswith("eval.") and key[5:] in EVAL_KEYS:
-            settings[key[5:]] = argument.split("=", 1)[1]
+            settings[key] = argument.split("=", 1)[1]
         elif key.startswith("viz."):
             if key[4:] not in VIZ_KEYS:
                 raise SystemExit(f"mtc-eval: error: unknown key {key!r}: the viz keys are "
@@ -87,15 +87,17 @@ def _flag(settings: dict, key: str, default: bool) -> bool:
 
 
 def _seeds(text: str) -> list[int]:
-    """``eval.seeds``: one non-negative integer or a non-empty list of them, e.g. ``[0,1,2]``."""
-    from omegaconf import ListConfig, OmegaConf
+    """``eval.seeds``: one non-negative integer or a non-empty list of distinct ones, e.g. ``[0,1,2]``."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
 
-    value = OmegaConf.from_dotlist([f"seeds={text}"]).seeds
-    seeds = list(value) if isinstance(value, ListConfig) else [value]
-    if not seeds or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in seeds):
-        raise ValueError(f"eval.seeds must be a non-negative integer or a list of them, e.g. eval.seeds=[0,1,2], "
-                         f"got {text!r}")
-    return seeds
+    from ..engine.evaluate import check_seeds
+
+    try:
+        value = OmegaConf.from_dotlist([f"seeds={text}"]).seeds
+    except OmegaConfBaseException:  # not even a value ("[0,"): refused by the check as the text it is
+        value = text
+    return check_seeds(OmegaConf.to_container(value) if OmegaConf.is_config(value) else value)
 
 
 def _score_threshold(settings: dict, stored: float | None) -> float | None:
@@ -122,18 +124,18 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     try:
-        num_pictures = int(settings.get("pictures", 4))
-    except ValueError:
-        print(f"mtc-eval: error: eval.pictures must be an integer, got {settings['pictures']!r}", file=sys.stderr)
+        num_pictures = _number(settings, "eval.pictures", int, 4, 0)
+    except ValueError as error:
+        print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
-    split = settings.get("split", "val")
+    split = settings.get("eval.split", "val")
     if split not in EVALUATION_SPLITS:   # before the model is loaded: a typo must not cost a minute
         print(f"mtc-eval: error: eval.split must be one of {', '.join(EVALUATION_SPLITS)}, got {split!r}",
               file=sys.stderr)
         return 2
     try:  # before the model is loaded, as the split
-        requested_seeds = _seeds(settings["seeds"]) if "seeds" in settings else None
-        device = torch.device(settings.get("device") or ("cuda" if torch.cuda.is_available() else "cpu"))
+        requested_seeds = _seeds(settings["eval.seeds"]) if "eval.seeds" in settings else None
+        device = torch.device(settings.get("eval.device") or ("cuda" if torch.cuda.is_available() else "cpu"))
     except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
@@ -161,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     # By default the seeds the run was evaluated with after training, so that its table is reproduced.
     seeds = requested_seeds or list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
     default_dir = checkpoint.resolve().parent.parent / f"eval_{datetime.now():%Y-%m-%d_%H-%M-%S}"
-    output_dir = Path(settings.get("output_dir") or default_dir)
+    output_dir = Path(settings.get("eval.output_dir") or default_dir)
     datamodule = build_datamodule(cfg)
     datamodule.prepare_data()
     result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..evaluation import RepeatedResult, evaluate_detections
-from ..evaluation.detection import PRCurve
+from ..evaluation.detection import EvaluationInputError, PRCurve, check_iou_thresholds
 from ..evaluation.operating_point import OPERATING_POINT_IOU, OperatingPoint, best_f1_operating_point
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
@@ -26,6 +26,51 @@ from ..models.segmenter import SegmentationStage
 
 # Where a run keeps its evaluation of the training split (``evaluation/<this>/``, ``eval.train_split``).
 TRAIN_SPLIT_EVALUATION = "train_split"
+
+
+def check_seeds(seeds, key: str = "eval.seeds") -> list[int]:
+    """The point-sampling seeds of an evaluation: one non-negative integer or a non-empty list of
+    distinct ones (a repeated seed repeats its pass and shrinks the std); ValueError naming ``key``."""
+    values = list(seeds) if isinstance(seeds, Sequence) and not isinstance(seeds, str) else [seeds]
+    if (not values or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in values)
+            or len(set(values)) != len(values)):
+        raise ValueError(f"{key} must be a non-negative integer or a non-empty list of distinct ones, e.g. "
+                         f"{key}=[0,1,2], got {seeds!r}")
+    return values
+
+
+def check_count(value, key: str) -> int:
+    """A number of scenes to draw (``eval.pictures``, ``viz.num_scenes``): an integer >= 0."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ValueError(f"{key} must be an integer >= 0, got {value!r}")
+    return value
+
+
+def check_score_threshold(value, key: str = "viz.score_threshold") -> float | None:
+    """The figures' score threshold: a number in [0, 1], or None (each 3D stage's best-F1 score)."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= value <= 1.0:
+        raise ValueError(f"{key} must be a number in [0, 1] or null (each 3D stage's best F1), got {value!r}")
+    return float(value)
+
+
+def check_evaluation_settings(cfg) -> None:
+    """A run's ``eval.*`` and ``viz.*`` values, checked before it trains: the evaluation and the
+    figures come after the fit, which must not run for hours to stop at a seed or a count that could
+    have been refused at once (the stages' validation reads ``eval.iou_thresholds`` too). ValueError
+    naming the key."""
+    evaluation, viz = cfg.get("eval") or {}, cfg.get("viz") or {}
+    if cfg.get("evaluate", True):
+        check_seeds(evaluation.get("seeds"))
+    if evaluation.get("iou_thresholds") is not None:
+        try:
+            check_iou_thresholds(evaluation.get("iou_thresholds"))
+        except EvaluationInputError as error:
+            raise ValueError(f"eval.{error}") from error
+    check_count(evaluation.get("pictures", 0), "eval.pictures")
+    check_count(viz.get("num_scenes", 0), "viz.num_scenes")
+    check_score_threshold(viz.get("score_threshold"))
 
 
 def move_batch(batch: dict, device: torch.device) -> dict:

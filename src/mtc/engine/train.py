@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from ..io import atomic_write_text
 from .build import ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
-from .evaluate import TRAIN_SPLIT_EVALUATION, evaluate_model, headline, write_pictures
+from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
@@ -58,7 +58,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
     variants = check_variants(cfg)
     check_resume_checkpoint(cfg)
-    check_figure_writer(cfg)
+    check_evaluation(cfg)
     if needs_painting(cfg):
         cfg = prepare_painted_data(cfg, train_painter)
     print_config(cfg)
@@ -104,8 +104,13 @@ def check_resume_checkpoint(cfg: DictConfig) -> None:
                           "hydra.run.dir=<run folder> resumes a run)")
 
 
-def check_figure_writer(cfg: DictConfig) -> None:
-    """Before anything is trained: the figures' PLY needs open3d, which not every machine has."""
+def check_evaluation(cfg: DictConfig) -> None:
+    """Before anything is trained: the evaluation's and the figures' settings, and open3d where the
+    figures' PLY needs it (not every machine has it)."""
+    try:
+        check_evaluation_settings(cfg)
+    except ValueError as error:
+        raise ConfigError(str(error)) from error
     viz = cfg.get("viz") or {}
     problem = cfg.get("evaluate", True) and figure_writer_problem(viz.get("num_scenes", 0), viz.get("ply", True))
     if problem:

@@ -55,7 +55,7 @@ from ..geometry.boxes import BOX_DIM
 from ..geometry.iou import box3d_iou_aligned, box3d_iou_upper_bound
 
 __all__ = ["MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError", "PRCurve",
-           "evaluate_detections", "voc_ap", "threshold_key"]
+           "evaluate_detections", "voc_ap", "threshold_key", "check_iou_thresholds"]
 
 # 0.25, 0.30, ..., 0.95 (rounded so that 0.7 is the double nearest 0.7, not 0.25 + 9 * 0.05).
 MAP_IOU_THRESHOLDS: tuple[float, ...] = tuple(round(0.25 + 0.05 * i, 2) for i in range(15))
@@ -271,14 +271,24 @@ def _check_arguments(preds, gts, class_names, iou_thresholds) -> tuple[tuple[str
     names = tuple(class_names)
     if not names or not all(isinstance(n, str) and n for n in names) or len(set(names)) != len(names):
         raise EvaluationInputError(f"class_names must be distinct non-empty strings, got {class_names!r}")
-    thresholds = np.asarray(list(iou_thresholds), dtype=np.float64)
+    return names, check_iou_thresholds(iou_thresholds)
+
+
+def check_iou_thresholds(iou_thresholds) -> np.ndarray:
+    """``iou_thresholds`` as float64, if a non-empty list of distinct values in [0, 1); else
+    :class:`EvaluationInputError` (also what a run's ``eval.iou_thresholds`` is checked with before
+    it trains, :func:`mtc.engine.evaluate.check_evaluation_settings`)."""
+    try:
+        thresholds = np.asarray(list(iou_thresholds), dtype=np.float64)
+    except (TypeError, ValueError):
+        thresholds = np.empty((0, 0))
     if thresholds.ndim != 1 or thresholds.size == 0 or not np.isfinite(thresholds).all() \
             or (thresholds < 0).any() or (thresholds >= 1).any():
         raise EvaluationInputError(f"iou_thresholds must be a non-empty list of values in [0, 1), "
                                    f"got {iou_thresholds!r}")
     if len(set(threshold_key(t) for t in thresholds)) != thresholds.size:
         raise EvaluationInputError(f"iou_thresholds has duplicates: {iou_thresholds!r}")
-    return names, thresholds
+    return thresholds
 
 
 # ----------------------------------------------------------------------------------------------
