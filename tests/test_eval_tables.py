@@ -36,6 +36,18 @@ def test_columns_follow_the_paper(result):
     assert table.rows == ("AP@0.25", "AP@0.50", "AP@0.75", "mAP (AP.25:.95)")
 
 
+def test_other_thresholds_get_their_own_rows_and_a_map_row_that_names_them():
+    """eval.iou_thresholds=[0.5,0.6]: the table shows those, not empty AP@0.25 / AP@0.75 rows under a
+    mAP row that claims 0.25:0.95."""
+    result = evaluate_detections(*bench.synthetic_set(12, predictions=20, seed=3), iou_thresholds=(0.5, 0.6))
+    table = metrics_table(result)
+    assert table.rows == ("AP@0.50", "AP@0.60", "mAP (AP@0.50, 0.60)")
+    cells = table.formatted()
+    assert cells[1][-1] == f"{100 * result.ap_at(0.6):.1f}" and cells[2][-1] == f"{100 * result.map:.1f}"
+    assert metrics_table(evaluate_detections(*bench.synthetic_set(4, predictions=8, seed=3))).rows[-1] == \
+        "mAP (AP.25:.95)"
+
+
 def test_cells_hold_the_right_values(result):
     table = metrics_table(result)
     cells = table.formatted()

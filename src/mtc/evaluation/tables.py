@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Mapping, Sequence, Union
 
 from ..io import atomic_write_text
-from .detection import PAPER_IOU_THRESHOLDS, DetectionResult, threshold_key
+from .detection import MAP_IOU_THRESHOLDS, PAPER_IOU_THRESHOLDS, DetectionResult, threshold_key
 from .repeated import RepeatedResult
 
 __all__ = ["PAPER_CLASS_ORDER", "PAPER_CLASS_HEADERS", "Cell", "ResultTable", "metrics_table",
@@ -155,8 +155,22 @@ def _metric_keys(metric: str) -> tuple[str, str]:
     raise ValueError(f"unknown table metric {metric!r}: use 'mAP' or 'AP@0.25'-style names")
 
 
-def _metric_label(metric: str) -> str:
-    return MAP_LABEL if metric == "mAP" else _metric_keys(metric)[1]
+def _metric_label(metric: str, thresholds: Sequence[float] = MAP_IOU_THRESHOLDS) -> str:
+    """A row's name; the mAP's says which thresholds it averages (``thresholds``: those evaluated)."""
+    if metric != "mAP":
+        return _metric_keys(metric)[1]
+    if _is_paper_map(thresholds):
+        return MAP_LABEL
+    return f"mAP (AP@{', '.join(threshold_key(t) for t in thresholds)})"
+
+
+def _is_paper_map(thresholds: Sequence[float]) -> bool:
+    return [threshold_key(t) for t in thresholds] == [threshold_key(t) for t in MAP_IOU_THRESHOLDS]
+
+
+def evaluated_thresholds(means: Mapping[str, float]) -> tuple[float, ...]:
+    """The IoU thresholds a result has class means at (its ``AP@<t>`` keys), ascending."""
+    return tuple(sorted(float(key[3:]) for key in means if key.startswith("AP@") and "/" not in key))
 
 
 def _row(means, stds, metric: str, classes: Sequence[str]) -> tuple[Cell, ...]:
@@ -175,10 +189,15 @@ def default_metrics(thresholds: Sequence[float] = PAPER_IOU_THRESHOLDS) -> tuple
 def metrics_table(result: Result, metrics: Sequence[str] | None = None, title: str = "3D detection (SUN RGB-D)",
                   classes: Sequence[str] = PAPER_CLASS_ORDER, decimals: int = 1) -> ResultTable:
     """One model: rows AP@0.25, AP@0.50, AP@0.75 and mAP (by default), columns the classes in the
-    paper's order and "Overall" (the class mean)."""
-    metrics = default_metrics() if metrics is None else tuple(metrics)
+    paper's order and "Overall" (the class mean). A result evaluated at other IoU thresholds than the
+    paper's mAP grid (``eval.iou_thresholds``) gets a row per threshold it has, and its mAP row says
+    which it averages."""
     means, stds = _values(result)
-    return ResultTable(title=title, row_header="Metric", rows=tuple(_metric_label(m) for m in metrics),
+    thresholds = evaluated_thresholds(means) or MAP_IOU_THRESHOLDS
+    if metrics is None:
+        metrics = default_metrics() if _is_paper_map(thresholds) else default_metrics(thresholds)
+    metrics = tuple(metrics)
+    return ResultTable(title=title, row_header="Metric", rows=tuple(_metric_label(m, thresholds) for m in metrics),
                        columns=_columns(classes, "Overall"),
                        cells=tuple(_row(means, stds, m, classes) for m in metrics), decimals=decimals)
 
