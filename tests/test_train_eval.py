@@ -132,7 +132,8 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "mtc-eval: error:" in capsys.readouterr().err
     assert main([checkpoint, "proposer.postprocess.nms_mode=bev"]) == 2  # a value the stage refuses: its words
     error = capsys.readouterr().err
-    assert "cannot build its model with these settings: nms_mode must be 'axis_aligned' or 'rotated', got 'bev'" in error
+    assert ("cannot build its model with these settings: proposer: nms_mode must be 'axis_aligned' or 'rotated', "
+            "got 'bev'") in error
     assert "Traceback" not in error
     assert main([checkpoint, "refiner.fusion_test=dl3"]) == 2  # cascade 3d: no Refiner, the table would not move
     assert ("mtc-eval: error: refiner.fusion_test=dl3: cascade 3d has no such stage (its stages: proposer), "
@@ -256,6 +257,25 @@ def test_evaluation_settings_are_refused_before_training(tmp_path, override, mes
     with pytest.raises(ConfigError, match=message):
         fit_and_evaluate(compose_train(tmp_path, TINY + [override]))
     assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ("proposer.postprocess.nms_iou=1.5", r"^proposer: nms_iou must be in \[0, 1\], got 1.5$"),
+    ("proposer.network.proposal_head.num_proposals=0", r"^proposer: a set abstraction needs num_points >= 1"),
+    ("refiner.fusion_test=dl4", r"^refiner: Refiner: fusion_test must be one of"),
+    ("recipe.optimizer.lr=-1", r"^recipe: the optimiser or its schedule refuses these settings: Invalid learning rate"),
+    ("data.num_points=0", r"^data: num_points must be >= 1, got 0$"),
+])
+def test_a_painted_cascade_refuses_its_stages_settings_before_the_painter_trains(tmp_path, override, message):
+    """A painted cascade builds its stages after its Painter's run: each value a constructor refuses
+    stops it first, as one line naming the group (mtc-train prints it without a traceback)."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import fit_and_evaluate
+
+    cfg = compose_train(tmp_path, TINY_2D + ["cascade=2d3d2d3d", override])
+    with pytest.raises(ConfigError, match=message):
+        fit_and_evaluate(cfg)
+    assert not (tmp_path / "run" / "painter").exists()  # no Painter was trained
 
 
 def test_the_mini_scenes_are_found_from_any_working_directory(tmp_path, sunrgbd_mini):

@@ -8,6 +8,8 @@ recipe:
     _partial_: true
     lr: 5.0e-4
     betas: [0.9, 0.999]
+  # Overridden as a whole, recipe.weight_decay={3d:0.02,2d:1e-4}: Hydra's override grammar takes no
+  # dotted key that starts with a digit (recipe.weight_decay.3d=... is a parse error).
   weight_decay:
     3d: 0.01
     2d: 1.0e-4

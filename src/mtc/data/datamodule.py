@@ -78,6 +78,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             raise ValueError(f"batch sizes must be >= 1, got {batch_size} and {eval_batch_size}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if num_points < 1:  # here, not only in the datasets: they are made in setup, once the fit has begun
+            raise ValueError(f"num_points must be >= 1, got {num_points}")
         self.root = Path(root)
         self.label_version = label_version
         self.num_points = num_points

@@ -33,6 +33,17 @@ def instantiation_reason(error: Exception) -> str:
     return str(error)
 
 
+def _instantiate(group: str, node, **kwargs):
+    """``instantiate(node)``, where a constructor's refusal of a value is the user's to fix: a
+    :class:`ConfigError` naming the config group and the constructor's reason, not a traceback."""
+    from hydra.errors import InstantiationException
+
+    try:
+        return instantiate(node, **kwargs)
+    except InstantiationException as error:
+        raise ConfigError(f"{group}: {instantiation_reason(error)}") from error
+
+
 def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[str]:
     """The ``<stage>.key=value`` overrides whose stage the cascade does not build, so that they change
     nothing (``refiner.fusion_test=dl3`` on a 3d cascade). The painter group is left out: a painted
@@ -53,13 +64,22 @@ def absent_stages_message(cfg: DictConfig, absent: list[str]) -> str:
 
 
 def recipe_kwargs(cfg: DictConfig) -> dict:
-    """The optimiser pieces the cascade takes from the ``recipe`` group."""
+    """The optimiser pieces the cascade takes from the ``recipe`` group, tried on one parameter: the
+    optimiser is made at the start of the fit, which must not be where ``recipe.optimizer.lr=-1``
+    (after a painted cascade's Painter, say) is refused."""
     recipe = cfg.recipe
-    return {
-        "optimizer": instantiate(recipe.optimizer),
-        "scheduler": instantiate(recipe.scheduler) if recipe.get("scheduler") is not None else None,
-        "weight_decay": OmegaConf.to_container(recipe.weight_decay, resolve=True),
-    }
+    optimizer = _instantiate("recipe.optimizer", recipe.optimizer)
+    scheduler = _instantiate("recipe.scheduler", recipe.scheduler) if recipe.get("scheduler") is not None else None
+    weight_decay = OmegaConf.to_container(recipe.weight_decay, resolve=True)
+    try:
+        groups = [{"params": [torch.nn.Parameter(torch.zeros(1))], "weight_decay": decay}
+                  for decay in (weight_decay or {}).values()] or [torch.nn.Parameter(torch.zeros(1))]
+        trial = optimizer(groups)
+        if scheduler is not None:
+            scheduler(trial)
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"recipe: the optimiser or its schedule refuses these settings: {error}") from error
+    return {"optimizer": optimizer, "scheduler": scheduler, "weight_decay": weight_decay}
 
 
 def cascade_stage_names(cfg: DictConfig) -> list[str]:
@@ -107,7 +127,7 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
     extra = {}
     if name in ("proposer", "refiner"):  # the 3D stages measure AP
         extra["eval_iou_thresholds"] = cfg.get("eval", {}).get("iou_thresholds")
-    stage = instantiate(node, **extra)
+    stage = _instantiate(name, node, **extra)
     if init_checkpoint is not None and load_init_weights:
         from .checkpoint import load_stage_weights
 
@@ -145,23 +165,29 @@ def build_model(cfg: DictConfig, load_init_weights: bool = True) -> CascadeModul
     (a checkpoint being restored brings all weights itself)."""
     stages = {name: build_stage(cfg, name, load_init_weights) for name in cascade_stage_names(cfg)}
     cascade = cfg.cascade
-    model = CascadeModule(stages, name=str(cascade.name), recursions=int(cascade.get("recursions", 1)),
-                          repaint_from=cascade.get("repaint_from"), repaint_head=cascade.get("repaint_head", "dl3+aux"),
-                          **recipe_kwargs(cfg))
+    recipe = recipe_kwargs(cfg)
+    try:
+        model = CascadeModule(stages, name=str(cascade.name), recursions=int(cascade.get("recursions", 1)),
+                              repaint_from=cascade.get("repaint_from"),
+                              repaint_head=cascade.get("repaint_head", "dl3+aux"), **recipe)
+    except ValueError as error:
+        raise ConfigError(f"cascade: {error}") from error
     model.mtc_config = OmegaConf.to_container(cfg, resolve=True)
     return model
 
 
 def build_datamodule(cfg: DictConfig):
-    return instantiate(cfg.data)
+    return _instantiate("data", cfg.data)
 
 
 def build_callbacks(cfg: DictConfig) -> list:
-    return [instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c is not None and "_target_" in c]
+    return [_instantiate(f"callbacks.{name}", c) for name, c in (cfg.get("callbacks") or {}).items()
+            if c is not None and "_target_" in c]
 
 
 def build_loggers(cfg: DictConfig) -> list:
-    return [instantiate(c) for c in (cfg.get("logger") or {}).values() if c is not None and "_target_" in c]
+    return [_instantiate(f"logger.{name}", c) for name, c in (cfg.get("logger") or {}).items()
+            if c is not None and "_target_" in c]
 
 
 def build_trainer(cfg: DictConfig, **overrides):
@@ -195,7 +221,7 @@ def build_trainer(cfg: DictConfig, **overrides):
     callbacks += [c for c in resume_callbacks() if type(c) not in present]
     if overrides.get("plugins") is None and trainer_cfg.get("plugins") is None:
         overrides["plugins"] = [AtomicCheckpointIO()]
-    trainer = instantiate(trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
+    trainer = _instantiate("trainer", trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
     # Process-wide, like the deterministic mode Lightning has just set (trainer.deterministic); it acts only there.
     torch.utils.deterministic.fill_uninitialized_memory = bool(cfg.get("fill_uninitialized_memory", True))
     return trainer

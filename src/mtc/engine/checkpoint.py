@@ -11,11 +11,10 @@ import zipfile
 from pathlib import Path
 
 import torch
-from hydra.errors import InstantiationException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .build import ConfigError, build_model, instantiation_reason
+from .build import ConfigError, build_model
 
 
 class CheckpointError(ValueError):
@@ -81,8 +80,8 @@ def model_with_weights(cfg: DictConfig, state_dict: dict, source: str):
     in eval mode; a :class:`CheckpointError` starting with ``source`` when the weights do not fit."""
     try:
         model = build_model(cfg, load_init_weights=False)
-    except InstantiationException as error:  # an override a stage refuses, e.g. refiner.fusion_test=dl4
-        raise ConfigError(f"{source}: cannot build its model with these settings: {instantiation_reason(error)}") from error
+    except ConfigError as error:  # an override a stage refuses, e.g. refiner.fusion_test=dl4
+        raise ConfigError(f"{source}: cannot build its model with these settings: {error}") from error
     try:
         missing, unexpected = model.load_state_dict(state_dict, strict=False)
     except RuntimeError as error:  # a tensor of another size

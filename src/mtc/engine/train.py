@@ -13,6 +13,7 @@ figures of the base evaluation and of every variant) / failed.
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
@@ -22,6 +23,7 @@ import pytorch_lightning as pl
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
 from .build import ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
@@ -60,6 +62,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     check_resume_checkpoint(cfg)
     check_evaluation(cfg)
     if needs_painting(cfg):
+        check_cascade_builds(cfg)
         cfg = prepare_painted_data(cfg, train_painter)
     print_config(cfg)
     pl.seed_everything(cfg.seed, workers=True)
@@ -115,6 +118,19 @@ def check_evaluation(cfg: DictConfig) -> None:
     problem = cfg.get("evaluate", True) and figure_writer_problem(viz.get("num_scenes", 0), viz.get("ply", True))
     if problem:
         raise ConfigError(problem)
+
+
+def check_cascade_builds(cfg: DictConfig) -> None:
+    """A painted cascade's data module and stages, built once and dropped before its Painter trains:
+    otherwise they are first built after the Painter (minutes to hours), and a value a constructor
+    refuses (``proposer.postprocess.nms_iou=1.5``) would stop the run only then. The stages' input
+    widths follow from the painted channels, which only the painting gives: the Painter's classes
+    stand in (the widths do not decide whether a setting is valid)."""
+    preview = copy.deepcopy(cfg)
+    with open_dict(preview):
+        preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
+    build_datamodule(cfg)
+    build_model(preview, load_init_weights=False)
 
 
 def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:

@@ -38,6 +38,12 @@ class SetAbstraction(nn.Module):
         super().__init__()
         if fps_backend not in FPS_BACKENDS:
             raise ValueError(f"fps_backend must be one of {FPS_BACKENDS}, got {fps_backend!r}")
+        # Refused here rather than by the first forward's convolution ("Kernel size can't be greater
+        # than actual input size"), which names neither the setting nor the layer.
+        if int(num_points) < 1 or int(num_neighbours) < 1 or not radius > 0:
+            raise ValueError(f"a set abstraction needs num_points >= 1, num_neighbours >= 1 and radius > 0, got "
+                             f"{num_points}, {num_neighbours} and {radius} (VoteNet's backbone num_points / "
+                             "num_neighbours / radii, or its proposal head's num_proposals / num_neighbours / radius)")
         self.fps_backend = fps_backend
         self.num_points = num_points
         self.radius = radius

@@ -20,6 +20,8 @@ class ProposalPostprocess:
                  per_class_proposal: bool = True, score_threshold: float = 0.05, min_points_in_box: int = 5):
         if nms_mode not in ("axis_aligned", "rotated"):
             raise ValueError(f"nms_mode must be 'axis_aligned' or 'rotated', got {nms_mode!r}")
+        if not 0.0 <= nms_iou <= 1.0:  # else refused only by the first validation's NMS, epochs into a fit
+            raise ValueError(f"nms_iou must be in [0, 1], got {nms_iou}")
         self.nms_iou = nms_iou
         self.nms_mode = nms_mode
         self.per_class_nms = per_class_nms
