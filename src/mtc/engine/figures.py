@@ -43,7 +43,7 @@ from ..viz.cascade_figure import (DEFAULT_SCORE_THRESHOLD, DetectionPrediction, 
 from ..viz.draw import save_png
 from ..viz.ply import DEFAULT_EDGE_STEP, ply_writer_missing, write_scene_ply
 from ..viz.segmentation import argmax_labels
-from .evaluate import best_f1_per_stage, stage_detections, validation_outputs
+from .evaluate import best_f1_per_stage, check_count, check_score_threshold, stage_detections, validation_outputs
 
 log = logging.getLogger(__name__)
 
@@ -162,11 +162,9 @@ def write_cascade_figures(model, datamodule, folder, num_scenes: int, device: to
     for every 3D stage, or with None each stage's best-F1 score on the validation split
     (``<folder>/operating_points.json``): ``operating_points`` (those of an evaluation of the split,
     :attr:`EvaluatedResult.operating_points`), or without them from one more pass over it."""
-    if num_scenes < 0:
-        raise ValueError(f"num_scenes must be >= 0, got {num_scenes}")
+    check_count(num_scenes, "num_scenes")  # before any work
+    check_score_threshold(score_threshold, "score_threshold")
     folder, device = Path(folder), torch.device(device)
-    if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:  # before any work
-        raise ValueError(f"score_threshold must lie in [0, 1] (or None: each stage's best F1), got {score_threshold}")
     written: list[Path] = []
     if num_scenes == 0:
         return written
