@@ -168,7 +168,7 @@ def _is_paper_map(thresholds: Sequence[float]) -> bool:
     return [threshold_key(t) for t in thresholds] == [threshold_key(t) for t in MAP_IOU_THRESHOLDS]
 
 
-def evaluated_thresholds(means: Mapping[str, float]) -> tuple[float, ...]:
+def _evaluated_thresholds(means: Mapping[str, float]) -> tuple[float, ...]:
     """The IoU thresholds a result has class means at (its ``AP@<t>`` keys), ascending."""
     return tuple(sorted(float(key[3:]) for key in means if key.startswith("AP@") and "/" not in key))
 
@@ -193,7 +193,7 @@ def metrics_table(result: Result, metrics: Sequence[str] | None = None, title: s
     paper's mAP grid (``eval.iou_thresholds``) gets a row per threshold it has, and its mAP row says
     which it averages."""
     means, stds = _values(result)
-    thresholds = evaluated_thresholds(means) or MAP_IOU_THRESHOLDS
+    thresholds = _evaluated_thresholds(means) or MAP_IOU_THRESHOLDS
     if metrics is None:
         metrics = default_metrics() if _is_paper_map(thresholds) else default_metrics(thresholds)
     metrics = tuple(metrics)
