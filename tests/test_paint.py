@@ -562,6 +562,8 @@ def test_cli_parses_settings_and_overrides():
     (["a.ckpt", "paint.batch_size=0"], "paint.batch_size"),
     (["a.ckpt", "paint.batch_size=two"], "paint.batch_size"),
     (["a.ckpt", "paint.out="], "paint.out"),
+    (["a.ckpt", "paint.splits=[train,"], r"paint.splits=\[train,: cannot parse the value"),
+    (["a.ckpt", "paint.batch_size=2,4"], "paint.batch_size=2,4: one value, not a sweep"),
 ])
 def test_cli_usage_errors_exit_2(argv, match, capsys):
     with pytest.raises(cli.UsageError, match=match):

@@ -124,8 +124,12 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "eval.seeds must be a non-negative integer or a non-empty list of distinct ones" in capsys.readouterr().err
     assert main([checkpoint, "eval.seeds=[0,0]"]) == 2  # a repeated seed repeats its pass: the std counts it twice
     assert "distinct ones, e.g. eval.seeds=[0,1,2], got [0, 0]" in capsys.readouterr().err
-    assert main([checkpoint, "eval.pictures=-1"]) == 2
-    assert "eval.pictures must be an integer >= 0, got '-1'" in capsys.readouterr().err
+    assert main([checkpoint, "eval.pictures=-1"]) == 2  # the words mtc-train refuses it with
+    assert "eval.pictures must be an integer >= 0, got -1" in capsys.readouterr().err
+    assert main([checkpoint, "eval.seeds=[0,"]) == 2  # Hydra's grammar refuses it: a line, not a traceback
+    assert "eval.seeds=[0,: cannot parse the value" in capsys.readouterr().err
+    assert main([checkpoint, "eval.pictures=1,2"]) == 2
+    assert "eval.pictures=1,2: one value, not a sweep" in capsys.readouterr().err
     assert main([checkpoint, "eval.iou_thresholds=[0.25,1.5]"]) == 2  # the stages refuse it as they are built
     assert "iou_thresholds must be a non-empty list of values in [0, 1), got (0.25, 1.5)" in capsys.readouterr().err
     assert main([checkpoint, "eval.device=gpu"]) == 2

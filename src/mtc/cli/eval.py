@@ -23,6 +23,9 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
     viz.score_threshold=S      detections drawn: score >= S; null: each 3D stage's best-F1 score on the
                                validation split (figures/operating_points.json). Default: the run's
                                (null unless its configuration says)
+
+Their values are written as mtc-train's overrides are (Hydra's grammar, :mod:`mtc.cli.values`), and
+refused with the same words: ``null``, ``[0,1]``, ``true``.
 """
 
 from __future__ import annotations
@@ -63,51 +66,12 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
     return checkpoint, settings, overrides
 
 
-def _number(settings: dict, key: str, kind: type, default, low: float, high: float = float("inf")):
-    """``settings[key]`` as a ``kind`` in [low, high]; ValueError naming the key otherwise."""
-    text = settings.get(key)
-    try:
-        value = default if text is None else kind(text)
-    except ValueError:
-        value = None
-    if value is None or not low <= value <= high:
-        bounds = f">= {low:g}" if high == float("inf") else f"in [{low:g}, {high:g}]"
-        raise ValueError(f"{key} must be {'an integer' if kind is int else 'a number'} {bounds}, got {text!r}")
-    return value
+def _setting(settings: dict, key: str, check, default):
+    """``settings[key]`` parsed as mtc-train parses it and passed through ``check``; ``default`` where
+    it is not given. ValueError naming the key."""
+    from .values import parse_value
 
-
-def _flag(settings: dict, key: str, default: bool) -> bool:
-    """``settings[key]`` as true / false; ValueError naming the key otherwise."""
-    text = settings.get(key)
-    if text is None:
-        return bool(default)
-    if text.lower() not in ("true", "false"):
-        raise ValueError(f"{key} must be true or false, got {text!r}")
-    return text.lower() == "true"
-
-
-def _seeds(text: str) -> list[int]:
-    """``eval.seeds``: one non-negative integer or a non-empty list of distinct ones, e.g. ``[0,1,2]``."""
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    from ..engine.evaluate import check_seeds
-
-    try:
-        value = OmegaConf.from_dotlist([f"seeds={text}"]).seeds
-    except OmegaConfBaseException:  # not even a value ("[0,"): refused by the check as the text it is
-        value = text
-    return check_seeds(OmegaConf.to_container(value) if OmegaConf.is_config(value) else value)
-
-
-def _score_threshold(settings: dict, stored: float | None) -> float | None:
-    """``viz.score_threshold``: a number in [0, 1], or null (each stage's best F1); the run's without one."""
-    text = settings.get("viz.score_threshold")
-    if text is None:
-        return stored
-    if text.lower() in ("null", "none"):
-        return None
-    return _number(settings, "viz.score_threshold", float, None, 0.0, 1.0)
+    return default if key not in settings else check(parse_value(key, settings[key]), key)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -116,15 +80,16 @@ def main(argv: list[str] | None = None) -> int:
     from ..data.datamodule import EVALUATION_SPLITS
     from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
     from ..engine.checkpoint import CheckpointError, load_model
-    from ..engine.evaluate import evaluate_model, write_pictures
+    from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
     from ..engine.report import report_model_evaluation
+    from .values import check_flag
     quiet_library_notices()
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     try:
-        num_pictures = _number(settings, "eval.pictures", int, 4, 0)
+        num_pictures = _setting(settings, "eval.pictures", check_count, 4)
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
@@ -134,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 2
     try:  # before the model is loaded, as the split
-        requested_seeds = _seeds(settings["eval.seeds"]) if "eval.seeds" in settings else None
+        requested_seeds = _setting(settings, "eval.seeds", check_seeds, None)
         device = torch.device(settings.get("eval.device") or ("cuda" if torch.cuda.is_available() else "cpu"))
     except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
         print(f"mtc-eval: error: {error}", file=sys.stderr)
@@ -150,9 +115,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stored_viz = cfg.get("viz") or {}  # the run's own figure settings are the defaults
     try:
-        num_figures = _number(settings, "viz.num_scenes", int, stored_viz.get("num_scenes", 4), 0)
-        score_threshold = _score_threshold(settings, stored_viz.get("score_threshold"))
-        ply = _flag(settings, "viz.ply", stored_viz.get("ply", True))
+        num_figures = _setting(settings, "viz.num_scenes", check_count, stored_viz.get("num_scenes", 4))
+        score_threshold = _setting(settings, "viz.score_threshold", check_score_threshold,
+                                   stored_viz.get("score_threshold"))
+        ply = _setting(settings, "viz.ply", check_flag, stored_viz.get("ply", True))
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2

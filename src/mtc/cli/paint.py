@@ -23,6 +23,8 @@ painting itself:
     paint.overwrite=true       repaint scenes already in the cache (default: skip them, so an
                                interrupted painting resumes)
 
+The values are written as mtc-train's overrides are (Hydra's grammar, :mod:`mtc.cli.values`).
+
 Exit status: 0 done, 1 a data error (named scene and file), 2 bad arguments, an unusable
 checkpoint or one without a Painter.
 """
@@ -35,12 +37,10 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .values import UsageError, check_flag, parse_value
+
 PROGRAM = "mtc-paint"
 PAINT_KEYS = ("out", "splits", "head", "device", "batch_size", "overwrite")
-
-
-class UsageError(ValueError):
-    """Arguments that cannot be used; ``main`` prints the message and exits with 2."""
 
 
 @dataclass
@@ -56,17 +56,6 @@ class PaintSettings:
     overrides: list[str] = field(default_factory=list)
 
 
-def _parse_value(key: str, text: str):
-    from omegaconf import OmegaConf
-    from omegaconf.errors import OmegaConfBaseException
-
-    try:
-        value = OmegaConf.from_dotlist([f"value={text}"]).value
-    except OmegaConfBaseException as error:
-        raise UsageError(f"paint.{key}={text}: cannot parse the value ({error})") from error
-    return OmegaConf.to_container(value) if OmegaConf.is_config(value) else value
-
-
 def _setting(settings: PaintSettings, key: str, text: str) -> None:
     from ..data.sunrgbd import SPLITS
     from ..models.segmenter import PROBABILITY_SOURCES
@@ -76,7 +65,7 @@ def _setting(settings: PaintSettings, key: str, text: str) -> None:
             raise UsageError("paint.out must name a folder")
         settings.out = Path(text)
     elif key == "splits":
-        value = _parse_value(key, text)
+        value = parse_value(f"paint.{key}", text)
         splits = [value] if isinstance(value, str) else value
         if not isinstance(splits, list) or not splits or any(s not in SPLITS for s in splits):
             raise UsageError(f"paint.splits={text}: give a non-empty list of {list(SPLITS)}, "
@@ -91,15 +80,12 @@ def _setting(settings: PaintSettings, key: str, text: str) -> None:
             raise UsageError("paint.device must name a device (cpu, cuda, cuda:1)")
         settings.device = text
     elif key == "batch_size":
-        value = _parse_value(key, text)
+        value = parse_value(f"paint.{key}", text)
         if not isinstance(value, int) or isinstance(value, bool) or value < 1:
             raise UsageError(f"paint.batch_size={text}: must be an integer >= 1")
         settings.batch_size = value
     elif key == "overwrite":
-        value = _parse_value(key, text)
-        if not isinstance(value, bool):
-            raise UsageError(f"paint.overwrite={text}: must be true or false")
-        settings.overwrite = value
+        settings.overwrite = check_flag(parse_value(f"paint.{key}", text), f"paint.{key}")
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, PaintSettings]:

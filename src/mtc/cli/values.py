@@ -1,0 +1,36 @@
+"""The ``key=value`` settings of mtc-eval (``eval.*``, ``viz.*``) and mtc-paint (``paint.*``), read
+in the grammar of Hydra's overrides: ``mtc-eval ... viz.score_threshold=null`` must mean what
+``mtc-train viz.score_threshold=null`` means, and a list, a number or a flag be written the same
+way on every command line. The rules a value must then satisfy are the typed checks the training
+applies too (:mod:`mtc.engine.evaluate`).
+"""
+
+from __future__ import annotations
+
+
+class UsageError(ValueError):
+    """A setting that cannot be used; the CLI prints the message and exits with 2."""
+
+
+def parse_value(key: str, text: str):
+    """``text`` as Hydra parses the override ``key=text``: ``[0,1]`` a list, ``4`` an int, ``0.5`` a
+    float, ``true`` a bool, ``null`` None, anything else a string. UsageError naming the key where
+    the grammar refuses it (``[0,``) or it is a sweep (``1,2``), which only ``mtc-train -m`` runs."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        override = OverridesParser.create().parse_override(f"{key}={text}")
+    except HydraException as error:
+        reason = str(error).splitlines()[0]
+        raise UsageError(f"{key}={text}: cannot parse the value ({reason})") from None
+    if override.is_sweep_override():
+        raise UsageError(f"{key}={text}: one value, not a sweep")
+    return override.value()
+
+
+def check_flag(value, key: str) -> bool:
+    """A true / false setting (``viz.ply``, ``paint.overwrite``); UsageError naming the key otherwise."""
+    if not isinstance(value, bool):
+        raise UsageError(f"{key} must be true or false, got {value!r}")
+    return value
