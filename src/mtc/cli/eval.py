@@ -24,8 +24,9 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
                                validation split (figures/operating_points.json). Default: the run's
                                (null unless its configuration says)
 
-Their values are written as mtc-train's overrides are (Hydra's grammar, :mod:`mtc.cli.values`), and
-refused with the same words: ``null``, ``[0,1]``, ``true``.
+The seeds, counts, threshold and flag are written as mtc-train's overrides are (Hydra's grammar,
+:mod:`mtc.cli.values`: ``null``, ``[0,1]``, ``true``) and refused with the same words; the split,
+the device and the folder are taken as written.
 """
 
 from __future__ import annotations

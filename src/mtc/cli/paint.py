@@ -23,7 +23,8 @@ painting itself:
     paint.overwrite=true       repaint scenes already in the cache (default: skip them, so an
                                interrupted painting resumes)
 
-The values are written as mtc-train's overrides are (Hydra's grammar, :mod:`mtc.cli.values`).
+The splits, batch size and flag are written as mtc-train's overrides are (Hydra's grammar,
+:mod:`mtc.cli.values`); the folder, head and device are taken as written.
 
 Exit status: 0 done, 1 a data error (named scene and file), 2 bad arguments, an unusable
 checkpoint or one without a Painter.
