@@ -12,7 +12,8 @@ Scene: a real SUN RGB-D scene read by SUNRGBDReader, 20,000 of its points drawn 
 replacement, their exact pixels from its calibration. Proposals: 128 jittered copies of the GT
 boxes (centre +- 0.1 m, sizes x U(0.8, 1.2), yaw +- 0.2 rad) and 128 random boxes centred on random
 points with class mean sizes x U(0.5, 1.5) and random yaw; random class distributions and
-confidences. Figures are the minimum over the repeats (the machine is shared and noisy), the
+confidences. The selection is also timed with ``sampling="contained"``, the other reading of
+the paper's sampling, and the pixels each writes printed. Figures are the minimum over the repeats (the machine is shared and noisy), the
 median beside it; the load average is printed with them. The GPU is timed when there is one
 (CUDA-synchronised), else said to be absent. Also times DeepLabV3+ R18 (output stride 8, eval,
 no grad) on a 4 x 17 x 530 x 730 input, for reference.
@@ -144,6 +145,14 @@ def bench_fusion(inputs: dict, repeats: int, device: str) -> None:
         lambda: select_fusion_points(**selection_args, points_per_proposal=POINTS_PER_PROPOSAL,
                                      generator=torch.Generator().manual_seed(0)), repeats, sync))
     report("fusion_feature_map", timed(fuse, repeats, sync), baseline)
+    # The other reading of the paper's sampling (mtc.models.fusion, rule 2): every proposal draws
+    # among all the points it contains, so overlapping proposals write more pixels.
+    contained = lambda: select_fusion_points(**selection_args, points_per_proposal=POINTS_PER_PROPOSAL,  # noqa: E731
+                                             generator=torch.Generator().manual_seed(0), sampling="contained")
+    report("select_fusion_points, sampling=contained", timed(contained, repeats, sync))
+    assigned = select_fusion_points(**selection_args, points_per_proposal=POINTS_PER_PROPOSAL,
+                                    generator=torch.Generator().manual_seed(0))
+    print(f"  pixels written: {len(assigned.pixel)} (assigned), {len(contained().pixel)} (contained)")
     grad_inputs = dict(on_device, proposal_boxes=on_device["proposal_boxes"].clone().requires_grad_(),
                        proposal_class_probs=on_device["proposal_class_probs"].clone().requires_grad_())
 

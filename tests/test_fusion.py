@@ -14,6 +14,7 @@ from mtc.data.seg_gt import point_seg_labels
 from mtc.data.sunrgbd import SUNRGBDReader
 from mtc.geometry import points_in_boxes
 from mtc.models.fusion import (
+    FUSION_SAMPLINGS,
     ProposalFusion,
     fusion_channels,
     fusion_feature_map,
@@ -41,12 +42,13 @@ def reference_geometric_feature(point, box) -> list[float]:
     return [lx, ly, oz, dx / 2 - lx, dx / 2 + lx, dy / 2 - ly, dy / 2 + ly, dz / 2 - oz, dz / 2 + oz]
 
 
-def reference_fusion(points, pixels, valid, boxes, probs, confidence, image_hw, n, seed):
+def reference_fusion(points, pixels, valid, boxes, probs, confidence, image_hw, n, seed, sampling="assigned"):
     """Loops over scenes, points and proposals. Returns (map float64, list of (b, point, proposal, pixel))."""
     batch, num_points = points.shape[:2]
     num_proposals, num_classes = probs.shape[1:]
     height, width = image_hw
-    priorities = sampling_priorities(batch, num_points, torch.Generator().manual_seed(seed))
+    generator = torch.Generator().manual_seed(seed)
+    priorities = sampling_priorities(batch, num_points, generator)
     out = np.zeros((batch, num_classes + 9, height, width))
     chosen = []
     for b in range(batch):
@@ -63,10 +65,20 @@ def reference_fusion(points, pixels, valid, boxes, probs, confidence, image_hw, 
                 if bool(inside[i, k]):
                     assigned[i] = (k, v * width + u)
                     break
+        drawn = None  # "assigned": each proposal's first n assigned points
+        if sampling == "contained" and num_proposals and assigned:
+            # Each proposal draws n of all the usable points it contains, in its own random order: one
+            # permutation of the scene's (point, proposal) pairs, enumerated point by point.
+            pairs = [(i, k) for i in sorted(assigned) for k in range(num_proposals) if bool(inside[i, k])]
+            key = torch.randperm(len(pairs), generator=generator).tolist()
+            drawn = set()
+            for k in range(num_proposals):
+                own = sorted((key[j], i) for j, (i, kk) in enumerate(pairs) if kk == k)
+                drawn.update(i for _, i in own[:n])
         written = set()
         for k in ranked:
             members = sorted((i for i, (kk, _) in assigned.items() if kk == k), key=lambda i: int(priorities[b, i]))
-            for i in members[:n]:
+            for i in (members[:n] if drawn is None else [i for i in members if i in drawn]):
                 pixel = assigned[i][1]
                 if pixel in written:
                     continue
@@ -106,22 +118,23 @@ def random_scene(seed: int, batch: int, num_points: int, num_proposals: int, hei
 # Exact agreement with the reference
 # ------------------------------------------------------------------------------------------
 
-@settings(max_examples=40, deadline=None, derandomize=True)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2 ** 31), batch=st.integers(1, 3), num_points=st.integers(0, 60),
        num_proposals=st.integers(0, 7), height=st.integers(1, 9), width=st.integers(1, 9), n=st.integers(1, 6),
-       tie_confidences=st.booleans(), with_invalid=st.booleans())
+       tie_confidences=st.booleans(), with_invalid=st.booleans(), sampling=st.sampled_from(FUSION_SAMPLINGS))
 def test_matches_loop_reference(seed, batch, num_points, num_proposals, height, width, n, tie_confidences,
-                                with_invalid):
+                                with_invalid, sampling):
     points, pixels, valid, boxes, probs, confidence = random_scene(
         seed, batch, num_points, num_proposals, height, width, tie_confidences, with_invalid)
-    expected, chosen = reference_fusion(points, pixels, valid, boxes, probs, confidence, (height, width), n, seed)
+    expected, chosen = reference_fusion(points, pixels, valid, boxes, probs, confidence, (height, width), n, seed,
+                                        sampling)
     selection = select_fusion_points(points, pixels, valid, boxes, confidence, (height, width), n,
-                                     torch.Generator().manual_seed(seed))
+                                     torch.Generator().manual_seed(seed), sampling)
     got_chosen = sorted(zip(*(t.tolist() for t in selection)))
     assert got_chosen == sorted(chosen)
 
     fused = fusion_feature_map(points, pixels, valid, boxes, probs, confidence, (height, width), n,
-                               torch.Generator().manual_seed(seed))
+                               torch.Generator().manual_seed(seed), sampling)
     assert fused.shape == (batch, C + 9, height, width) and fused.dtype == torch.float32
     # Class channels are copies: exactly equal. Geometric ones: float32 vs the float64 reference.
     np.testing.assert_array_equal(fused[:, :C].numpy(), expected[:, :C].astype(np.float32))
@@ -195,6 +208,32 @@ def test_assignment_happens_before_sampling():
         assert len(from_a) == 5 and set(from_a) <= set(range(10))
 
 
+def test_contained_sampling_draws_among_all_points_of_each_proposal():
+    # The scene of the test above: A (high confidence) holds points 0-9, B (low) them and 10-12.
+    # "contained": B draws 5 of its 13 points, A 5 of its 10, each at random; every drawn point in A
+    # is written with A's features, so B writes only the ones of 10-12 it drew, and the map holds up
+    # to 10 points. Whatever the draws, A's 5 are among them.
+    xs = [0.1 * i for i in range(10)] + [3.0, 3.1, 3.2]
+    points = torch.tensor([[[x, 0.0, 0.0] for x in xs]])
+    pixels = torch.tensor([[[float(i), 0.0] for i in range(13)]])
+    boxes = torch.tensor([[[0.45, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0], [1.6, 0.0, 0.0, 4.0, 1.0, 1.0, 0.0]]])
+    confidence = torch.tensor([[0.9, 0.1]])
+    sizes = set()
+    for seed in range(20):
+        selection = select_fusion_points(points, pixels, None, boxes, confidence, (1, 13), 5,
+                                         torch.Generator().manual_seed(seed), "contained")
+        pairs = list(zip(selection.point.tolist(), selection.proposal.tolist()))
+        assert all((p < 10) == (k == 0) for p, k in pairs)  # the assignment rule holds for every point
+        assert 5 <= sum(k == 0 for _, k in pairs) <= 10 and sum(k == 1 for _, k in pairs) <= 3
+        sizes.add(len(pairs))
+    assert len(sizes) > 1 and max(sizes) > 5  # A's count grows with B's draws among its points
+    # With n at least every point, both rules draw everything: the same selection.
+    for seed in range(3):
+        both = [select_fusion_points(points, pixels, None, boxes, confidence, (1, 13), 13,
+                                     torch.Generator().manual_seed(seed), sampling) for sampling in FUSION_SAMPLINGS]
+        assert [t.tolist() for t in both[0]] == [t.tolist() for t in both[1]]
+
+
 def test_up_to_n_points_per_proposal_follow_the_priorities():
     points = torch.tensor([[[0.01 * i, 0.0, 0.0] for i in range(30)]])
     pixels = torch.tensor([[[float(i), 0.0] for i in range(30)]])
@@ -260,6 +299,10 @@ def test_points_outside_every_proposal_and_empty_inputs_give_zeros():
     assert no_proposals.shape == (1, C + 9, 2, 2) and not no_proposals.any()
     no_points = fusion_feature_map(points[:, :0], pixels[:, :0], None, boxes, probs, confidence, (2, 2), 4)
     assert no_points.shape == (1, C + 9, 2, 2) and not no_points.any()
+    for sampling in FUSION_SAMPLINGS:  # a batch of no scenes: an empty map, not a failed torch.stack
+        no_scenes = fusion_feature_map(points[:0], pixels[:0], None, boxes[:0], probs[:0], confidence[:0], (2, 2), 4,
+                                       sampling=sampling)
+        assert no_scenes.shape == (0, C + 9, 2, 2)
 
 
 # ------------------------------------------------------------------------------------------
@@ -340,10 +383,19 @@ def test_module_modes():
         dropped = module(*args)
         assert dropped.shape == (2, 0, 5, 6) and module.out_channels(C) == 0
         assert torch.cat([torch.zeros(2, 4, 5, 6), dropped], 1).shape == (2, 4, 5, 6)
+    contained = ProposalFusion(4, sampling="contained")
+    torch.testing.assert_close(contained(*args, generator=torch.Generator().manual_seed(1)),
+                               fusion_feature_map(*args, 4, torch.Generator().manual_seed(1), "contained"),
+                               rtol=0, atol=0)
+    assert "sampling='contained'" in repr(contained)
     with pytest.raises(ValueError, match="mode"):
         ProposalFusion(4, mode="off")
     with pytest.raises(ValueError, match="points_per_proposal"):
         ProposalFusion(0)
+    with pytest.raises(ValueError, match=r"fusion sampling must be one of \('assigned', 'contained'\), got 'all'"):
+        ProposalFusion(4, sampling="all")
+    with pytest.raises(ValueError, match="fusion_feature_map: sampling must be one of"):
+        fusion_feature_map(*args, 4, None, "all")
 
 
 def test_forward_batch_reads_the_batch_contract():

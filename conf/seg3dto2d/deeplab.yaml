@@ -17,6 +17,12 @@ loss:
 fusion:
   _target_: mtc.models.fusion.ProposalFusion
   points_per_proposal: 512   # n of Eq. 1
+  # Which points are drawn (the paper's text reads both ways; mtc.models.fusion, rule 2):
+  # assigned -- n per proposal among the points assigned to it (each point to the highest-confidence
+  # proposal containing it), at most n per proposal in the map; contained -- each proposal draws n of
+  # all the points it contains, and every drawn point carries its assigned proposal's features
+  # (overlapping proposals paint an object more densely).
+  sampling: assigned
   mode: fuse                 # fuse | zeros (Table 5 "without 3D-to-2D fusion": RGB-D only, same network)
                              # | drop (RGB-D only, 4 input channels)
 num_object_classes: 10

@@ -13,20 +13,30 @@ The rules, in order (all deterministic given the sampling generator)
    0-based) is rounded to the nearest pixel -- ``torch.round``, half to even like the reader's
    ``np.rint`` -- with ``0 <= u < W``, ``0 <= v < H``. Points off the image are dropped *before*
    sampling so that they never use up a proposal's budget of ``n``.
-2. **Assign, then sample.** Each usable point is assigned to the highest-confidence proposal that
-   contains it (faces included, :func:`mtc.geometry.points_in_boxes`; equal confidences: the lower
-   proposal index wins). Only then are up to ``n`` points drawn per proposal, among the points
-   assigned to it. This order is what makes the paper's rule ("each point is assigned to the
-   highest confidence proposal it is in") hold for *every* point in the map: sampling first and
-   resolving overlaps afterwards would let a point that the higher-confidence proposal happened not
-   to draw appear with the features of a lower one, and would let a high-confidence proposal's
-   draws remove points from a lower one's ``n`` even when the lower one had unclaimed points left.
+2. **Which points are drawn** -- two readings of the paper's two sentences ("we randomly sample a
+   set of points contained within the box"; "we resolve this conflict by assigning each point to
+   the highest confidence proposal it is in"), chosen by ``sampling``. Either way each usable point
+   is *assigned* to the highest-confidence proposal that contains it (faces included,
+   :func:`mtc.geometry.points_in_boxes`; equal confidences: the lower proposal index wins), and a
+   drawn point carries the features of that proposal, so the assignment rule holds for every point
+   in the map.
+
+   - ``"assigned"`` (the default) -- assign, then sample: up to ``n`` points are drawn per proposal
+     among the points *assigned* to it. A proposal keeps ``n`` points of its own even where better
+     ones overlap it, and a map holds at most ``n`` points per proposal.
+   - ``"contained"`` -- sample, then assign: every proposal draws up to ``n`` of *all* the usable
+     points it contains, and each point drawn by any proposal is written with its assigned
+     proposal's features. VoteNet's raw proposals overlap in clusters of tens, so the drawn points
+     pile up: an object covered by many proposals is painted far more densely than ``n`` points.
 3. **Sampling**: each scene draws one random permutation of its points from ``generator``
-   (:func:`sampling_priorities`); a proposal takes its ``n`` assigned points of lowest priority
-   value (all of them when it has fewer).
+   (:func:`sampling_priorities`), its *priorities*. ``"assigned"``: a proposal takes the ``n`` of its
+   assigned points of lowest priority value (all of them when it has fewer). ``"contained"``: the
+   scene then draws one random permutation of its (point, proposal) containment pairs, and each
+   proposal takes the ``n`` of its points first in it -- its own draw, independent of those of the
+   proposals overlapping it (with one shared order, overlapping proposals would draw the same points).
 4. **Pixel conflicts**: where drawn points share a pixel, the point of the higher-confidence
-   proposal wins, and within one proposal the point of lower priority value -- i.e. the first point
-   in the order (confidence rank, priority) that step 3 already sorts by.
+   (assigned) proposal wins, and within one proposal the point of lower priority value -- i.e. the
+   first point in the order (confidence rank, priority).
 
 Gradients flow to ``proposal_class_probs`` (through ``s_i``) and ``proposal_boxes`` (through
 ``g_i``); which points are drawn and where they land is a non-differentiable selection, computed
@@ -46,9 +56,10 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from ..geometry import BOX_DIM, GEOMETRIC_FEATURE_DIM, first_containing_box, geometric_features
+from ..geometry import BOX_DIM, GEOMETRIC_FEATURE_DIM, first_containing_box, geometric_features, points_in_boxes
 
 FUSION_MODES = ("fuse", "zeros", "drop")
+FUSION_SAMPLINGS = ("assigned", "contained")  # rule 2 of the module doc
 DEFAULT_POINTS_PER_PROPOSAL = 512
 
 
@@ -85,7 +96,7 @@ def sampling_priorities(batch_size: int, num_points: int, generator: torch.Gener
 
 
 def _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
-                  proposal_confidence, image_hw, points_per_proposal) -> tuple[int, int]:
+                  proposal_confidence, image_hw, points_per_proposal, sampling="assigned") -> tuple[int, int]:
     def fail(message: str):
         raise ValueError(f"fusion_feature_map: {message}")
 
@@ -111,6 +122,8 @@ def _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposa
         fail(f"image_hw must be two positive integers (H, W), got {image_hw!r}")
     if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
         fail(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
+    if sampling not in FUSION_SAMPLINGS:
+        fail(f"sampling must be one of {FUSION_SAMPLINGS}, got {sampling!r}")
     for name, tensor in (("proposal_boxes", proposal_boxes), ("proposal_class_probs", proposal_class_probs),
                          ("proposal_confidence", proposal_confidence)):
         if not torch.isfinite(tensor).all():
@@ -129,7 +142,7 @@ def _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposa
 def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
                          proposal_boxes: torch.Tensor, proposal_confidence: torch.Tensor, image_hw: Sequence[int],
                          points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL,
-                         generator: torch.Generator | None = None) -> FusionSelection:
+                         generator: torch.Generator | None = None, sampling: str = "assigned") -> FusionSelection:
     """Rules 1-4 of the module doc: which point writes which pixel, for which proposal (no autograd).
 
     Shapes as :func:`fusion_feature_map`. Inputs are assumed checked by it.
@@ -140,7 +153,7 @@ def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, p
     device = points_xyz.device
     priority = sampling_priorities(batch, num_points, generator, device)
     empty = torch.empty(0, dtype=torch.int64, device=device)
-    if num_proposals == 0 or num_points == 0:
+    if batch == 0 or num_proposals == 0 or num_points == 0:
         return FusionSelection(empty, empty, empty, empty)
 
     # Proposals of each scene in preference order (confidence descending, ties by index): column r
@@ -155,6 +168,8 @@ def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, p
     usable = contained & (u >= 0) & (u < width) & (v >= 0) & (v < height)  # NaN compares False
     if point_valid is not None:
         usable &= point_valid
+    if sampling == "contained":  # rule 2: the points that some proposal draws among all it contains
+        usable = _drawn_by_some_proposal(points_xyz[..., :3], usable, proposal_boxes, points_per_proposal, generator)
     scene, point = usable.nonzero(as_tuple=True)
     group = scene * num_proposals + rank[scene, point]  # (scene, proposal rank): the preference order
     # Priorities are a permutation per scene, so the keys are unique and the order total.
@@ -162,12 +177,12 @@ def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, p
     by_key = torch.argsort(key)
     scene, point, group = scene[by_key], point[by_key], group[by_key]
 
-    # Rule 3: keep the first n of every (scene, proposal) group.
-    counts = torch.bincount(group, minlength=batch * num_proposals)
-    starts = torch.cumsum(counts, 0) - counts
-    within = torch.arange(len(group), device=device) - starts[group]
-    drawn = within < points_per_proposal
-    scene, point, group = scene[drawn], point[drawn], group[drawn]
+    if sampling == "assigned":  # rule 3: keep the first n of every (scene, proposal) group
+        counts = torch.bincount(group, minlength=batch * num_proposals)
+        starts = torch.cumsum(counts, 0) - counts
+        within = torch.arange(len(group), device=device) - starts[group]
+        drawn = within < points_per_proposal
+        scene, point, group = scene[drawn], point[drawn], group[drawn]
 
     # Rule 4: the first drawn point (in the preference order) on a pixel wins it.
     pixel = (v[scene, point] * width + u[scene, point]).long()
@@ -207,11 +222,32 @@ def _best_ranked_boxes(xyz: torch.Tensor, ranked_boxes: torch.Tensor) -> tuple[t
     return contained, rank
 
 
+def _drawn_by_some_proposal(xyz: torch.Tensor, usable: torch.Tensor, boxes: torch.Tensor, points_per_proposal: int,
+                            generator: torch.Generator | None) -> torch.Tensor:
+    """(B, N) bool: the usable points that some proposal draws when each draws up to
+    ``points_per_proposal`` of all the usable points it contains, at random and independently of
+    the other proposals (rules 2-3, ``"contained"``). One random permutation of a scene's
+    (point, proposal) containment pairs from ``generator``, scene by scene."""
+    drawn = torch.zeros_like(usable)
+    for b in range(xyz.shape[0]):
+        candidates = usable[b].nonzero()[:, 0]
+        point, proposal = points_in_boxes(xyz[b, candidates], boxes[b]).nonzero(as_tuple=True)
+        point, proposal = point.to(xyz.device), proposal.to(xyz.device)
+        source = generator.device if generator is not None else xyz.device
+        key = torch.randperm(len(point), generator=generator, device=source).to(xyz.device)
+        by_key = torch.argsort(proposal * len(point) + key)  # per proposal, its pairs in random order
+        point, proposal = point[by_key], proposal[by_key]
+        counts = torch.bincount(proposal, minlength=boxes.shape[1])
+        within = torch.arange(len(point), device=xyz.device) - (torch.cumsum(counts, 0) - counts)[proposal]
+        drawn[b, candidates[point[within < points_per_proposal]]] = True
+    return drawn
+
+
 def fusion_feature_map(points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
                        proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor,
                        proposal_confidence: torch.Tensor, image_hw: Sequence[int],
                        points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL,
-                       generator: torch.Generator | None = None) -> torch.Tensor:
+                       generator: torch.Generator | None = None, sampling: str = "assigned") -> torch.Tensor:
     """The 3D-to-2D fusion map ``F^{3D-to-2D}`` of Eq. 1.
 
     Args:
@@ -224,15 +260,16 @@ def fusion_feature_map(points_xyz: torch.Tensor, point_pixels: torch.Tensor, poi
         image_hw: (H, W) of the map.
         points_per_proposal: ``n``, the most points drawn per proposal.
         generator: the random source of the sampling (None: torch's global one).
+        sampling: which points are drawn, ``"assigned"`` or ``"contained"`` (rule 2 of the module doc).
 
     Returns (B, C + 9, H, W) in the dtype of the probabilities / boxes: channels ``[s (C), g (9)]``
     with ``g`` in :func:`mtc.geometry.geometric_features`' order, zero where no drawn point lands.
     Differentiable with respect to ``proposal_class_probs`` and ``proposal_boxes``.
     """
     height, width = _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
-                                  proposal_confidence, image_hw, points_per_proposal)
+                                  proposal_confidence, image_hw, points_per_proposal, sampling)
     selection = select_fusion_points(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_confidence,
-                                     (height, width), points_per_proposal, generator)
+                                     (height, width), points_per_proposal, generator, sampling)
     batch, num_classes = points_xyz.shape[0], proposal_class_probs.shape[-1]
     dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
     # index_select, not proposal_class_probs[batch, proposal]: thousands of pixels read one proposal,
@@ -249,7 +286,7 @@ def fusion_feature_map(points_xyz: torch.Tensor, point_pixels: torch.Tensor, poi
     out = torch.zeros(batch, fusion_channels(num_classes), height * width, dtype=dtype, device=points_xyz.device)
     # Pixels are unique per scene, so this write is deterministic (and so is its backward).
     out[selection.batch, :, selection.pixel] = features
-    return out.view(batch, -1, height, width)
+    return out.view(batch, fusion_channels(num_classes), height, width)
 
 
 class ProposalFusion(nn.Module):
@@ -259,6 +296,7 @@ class ProposalFusion(nn.Module):
         points_per_proposal: ``n``, the most points drawn per proposal.
         enabled: False switches the fusion off; the output is then ``"zeros"`` (or ``"drop"`` if
             ``mode="drop"``). Shorthand for ``mode="zeros"``.
+        sampling: which points are drawn, ``"assigned"`` or ``"contained"`` (rule 2 of the module doc).
         mode: ``"fuse"`` -- the map of :func:`fusion_feature_map`; ``"zeros"`` -- zeros of the same
             shape (the 2D network keeps its C + 13 input channels, fed RGB-D only); ``"drop"`` -- a
             (B, 0, H, W) tensor, so concatenating it leaves the 4 RGB-D channels.
@@ -267,10 +305,13 @@ class ProposalFusion(nn.Module):
     """
 
     def __init__(self, points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL, enabled: bool = True,
-                 mode: str = "fuse"):
+                 mode: str = "fuse", sampling: str = "assigned"):
         super().__init__()
         if mode not in FUSION_MODES:
             raise ValueError(f"fusion mode must be one of {FUSION_MODES}, got {mode!r}")
+        if sampling not in FUSION_SAMPLINGS:
+            raise ValueError(f"fusion sampling must be one of {FUSION_SAMPLINGS}, got {sampling!r}")
+        self.sampling = sampling
         if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
             raise ValueError(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
         self.points_per_proposal = points_per_proposal
@@ -280,7 +321,7 @@ class ProposalFusion(nn.Module):
         return 0 if self.mode == "drop" else fusion_channels(num_classes)
 
     def extra_repr(self) -> str:
-        return f"points_per_proposal={self.points_per_proposal}, mode={self.mode!r}"
+        return f"points_per_proposal={self.points_per_proposal}, mode={self.mode!r}, sampling={self.sampling!r}"
 
     def forward(self, points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
                 proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor, proposal_confidence: torch.Tensor,
@@ -288,7 +329,8 @@ class ProposalFusion(nn.Module):
         """Arguments and result as :func:`fusion_feature_map` (result per ``mode``)."""
         if self.mode == "fuse":
             return fusion_feature_map(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
-                                      proposal_confidence, image_hw, self.points_per_proposal, generator)
+                                      proposal_confidence, image_hw, self.points_per_proposal, generator,
+                                      self.sampling)
         height, width = _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
                                       proposal_confidence, image_hw, self.points_per_proposal)
         dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
