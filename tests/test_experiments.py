@@ -93,7 +93,7 @@ def test_the_synthetic_benchmark_trains_every_cascade_over_three_seeds(tmp_path)
         assert job.recipe.name == "synthetic_small" and job.proposer.network.proposal_head.num_proposals == 64
         assert job.eval.train_split
         variants = dict(job.eval.variants)
-        assert variants == ({"2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+        assert variants == ({"2d3d_x3": ["cascade.recursions=2", "cascade.name=2d3d_x3"]}
                             if job.cascade.name == "2d3d2d3d" else {})
 
 
@@ -109,7 +109,7 @@ def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
         for stage in ("painter", "seg3dto2d"):  # the main job's 2D networks, not the paper's output stride 8
             assert job[stage].network.backbone.output_stride == 16
     assert {job.cascade.name: dict(job.eval.variants) for job in jobs}["2d3d2d3d"] == {
-        "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+        "2d3d_x3": ["cascade.recursions=2", "cascade.name=2d3d_x3"]}
 
 
 def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_path):
@@ -119,7 +119,7 @@ def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_
     assert [(job.cascade.name, job.seed) for job in jobs] == [
         (cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d", "2d3d2d3d") for seed in (0, 1, 2)]
     assert {job.cascade.name: dict(job.eval.variants) for job in jobs}["2d3d2d3d"] == {
-        "2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+        "2d3d_x3": ["cascade.recursions=2", "cascade.name=2d3d_x3"]}
     for job in jobs:
         assert job.recipe.name == "synthetic_small" and job.trainer.max_epochs == 40
         assert (job.data.synthesize.train, job.data.synthesize.val) == (200, 50)
@@ -170,7 +170,7 @@ def test_presets_set_their_variants_settings(presets, variant):
 def test_table1_trains_three_cascades_and_evaluates_2d3d_x3_as_a_variant(presets, variant="synthetic"):
     rows = by_row(presets[variant, "table1"])
     assert {r: j.cascade.name for r, j in rows.items()} == {"3d3d": "3d3d", "3d2d3d": "3d2d3d", "2d3d2d3d": "2d3d2d3d"}
-    assert dict(rows["2d3d2d3d"].eval.variants) == {"2d3d_x3": ["cascade.recursions=3", "cascade.name=2d3d_x3"]}
+    assert dict(rows["2d3d2d3d"].eval.variants) == {"2d3d_x3": ["cascade.recursions=2", "cascade.name=2d3d_x3"]}
     assert not rows["3d3d"].eval.variants and not rows["3d2d3d"].eval.variants
 
 

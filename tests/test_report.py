@@ -369,7 +369,8 @@ def test_the_pipeline_facet_writes_each_cascade_as_the_paper_does():
     assert pipeline(["proposer", "refiner"]) == "3d3d" and pipeline(full) == "3d2d3d"
     assert pipeline(["proposer"], painter=True) == "2d3d"  # PointPainting + VoteNet, not 2d3d2d3d
     assert pipeline(full, painter=True) == "2d3d2d3d"
-    assert pipeline(full, painter=True, recursions=3) == "2d3d2d3d2d3d2d3d"  # Table 6's x3
+    assert pipeline(full, painter=True, recursions=2) == "2d3d2d3d2d3d"  # (2D->3D) x 3: Table 1's 2d3d_x3
+    assert pipeline(full, painter=True, recursions=3) == "2d3d2d3d2d3d2d3d"  # Table 6's last row
     assert pipeline(["proposer", "mystery"]) is None
 
 

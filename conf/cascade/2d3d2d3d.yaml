@@ -7,7 +7,7 @@ cascade:
   name: 2d3d2d3d
   stages: [proposer, seg3dto2d, refiner]
   painter: true           # the points carry the Painter's class probabilities
-  recursions: 1           # passes at evaluation (§3.5; 2d3d_x3 = 3); training runs one
+  recursions: 1           # passes at evaluation (§3.5; 2d3d_x3 = 2, (2D->3D) x 3); training runs one
   repaint_from: seg3dto2d # the 2D stage whose predictions repaint the points of the next pass
   repaint_head: dl3+aux   # ... which of its heads: dl3 | aux | dl3+aux
 refiner:

@@ -1,6 +1,6 @@
 # @package _global_
 # The synthetic benchmark (README, "Synthetic benchmark"): every cascade of the paper -- 3d, 3d3d,
-# 3d2d3d, 2d3d2d3d and 2d3d_x3 (the 2d3d2d3d training's variant with three recursive passes) -- over
+# 3d2d3d, 2d3d2d3d and 2d3d_x3 (the 2d3d2d3d training's variant with two passes, (2D->3D) x 3) -- over
 # three training seeds, each evaluated with 3 point-sampling seeds, on a synthetic set five times the
 # default (1000 train / 250 val rooms), so that the differences between cascades can be told apart
 # from the spread between seeds. CPU-sized networks and recipe (base/synthetic.yaml).

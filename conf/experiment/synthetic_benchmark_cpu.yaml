@@ -1,6 +1,6 @@
 # @package _global_
 # The synthetic benchmark sized for a 2-core CPU (README, "Synthetic benchmark"): the same 12 trainings
-# as synthetic_benchmark (3d, 3d3d, 3d2d3d, 2d3d2d3d, with 2d3d_x3 as 2d3d2d3d's three-pass variant,
+# as synthetic_benchmark (3d, 3d3d, 3d2d3d, 2d3d2d3d, with 2d3d_x3 as 2d3d2d3d's two-pass variant,
 # over seeds 0, 1, 2), with the main job's networks (deeplab_small: DeepLabV3+ at output stride 16),
 # images at 0.4 of the synthetic rooms' size (short side 96) and 300 steps of batch 8 per stage (400
 # train rooms x 6 epochs; the Painter of a 2d3d2d3d gets the same). 200 validation rooms, 4x the main
