@@ -460,6 +460,10 @@ def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades
     assert boxes.shape[1] == 2 * first["refined_boxes"].shape[1]
     torch.testing.assert_close(boxes[:, :first["refined_boxes"].shape[1]], first["refined_boxes"])
     assert len(model.detections(outputs)) == len(batch[keys.SCENE_ID])
+    seen.clear()  # the fit's validation runs one pass: the evaluation after it measures the recursion
+    with torch.no_grad(), pytest.warns(UserWarning, match="self.log"):  # no trainer attached here
+        model.validation_step(batch, 0)
+    assert len(seen) == 1
 
 
 def _train_under_autocast(tmp_path, overrides: list[str], dtype: torch.dtype):

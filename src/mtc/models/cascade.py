@@ -131,7 +131,11 @@ class CascadeModule(pl.LightningModule):
 
     # -- Lightning ----------------------------------------------------------------------------------
     def _step(self, batch: dict, split: str) -> tuple[dict, torch.Tensor]:
-        outputs = self(batch)
+        # One pass, in validation too: the losses and each stage's AP are those of one pass, which
+        # is what training optimises; the recursive passes and their ensemble (cascade.recursions)
+        # are measured by the evaluation after the fit (mtc.engine.evaluate, mtc-eval), which would
+        # otherwise pay for passes whose ensemble the stages' validation AP never sees.
+        outputs = self.run_stages(batch)
         losses = self.compute_losses(outputs)
         total = torch.stack([stage_losses["loss"] for stage_losses in losses.values()]).sum()
         flat = {f"{split}/{name}/{key}": value.detach() for name, stage_losses in losses.items()
