@@ -184,6 +184,8 @@ def test_table2_rows_are_the_papers_train_and_test_fusions(presets, variant="syn
         tests = [job.table.base] + [o.split("=")[1] for v in job.eval.variants.values() for o in v]
         assert job.table.base == (job.refiner.fusion_test if fused else "none")
         assert job.eval.train_split   # the train mIoU column: the training scenes, evaluated
+        # Row 2 fuses the DL3 features "without 2D supervision"; rows 3-6 "add 2D supervision".
+        assert job.seg3dto2d.loss.weight == (0.0 if train == "dl3_features" else 1.0)
         evaluated |= {(train, test) for test in tests}
     assert evaluated == {(r["train"], r["test"]) for r in paper_rows("table2_head_fusion")}
 

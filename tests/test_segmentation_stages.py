@@ -71,6 +71,24 @@ def test_loss_is_eq3_and_ignores_unlabelled_pixels():
     torch.testing.assert_close(losses["loss"], ce(dl3) + 0.4 * ce(aux))
 
 
+def test_loss_weight_scales_eq3_and_zero_takes_the_supervision_away():
+    generator = torch.Generator().manual_seed(1)
+    dl3 = torch.randn(2, NUM_SEG_CLASSES, 5, 7, generator=generator, requires_grad=True)
+    aux = torch.randn(2, NUM_SEG_CLASSES, 5, 7, generator=generator, requires_grad=True)
+    target = torch.randint(0, NUM_SEG_CLASSES, (2, 5, 7), generator=generator)
+    plain = SegmentationLoss()(dl3, aux, target)
+    half = SegmentationLoss(weight=0.5)(dl3, aux, target)
+    torch.testing.assert_close(half["loss"], 0.5 * plain["loss"])
+    unsupervised = SegmentationLoss(weight=0.0)(dl3, aux, target)
+    assert unsupervised["loss"].item() == 0.0 and unsupervised["loss_dl3"].item() == plain["loss_dl3"].item() > 0
+    unsupervised["loss"].backward()  # a graph all the same (DDP), with no gradient in it
+    assert dl3.grad is not None and not dl3.grad.any() and not aux.grad.any()
+    with pytest.raises(ValueError, match="weight must be >= 0"):
+        SegmentationLoss(weight=-1.0)
+    with pytest.raises(ValueError, match="weight must be >= 0"):
+        SegmentationLoss(weight=float("nan"))
+
+
 def test_batch_without_labels_gives_zero_loss_and_finite_gradients():
     dl3 = torch.randn(1, NUM_SEG_CLASSES, 3, 3, requires_grad=True)
     aux = torch.randn(1, NUM_SEG_CLASSES, 3, 3, requires_grad=True)

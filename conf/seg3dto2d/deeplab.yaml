@@ -14,6 +14,7 @@ network:
 loss:
   _target_: mtc.models.segmenter.SegmentationLoss
   aux_weight: 0.4
+  weight: 1.0                # of Eq. 3 in the summed loss (Eq. 7); 0: no 2D supervision (Table 2 row 2)
 fusion:
   _target_: mtc.models.fusion.ProposalFusion
   points_per_proposal: 512   # n of Eq. 1

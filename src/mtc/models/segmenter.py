@@ -83,17 +83,26 @@ def every_head_probabilities(dl3_logits: torch.Tensor, aux_logits: torch.Tensor)
 
 
 class SegmentationLoss(nn.Module):
-    """Eq. 3: ``CE(DL3, Y) + aux_weight * CE(Aux, Y)``, mean over the labelled pixels of the batch."""
+    """Eq. 3: ``CE(DL3, Y) + aux_weight * CE(Aux, Y)``, mean over the labelled pixels of the batch,
+    times ``weight`` in the cascade's summed loss (Eq. 7).
 
-    def __init__(self, aux_weight: float = AUX_WEIGHT, ignore_index: int = SEG_IGNORE):
+    ``weight=0`` takes the 2D supervision away: the network then learns only through what later
+    stages take from it -- Table 2's row 2, the DL3 features fused "without 2D supervision". The
+    two cross-entropies are still returned (``loss_dl3``, ``loss_aux``) to be logged.
+    """
+
+    def __init__(self, aux_weight: float = AUX_WEIGHT, ignore_index: int = SEG_IGNORE, weight: float = 1.0):
         super().__init__()
         if aux_weight < 0:
             raise ValueError(f"aux_weight must be >= 0, got {aux_weight}")
+        if not weight >= 0:
+            raise ValueError(f"weight must be >= 0, got {weight}")
         self.aux_weight = float(aux_weight)
         self.ignore_index = int(ignore_index)
+        self.weight = float(weight)
 
     def extra_repr(self) -> str:
-        return f"aux_weight={self.aux_weight}, ignore_index={self.ignore_index}"
+        return f"aux_weight={self.aux_weight}, ignore_index={self.ignore_index}, weight={self.weight}"
 
     def _cross_entropy(self, logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         if not (target != self.ignore_index).any():
@@ -107,7 +116,10 @@ class SegmentationLoss(nn.Module):
         target = target.long()
         dl3 = self._cross_entropy(dl3_logits, target)
         aux = self._cross_entropy(aux_logits, target)
-        return {"loss": dl3 + self.aux_weight * aux, "loss_dl3": dl3, "loss_aux": aux}
+        loss = dl3 + self.aux_weight * aux
+        if self.weight != 1.0:  # the default adds no multiplication: the same bits as Eq. 3 alone
+            loss = self.weight * loss  # 0 keeps the graph, so DDP still sees every parameter used
+        return {"loss": loss, "loss_dl3": dl3, "loss_aux": aux}
 
 
 class SegmentationStage(Stage):
