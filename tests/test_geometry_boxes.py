@@ -105,6 +105,18 @@ def test_the_compiled_selections_equal_their_torch_twins_and_the_containment_mat
         assert torch.equal(index[j, :len(members)], members) and (index[j, len(members):] == -1).all()
 
 
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_half_precision_inputs_are_tested_as_their_float32_values(dtype):
+    # Under mixed precision a box may arrive in half precision; the compiled kernels take float32.
+    points, boxes = (t.to(dtype) for t in random_points_and_boxes(3))
+    widened = points.float(), boxes.float()
+    assert torch.equal(points_in_boxes(points, boxes), points_in_boxes(*widened))
+    for function, extra in ((first_containing_box, ()), (boxes_holding_points, (25,)), (first_points_in_boxes, (20,))):
+        for a, b in zip(*(result if isinstance(result, tuple) else (result,)
+                          for result in (function(points, boxes, *extra), function(*widened, *extra)))):
+            assert torch.equal(a, b), function.__name__
+
+
 def test_the_compiled_selections_on_empty_inputs():
     points, boxes = random_points_and_boxes(4, num_points=5, num_boxes=3)
     for p, b in ((points[:0], boxes), (points, boxes[:0])):

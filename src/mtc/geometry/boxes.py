@@ -210,8 +210,12 @@ def _one_scene_on_cpu(points: torch.Tensor, boxes: torch.Tensor) -> bool:
 
 
 def _kernel_arrays(points: torch.Tensor, boxes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-    """xyz and boxes as C-contiguous numpy arrays of their promoted dtype (the kernels' input)."""
+    """xyz and boxes as C-contiguous numpy arrays of their promoted dtype (the kernels' input);
+    float32 for half-precision inputs (numpy has no bfloat16, the kernels no float16), whose
+    values float32 holds exactly."""
     dtype = torch.promote_types(points.dtype, boxes.dtype)
+    if dtype not in (torch.float32, torch.float64):
+        dtype = torch.float32
     return points[:, :3].detach().to(dtype).contiguous().numpy(), boxes.detach().to(dtype).contiguous().numpy()
 
 
