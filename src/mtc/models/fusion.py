@@ -28,6 +28,10 @@ The rules, in order (all deterministic given the sampling generator)
      points it contains, and each point drawn by any proposal is written with its assigned
      proposal's features. VoteNet's raw proposals overlap in clusters of tens, so the drawn points
      pile up: an object covered by many proposals is painted far more densely than ``n`` points.
+
+   Which one the authors ran is not known. ``"assigned"`` is the default because every recorded
+   result uses it; on the main job the two differ by less than the training seed moves them
+   (docs/results.md).
 3. **Sampling**: each scene draws one random permutation of its points from ``generator``
    (:func:`sampling_priorities`), its *priorities*. ``"assigned"``: a proposal takes the ``n`` of its
    assigned points of lowest priority value (all of them when it has fewer). ``"contained"``: the
