@@ -35,6 +35,8 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
+from .values import check_flag, parse_value
+
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures"}
 VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
@@ -70,8 +72,6 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
 def _setting(settings: dict, key: str, check, default):
     """``settings[key]`` parsed as mtc-train parses it and passed through ``check``; ``default`` where
     it is not given. ValueError naming the key."""
-    from .values import parse_value
-
     return default if key not in settings else check(parse_value(key, settings[key]), key)
 
 
@@ -85,7 +85,6 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
     from ..engine.report import report_model_evaluation
-    from .values import check_flag
     quiet_library_notices()
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)

@@ -182,10 +182,7 @@ def select_fusion_points(points_xyz: torch.Tensor, point_pixels: torch.Tensor, p
     scene, point, group = scene[by_key], point[by_key], group[by_key]
 
     if sampling == "assigned":  # rule 3: keep the first n of every (scene, proposal) group
-        counts = torch.bincount(group, minlength=batch * num_proposals)
-        starts = torch.cumsum(counts, 0) - counts
-        within = torch.arange(len(group), device=device) - starts[group]
-        drawn = within < points_per_proposal
+        drawn = _first_of_each_group(group, batch * num_proposals, points_per_proposal)
         scene, point, group = scene[drawn], point[drawn], group[drawn]
 
     # Rule 4: the first drawn point (in the preference order) on a pixel wins it.
@@ -226,6 +223,13 @@ def _best_ranked_boxes(xyz: torch.Tensor, ranked_boxes: torch.Tensor) -> tuple[t
     return contained, rank
 
 
+def _first_of_each_group(group: torch.Tensor, num_groups: int, limit: int) -> torch.Tensor:
+    """Mask of the first ``limit`` entries of every group, for ``group`` ids sorted ascending."""
+    counts = torch.bincount(group, minlength=num_groups)
+    within = torch.arange(len(group), device=group.device) - (torch.cumsum(counts, 0) - counts)[group]
+    return within < limit
+
+
 def _drawn_by_some_proposal(xyz: torch.Tensor, usable: torch.Tensor, boxes: torch.Tensor, points_per_proposal: int,
                             generator: torch.Generator | None) -> torch.Tensor:
     """(B, N) bool: the usable points that some proposal draws when each draws up to
@@ -241,9 +245,7 @@ def _drawn_by_some_proposal(xyz: torch.Tensor, usable: torch.Tensor, boxes: torc
         key = torch.randperm(len(point), generator=generator, device=source).to(xyz.device)
         by_key = torch.argsort(proposal * len(point) + key)  # per proposal, its pairs in random order
         point, proposal = point[by_key], proposal[by_key]
-        counts = torch.bincount(proposal, minlength=boxes.shape[1])
-        within = torch.arange(len(point), device=xyz.device) - (torch.cumsum(counts, 0) - counts)[proposal]
-        drawn[b, candidates[point[within < points_per_proposal]]] = True
+        drawn[b, candidates[point[_first_of_each_group(proposal, boxes.shape[1], points_per_proposal)]]] = True
     return drawn
 
 
