@@ -1,7 +1,7 @@
 # @package _global_
 # Table 1: the four cascades 3d3d, 3d2d3d, 2d3d2d3d, 2d3d_x3 (AP@0.25/0.50/0.75, mAP).
 # Three trainings: 2d3d_x3 trains exactly as 2d3d2d3d, so it is that job's variant 2d3d_x3
-# (3 recursive passes on the same weights) - rows/table1/2d3d2d3d.yaml.
+# (2 passes on the same weights: (2D->3D) x 3) - rows/table1/2d3d2d3d.yaml.
 # On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
 #   mtc-train -m experiment=paper_table1            (protocol=paper: x 5 training seeds)
 defaults:
