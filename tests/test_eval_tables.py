@@ -74,6 +74,16 @@ def test_methods_table_is_one_of_tables_9_to_12_and_accepts_mean_std(result):
         methods_table({"x": flat}, "AR@0.5")
 
 
+def test_methods_table_mAP_column_names_the_thresholds_it_averages(result):
+    other = evaluate_detections(*bench.synthetic_set(12, predictions=20, seed=3), iou_thresholds=(0.5, 0.6))
+    table = methods_table({"x": other}, "mAP")
+    assert table.columns[-1] == "mAP (AP@0.50, 0.60)" and table.formatted()[0][-1] == f"{100 * other.map:.1f}"
+    assert methods_table({"x": result}, "mAP").columns[-1] == "mAP (AP.25:.95)"
+    with pytest.raises(ValueError, match=r"different IoU thresholds: x: 0.50, 0.60; y: 0.25, 0.30"):
+        methods_table({"x": other, "y": result}, "mAP")
+    assert methods_table({"x": other, "y": result}, "AP@0.5").columns[-1] == "AP@0.50"
+
+
 def test_markdown_json_and_rich_output(result, tmp_path):
     table = metrics_table(result, title="Synthetic")
     markdown = table.to_markdown()

@@ -205,14 +205,18 @@ def metrics_table(result: Result, metrics: Sequence[str] | None = None, title: s
 def methods_table(results: Mapping[str, Result], metric: str = "AP@0.25", title: str | None = None,
                   classes: Sequence[str] = PAPER_CLASS_ORDER, decimals: int = 1) -> ResultTable:
     """Several methods at one metric, like one of the paper's Tables 9-12: rows the methods, columns
-    the classes in the paper's order and the overall figure (headed by the metric)."""
+    the classes in the paper's order and the overall figure (headed by the metric). A mAP column says
+    which IoU thresholds it averages, as :func:`metrics_table`'s row does; mAPs over different
+    thresholds do not share a column."""
     if not results:
         raise ValueError("methods_table needs at least one method")
-    label = _metric_label(metric)
-    rows = []
-    for name, result in results.items():
-        means, stds = _values(result)
-        rows.append(_row(means, stds, metric, classes))
+    values = {name: _values(result) for name, result in results.items()}
+    grids = {name: _evaluated_thresholds(means) or MAP_IOU_THRESHOLDS for name, (means, _) in values.items()}
+    if metric == "mAP" and len(set(grids.values())) > 1:
+        raise ValueError("methods_table: these mAPs average different IoU thresholds: " + "; ".join(
+            f"{name}: {', '.join(threshold_key(t) for t in grid)}" for name, grid in grids.items()))
+    label = _metric_label(metric, next(iter(grids.values())))
+    rows = [_row(means, stds, metric, classes) for means, stds in values.values()]
     return ResultTable(title=title or f"3D detection on SUN RGB-D: per-category {label}", row_header="Method",
                        rows=tuple(results), columns=_columns(classes, label), cells=tuple(rows), decimals=decimals)
 
