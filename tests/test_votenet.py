@@ -129,6 +129,28 @@ def test_scenes_without_gt_and_padding_do_not_break_the_loss():
     assert all(torch.isfinite(p.grad).all() for p in net.parameters() if p.grad is not None)
 
 
+def test_a_batch_without_any_gt_box_is_all_negatives():
+    """M = 0 -- collate's padding when no scene of a batch holds one of the 10 classes -- must not
+    crash (a SUN RGB-D validation batch can be such), and costs what invalid padding costs."""
+    torch.manual_seed(3)
+    net = tiny_votenet()
+    points, gt, labels, valid = room_with_boxes(torch.Generator().manual_seed(0), batch=2, points=512)
+    prediction = net(points)
+    empty = VoteNetLoss()(prediction, gt[:, :0], labels[:, :0], valid[:, :0])
+    padded = VoteNetLoss()(prediction, torch.zeros_like(gt), torch.full_like(labels, -1), torch.zeros_like(valid))
+    for name in ("loss", "vote", "objectness", "box", "semantic"):
+        torch.testing.assert_close(empty[name], padded[name], msg=name)
+    assert float(empty["positive_ratio"]) == 0.0 and float(empty["vote"]) == 0.0 and float(empty["box"]) == 0.0
+    # Every proposal is a negative: the objectness term is the mean cross-entropy against class 0,
+    # weighted 0.2 (VoteNet's negative weight, not normalised away: the mean is over proposals).
+    negatives = 0.2 * torch.nn.functional.cross_entropy(prediction["objectness_logits"].transpose(1, 2),
+                                                        torch.zeros(2, 32, dtype=torch.long))
+    torch.testing.assert_close(empty["objectness"], negatives, rtol=1e-5, atol=1e-6)
+    empty["loss"].backward()
+    grads = [p.grad for p in net.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
 def test_training_steps_lower_the_loss():
     """The vote loss is the term every seed contributes to, so it falls from the first steps (the box
     terms only count positive proposals and jump while there are few). It falls within ~10 steps and

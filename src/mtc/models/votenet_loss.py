@@ -6,14 +6,16 @@
 Targets:
 
 * **votes** -- a seed inside a GT box votes for that box's centre; a seed inside several keeps up
-  to ``max_votes_per_seed`` (3, as VoteNet's SUN RGB-D data) in box order and is charged the L1
-  distance to the nearest of them; seeds in no box are not charged.
+  to ``max_votes_per_seed`` (3, as VoteNet's SUN RGB-D data) and is charged the L1 distance to the
+  nearest of them; seeds in no box are not charged. The 3 are the first in box order; VoteNet's data
+  keeps the first two and the last (its third slot is overwritten by every later box), which differs
+  only for a seed inside four or more boxes (2 of 3,072 seeds of a real scene, vote loss 1.9e-4).
 * **objectness** -- a proposal whose aggregated vote lies within 0.3 m of a GT centre is positive,
   beyond 0.6 m negative, in between ignored; class weights 0.2 / 0.8.
 * **assignment** -- each proposal is matched to the GT box whose centre is nearest its aggregated
   vote; heading, size and class targets come from that box. Padded GT boxes never match
   (VoteNet pads with zeros at the origin; we exclude them, which only differs when an object sits
-  at the camera).
+  at the camera). A batch with no GT box at all (M = 0) is all negatives.
 * **centre** -- squared distance from each positive proposal's centre to the nearest GT centre,
   plus from each GT centre to the nearest predicted centre (a chamfer loss).
 """
@@ -77,6 +79,14 @@ class VoteNetLoss(nn.Module):
     def forward(self, prediction: dict[str, torch.Tensor], gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
                 gt_valid: torch.Tensor) -> dict[str, torch.Tensor]:
         coder = self.box_coder
+        if gt_boxes.shape[1] == 0:
+            # No scene of the batch holds a box (collate pads to the batch's largest count, here 0):
+            # one padded box, never valid, gives every term its no-object value -- all proposals
+            # negative, no vote or box targets -- where the reductions over M would have nothing to
+            # reduce. VoteNet always pads to 64 boxes.
+            gt_boxes = gt_boxes.new_zeros(gt_boxes.shape[0], 1, gt_boxes.shape[-1])
+            gt_labels = gt_labels.new_full((gt_labels.shape[0], 1), -1)
+            gt_valid = gt_valid.new_zeros(gt_valid.shape[0], 1)
         vote = self.vote_loss(prediction["seed_xyz"], prediction["vote_xyz"], gt_boxes, gt_valid)
 
         # Objectness from the distance of each aggregated vote to the nearest GT centre.
