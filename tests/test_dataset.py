@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader
 from mtc.data import batch as keys
 from mtc.data.classes import SEG_IGNORE
 from mtc.data.collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB, collate_scenes
-from mtc.data.datamodule import SUNRGBDDataModule
+from mtc.data.datamodule import SUNRGBDDataModule, drops_a_single_scene
 from mtc.data.dataset import EpochSampler, SampleKey, SUNRGBDDataset
 from mtc.data.errors import DataError
 from mtc.data.painter_cache import PainterCacheWriter
@@ -341,6 +341,27 @@ def test_datamodule_loaders(sunrgbd_mini: Path, point_cache: Path):
     unseeded.setup("fit")
     assert unseeded.datasets["train"].seed == 1234 and unseeded.datasets["val"].sampling_seed == 0
 
+
+
+def test_a_last_training_batch_of_one_scene_is_dropped(writable_mini: Path, point_cache: Path):
+    """DeepLabV3+'s image pooling cannot train BatchNorm on one image: SUN RGB-D's 5,285 training
+    scenes at batch size 2 or 4 would end every epoch in a ValueError."""
+    assert drops_a_single_scene(5285, 4) and drops_a_single_scene(5285, 2) and not drops_a_single_scene(5285, 8)
+    assert not drops_a_single_scene(7, 1) and not drops_a_single_scene(6, 4) and not drops_a_single_scene(0, 2)
+    (writable_mini / "train_data_idx.txt").write_text("1\n2\n3\n")  # 3 training scenes
+    (writable_mini / "val_data_idx.txt").write_text("4\n")
+    module = SUNRGBDDataModule(writable_mini, num_points=500, batch_size=2, num_workers=0, seed=0,
+                               point_cache_dir=point_cache, augmentation={"photometric": False}, pad_multiple=64)
+    module.setup("fit")
+    loader = module.train_dataloader()
+    assert len(loader) == 1
+    batches = [batch[keys.SCENE_ID] for batch in loader]
+    assert len(batches) == 1 and len(batches[0]) == 2  # the shuffled third scene waits for another epoch
+    assert len(module.val_dataloader()) == 1  # evaluation keeps every scene, a batch of one included
+    module.batch_size = 3
+    assert len(module.train_dataloader()) == 1  # no remainder, nothing dropped
+    module.batch_size = 1
+    assert len(module.train_dataloader()) == 3
 
 
 def test_an_evaluation_can_read_the_train_split_unaugmented(sunrgbd_mini: Path, point_cache: Path):

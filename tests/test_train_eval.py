@@ -269,6 +269,7 @@ def test_evaluation_settings_are_refused_before_training(tmp_path, override, mes
     ("refiner.fusion_test=dl4", r"^refiner: Refiner: fusion_test must be one of"),
     ("recipe.optimizer.lr=-1", r"^recipe: the optimiser or its schedule refuses these settings: Invalid learning rate"),
     ("data.num_points=0", r"^data: num_points must be >= 1, got 0$"),
+    ("data.batch_size=1", r"^data.batch_size=1: seg3dto2d trains a DeepLabV3\+, whose image-pooling BatchNorm "),
 ])
 def test_a_painted_cascade_refuses_its_stages_settings_before_the_painter_trains(tmp_path, override, message):
     """A painted cascade builds its stages after its Painter's run: each value a constructor refuses
@@ -339,6 +340,23 @@ def test_backbone_groups_select_each_2d_network_separately(tmp_path):
     default = compose_train(tmp_path, [])
     assert default.painter.network.backbone.depth == default.seg3dto2d.network.backbone.depth == 18
     assert default.painter.network.backbone.pretrained is None  # tests and presets never need weights
+
+
+def test_a_training_batch_of_one_is_refused_only_where_a_2d_network_trains(tmp_path):
+    from mtc.engine.build import ConfigError, build_model
+    from mtc.engine.train import check_training_batch_size
+
+    for cascade, refused in (("2d", "painter"), ("3d2d", "seg3dto2d"), ("3d3d", None)):
+        cfg = compose_train(tmp_path, TINY_2D + [f"cascade={cascade}", "data.batch_size=1"])
+        model = build_model(cfg, load_init_weights=False)
+        if refused is None:
+            check_training_batch_size(cfg, model)
+        else:
+            with pytest.raises(ConfigError, match=f"^data.batch_size=1: {refused} trains a DeepLabV3"):
+                check_training_batch_size(cfg, model)
+        with open_dict(cfg):
+            cfg.data.batch_size = 2
+        check_training_batch_size(cfg, model)
 
 
 def test_unknown_stage_list_is_a_config_error(tmp_path):

@@ -7,6 +7,8 @@ _target_: mtc.data.datamodule.SUNRGBDDataModule
 root: ${paths.data_dir}/sunrgbd/sunrgbd_trainval
 label_version: v2
 num_points: 20000
+# Training batch: >= 2 where a 2D network trains (BatchNorm). A last batch of one scene is dropped
+# (5,285 scenes leave one at batch 2 and 4); data.drop_last=true drops any smaller last batch.
 batch_size: 8
 num_workers: 4
 augmentation:

@@ -37,6 +37,12 @@ EVALUATION_SPLITS = ("val", "test", "train")
 _TRAIN_EVALUATION = "train_evaluation"   # the datasets key of the unaugmented train split
 
 
+def drops_a_single_scene(num_samples: int, batch_size: int) -> bool:
+    """Whether an epoch of ``num_samples`` (this rank's) in batches of ``batch_size`` would end with a
+    batch of one scene, which the training loader drops (``drop_last`` of :class:`SUNRGBDDataModule`)."""
+    return batch_size > 1 and num_samples % batch_size == 1
+
+
 class SUNRGBDDataModule(pl.LightningDataModule):
     """SUN RGB-D loaders yielding batches of :mod:`mtc.data.batch`.
 
@@ -59,7 +65,10 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         pad_multiple: padded image sides are multiples of this (the 2D network's stride).
         pin_memory: pin batches (only when CUDA is available).
         persistent_workers: keep workers between epochs (only when num_workers > 0).
-        drop_last: drop the last, smaller training batch.
+        drop_last: drop the last, smaller training batch. Without it, a last batch of a single scene
+            is dropped all the same (when ``batch_size`` > 1): BatchNorm cannot train on one image of
+            a 1x1 map (DeepLabV3+'s image pooling raises), and SUN RGB-D's 5,285 training scenes
+            leave one over at batch sizes 2 and 4. The shuffle drops a different scene each epoch.
         held_out_fold: ``{index: k, folds: K}`` (:class:`~mtc.data.folds.HeldOutFold`): the train split
             without its fold k of K, for training as for evaluating it (the Painters of cross-fitted
             painting, :mod:`mtc.engine.pointpainting`); None: the whole split.
@@ -192,7 +201,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         # run must start at its restored epoch, not at 0.
         epoch = self._trainer_epoch()
         sampler.set_epoch(epoch)
-        loader = self._loader(dataset, self.batch_size, sampler=sampler, drop_last=self.drop_last)
+        loader = self._loader(dataset, self.batch_size, sampler=sampler,
+                              drop_last=self.drop_last or drops_a_single_scene(len(sampler), self.batch_size))
         if self._resume_at is not None:
             resume_epoch, batches_done = self._resume_at
             self._resume_at = None

@@ -25,6 +25,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
+from ..models.deeplab import ASPP
 from .build import ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
@@ -72,6 +73,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
 
     datamodule = build_datamodule(cfg)
     model = build_model(cfg)
+    check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
@@ -130,7 +132,21 @@ def check_cascade_builds(cfg: DictConfig) -> None:
     with open_dict(preview):
         preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
     build_datamodule(cfg)
-    build_model(preview, load_init_weights=False)
+    check_training_batch_size(cfg, build_model(preview, load_init_weights=False))
+
+
+def check_training_batch_size(cfg: DictConfig, model) -> None:
+    """A training batch of one image cannot train the BatchNorm of DeepLabV3+'s image pooling (it
+    normalises a 1x1 map, one value per channel): said before the fit, in the config's words, rather
+    than as PyTorch's ValueError at the first step. (A last batch of one is dropped by the data module.)"""
+    batch_size = cfg.get("data", {}).get("batch_size")
+    if batch_size is None or int(batch_size) != 1:
+        return
+    stages = [name for name, stage in model.stages.items() if any(isinstance(m, ASPP) for m in stage.modules())]
+    if stages:
+        raise ConfigError(f"data.batch_size=1: {' and '.join(stages)} trains a DeepLabV3+, whose image-pooling "
+                          "BatchNorm needs at least 2 images per training batch; use data.batch_size>=2 "
+                          "(a cascade without 2D stages, e.g. cascade=3d3d, trains with 1)")
 
 
 def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:
