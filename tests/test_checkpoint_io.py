@@ -132,3 +132,27 @@ def test_cpu_ddp_with_sync_batchnorm_is_a_config_error(tmp_path):
     assert cfg.trainer.strategy == "ddp" and cfg.trainer.sync_batchnorm and cfg.trainer.devices == 2
     with pytest.raises(ConfigError, match="trainer.sync_batchnorm=false"):
         build_trainer(cfg)
+
+
+def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpoint():
+    """A checkpoint's stored configuration predates options added to mtc later: ``+key=value`` adds
+    one under an existing group (mtc-eval last.ckpt +proposer.network.proposal_head.eval_cluster_sampling=seed_fps);
+    ``key=value`` changes only keys it has, and the errors say which form to use."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.checkpoint import config_from_checkpoint
+
+    stored = {"mtc_config": {"proposer": {"network": {"proposal_head": {"num_proposals": 256}}}, "seed": 0}}
+    cfg = config_from_checkpoint(stored, ["+proposer.network.proposal_head.eval_cluster_sampling=seed_fps",
+                                          "seed=3"])
+    assert cfg.proposer.network.proposal_head == {"num_proposals": 256, "eval_cluster_sampling": "seed_fps"}
+    assert cfg.seed == 3 and stored["mtc_config"]["seed"] == 0
+    for override, message in [
+        ("proposer.network.proposal_head.radius=0.3",
+         r"has no key 'proposer.network.proposal_head.radius'.*added with \+proposer.network.proposal_head.radius=\.\.\.$"),
+        ("+seed=1", r"has 'seed' already \(change it with seed=\.\.\.\)$"),
+        ("+voting.vote_factor=2", r"has no group 'voting' to add 'vote_factor' to$"),
+        ("+seed.x=1", r"has no group 'seed' to add 'x' to$"),
+        ("+=1", r"is not of the form key=value$"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            config_from_checkpoint(stored, [override])

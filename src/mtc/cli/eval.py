@@ -1,8 +1,10 @@
 """``mtc-eval CHECKPOINT [key=value ...]``: evaluate a checkpoint with the paper's protocol.
 
 The model is rebuilt from the configuration stored in the checkpoint; ``key=value`` overrides apply
-on top of it (``proposer.postprocess.nms_iou=0.3``, ``data.root=/elsewhere``), and these keys set
-the evaluation itself:
+on top of it (``proposer.postprocess.nms_iou=0.3``, ``data.root=/elsewhere``), ``+key=value`` adds
+an option newer than the checkpoint
+(``+proposer.network.proposal_head.eval_cluster_sampling=seed_fps``), and these keys set the
+evaluation itself:
 
     eval.seeds=[0,1,2,3,4]     point-sampling seeds (default: those the run was evaluated with after
                                training, so its table is reproduced; the paper's five otherwise)

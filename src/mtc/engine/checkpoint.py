@@ -11,7 +11,7 @@ import zipfile
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from .build import ConfigError, build_model
@@ -51,21 +51,45 @@ def _unreadable_because(path: Path, error: Exception) -> str:
 
 def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None) -> DictConfig:
     """The stored configuration with ``key=value`` overrides applied. The stored configuration is
-    complete (every key the model was built from), so an override may only change existing keys."""
+    complete (every key the model was built from), so ``key=value`` may only change existing keys.
+    ``+key=value`` adds a key it lacks -- an option mtc gained after the checkpoint was written, which
+    the stored model was built without (its constructor's default) -- under an existing group."""
     cfg = OmegaConf.create(checkpoint["mtc_config"])
     OmegaConf.set_struct(cfg, True)
     for override in overrides or []:
-        key, separator, _ = override.partition("=")
-        if not separator or not key:
+        key, separator, value = override.partition("=")
+        if not separator or not key.lstrip("+"):
             raise ConfigError(f"override {override!r} is not of the form key=value")
+        if key.startswith("+"):
+            cfg = _add_key(cfg, key[1:], value, override)
+            continue
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
         except OmegaConfBaseException as error:
-            reason = getattr(error, "msg", str(error))
+            reason = str(getattr(error, "msg", error)).splitlines()[0]
             raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no key "
-                              f"{key!r}, or the value does not fit ({reason})") from error
+                              f"{key!r}, or the value does not fit ({reason}); an option newer than the "
+                              f"checkpoint is added with +{key}=...") from error
     OmegaConf.set_struct(cfg, False)
     return cfg
+
+
+def _add_key(cfg: DictConfig, key: str, value: str, override: str) -> DictConfig:
+    parent, _, _ = key.rpartition(".")
+    if OmegaConf.select(cfg, key, default=_ABSENT) is not _ABSENT:
+        raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has {key!r} "
+                          f"already (change it with {key}=...)")
+    if parent and not isinstance(OmegaConf.select(cfg, parent, default=None), DictConfig):
+        raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no group "
+                          f"{parent!r} to add {key.rpartition('.')[2]!r} to")
+    try:
+        with open_dict(cfg):
+            return OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{key}={value}"]))
+    except OmegaConfBaseException as error:
+        raise ConfigError(f"cannot apply override {override!r}: {getattr(error, 'msg', str(error))}") from error
+
+
+_ABSENT = object()
 
 
 def load_model(path: str | Path, overrides: list[str] | None = None):
