@@ -73,6 +73,32 @@ def test_forward_shapes_and_painted_channels():
         net(torch.randn(2, 512, 4))
 
 
+def test_cluster_centres_are_fps_over_votes_or_over_seeds_by_mode():
+    """VoteNet's --cluster_sampling: vote_fps clusters around FPS-sampled votes, seed_fps around the
+    votes of FPS-sampled seeds; one setting for training mode, one for evaluation mode."""
+    from mtc.ops import furthest_point_sample, gather_points
+
+    torch.manual_seed(4)
+    net = tiny_votenet()
+    head = net.proposal_head
+    head.cluster_sampling, head.eval_cluster_sampling = "vote_fps", "seed_fps"
+    with torch.no_grad():  # votes far from their seeds, so that the two samplings pick other centres
+        net.voting.layers[-1].weight.mul_(30.0)
+    points = torch.randn(2, 512, 4)
+    for training, sampled in ((True, "vote_xyz"), (False, "seed_xyz")):
+        out = net.train(training)(points)
+        expected = gather_points(out["vote_xyz"], furthest_point_sample(out[sampled], 32))
+        torch.testing.assert_close(out["aggregated_xyz"], expected)
+        other = "seed_xyz" if sampled == "vote_xyz" else "vote_xyz"
+        assert not torch.equal(expected, gather_points(out["vote_xyz"], furthest_point_sample(out[other], 32)))
+    with pytest.raises(ValueError, match="eval_cluster_sampling must be one of"):
+        ProposalHead(num_proposals=8, seed_feature_dim=64, eval_cluster_sampling="seed")
+    two_votes = VoteNet(net.backbone, VotingModule(64, vote_factor=2),
+                        ProposalHead(num_proposals=8, seed_feature_dim=64, cluster_sampling="seed_fps"))
+    with pytest.raises(ValueError, match="one vote per seed"):
+        two_votes.train()(points)
+
+
 def test_boxes_are_differentiable_in_the_network_parameters():
     torch.manual_seed(1)
     net = tiny_votenet()
@@ -182,6 +208,7 @@ def test_the_configs_fps_backend_reaches_every_sampling_call(monkeypatch):
     from hydra.utils import instantiate
 
     import mtc.models.pointnet2 as pointnet2
+    import mtc.models.votenet as votenet
 
     with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
         cfg = compose("train", overrides=["proposer=votenet_small", "proposer.network.backbone.fps_backend=torch"])
@@ -194,10 +221,12 @@ def test_the_configs_fps_backend_reaches_every_sampling_call(monkeypatch):
         return real(xyz, num_samples, backend=backend)
 
     monkeypatch.setattr(pointnet2, "furthest_point_sample", recording)
+    monkeypatch.setattr(votenet, "furthest_point_sample", recording)  # the head's seed_fps
     points, *_ = room_with_boxes(torch.Generator().manual_seed(0), batch=1, points=1024)
-    net.eval()
-    with torch.no_grad():
-        net(points)
-    assert backends == ["torch"] * 5
+    for training in (True, False):  # vote_fps in training, seed_fps in evaluation (the config's)
+        backends.clear()
+        with torch.no_grad():
+            net.train(training)(points)
+        assert backends == ["torch"] * 5, training
     with pytest.raises(ValueError, match="fps_backend must be one of"):
         PointNet2Backbone(fps_backend="graph")

@@ -24,6 +24,15 @@ network:
     num_neighbours: 16
     seed_feature_dim: 256
     fps_backend: ${..backbone.fps_backend}
+    # Cluster centres, in training / in evaluation (validation too): vote_fps (FPS over the votes) |
+    # seed_fps (FPS over the seeds, their votes). VoteNet's protocol: it trains with vote_fps and
+    # evaluates SUN RGB-D with seed_fps (its README's eval command), as MMDetection3D's VoteNet does
+    # (sample_mod vote / seed); the paper does not say. The weights do not depend on the evaluation's
+    # choice. A checkpoint written before this key existed evaluates with vote_fps, as it was evaluated
+    # then (the constructor's default); +proposer.network.proposal_head.eval_cluster_sampling=seed_fps
+    # on mtc-eval gives it this protocol.
+    cluster_sampling: vote_fps
+    eval_cluster_sampling: seed_fps
 loss:
   _target_: mtc.models.votenet_loss.VoteNetLoss
   near_threshold: 0.3

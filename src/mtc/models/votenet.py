@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..data.classes import NUM_CLASSES
-from ..ops import FPSBackend
+from ..ops import FPSBackend, furthest_point_sample
 from .box_coder import BoxCoder
 from .pointnet2 import PointNet2Backbone, SetAbstraction
 
@@ -45,19 +45,39 @@ class VotingModule(nn.Module):
         return vote_xyz, vote_features
 
 
+CLUSTER_SAMPLINGS = ("vote_fps", "seed_fps")
+
+
 class ProposalHead(nn.Module):
-    """Aggregate votes into ``num_proposals`` clusters (FPS over votes, ball of 0.3 m) and predict boxes.
+    """Aggregate votes into ``num_proposals`` clusters (ball of 0.3 m) and predict boxes.
 
     Per proposal it predicts objectness (2), a centre offset (3), heading bin scores and normalised
     residuals (2 x bins), size class scores and normalised residuals (4 x size classes), and class
     scores -- VoteNet's output layout. ``fps_backend``: the clustering's sampling backend (see
     :class:`~mtc.models.pointnet2.SetAbstraction`).
+
+    **Cluster centres** (VoteNet's ``--cluster_sampling``): ``vote_fps`` draws them by furthest
+    point sampling over the votes, ``seed_fps`` over the seeds and takes those seeds' votes.
+    ``cluster_sampling`` applies in training mode and ``eval_cluster_sampling`` in evaluation mode
+    (validation included). VoteNet trains with ``vote_fps`` and its SUN RGB-D evaluation command
+    passes ``seed_fps``, as MMDetection3D's VoteNet does (``sample_mod`` ``vote`` / ``seed``); the
+    paper does not say. ``seed_fps`` needs one vote per seed (``vote_factor`` 1). The configs
+    (conf/proposer/votenet.yaml) evaluate with ``seed_fps``; the constructor's default stays
+    ``vote_fps``, so that a checkpoint whose stored configuration predates the option is evaluated
+    as it was before.
     """
 
     def __init__(self, num_classes: int = NUM_CLASSES, num_proposals: int = 256, radius: float = 0.3,
                  num_neighbours: int = 16, seed_feature_dim: int = 256, box_coder: BoxCoder | None = None,
-                 fps_backend: FPSBackend = "auto"):
+                 fps_backend: FPSBackend = "auto", cluster_sampling: str = "vote_fps",
+                 eval_cluster_sampling: str = "vote_fps"):
         super().__init__()
+        for name, value in (("cluster_sampling", cluster_sampling), ("eval_cluster_sampling", eval_cluster_sampling)):
+            if value not in CLUSTER_SAMPLINGS:
+                raise ValueError(f"{name} must be one of {CLUSTER_SAMPLINGS}, got {value!r}")
+        self.cluster_sampling = cluster_sampling
+        self.eval_cluster_sampling = eval_cluster_sampling
+        self.fps_backend = fps_backend
         self.num_classes = int(num_classes)
         self.num_proposals = int(num_proposals)
         self.box_coder = box_coder or BoxCoder()
@@ -70,8 +90,17 @@ class ProposalHead(nn.Module):
             nn.Conv1d(128, 2 + 3 + 2 * nh + 4 * ns + self.num_classes, 1),
         )
 
-    def forward(self, vote_xyz: torch.Tensor, vote_features: torch.Tensor) -> dict[str, torch.Tensor]:
-        centres, features, _ = self.aggregation(vote_xyz, vote_features)
+    def forward(self, vote_xyz: torch.Tensor, vote_features: torch.Tensor,
+                seed_xyz: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        centre_indices = None
+        if (self.cluster_sampling if self.training else self.eval_cluster_sampling) == "seed_fps":
+            if seed_xyz is None or seed_xyz.shape[:2] != vote_xyz.shape[:2]:
+                raise ValueError("ProposalHead: seed_fps clusters around the votes of FPS-sampled seeds, so it "
+                                 "needs the seeds' xyz and one vote per seed (vote_factor 1), got "
+                                 f"{None if seed_xyz is None else tuple(seed_xyz.shape)} seeds for "
+                                 f"{tuple(vote_xyz.shape)} votes")
+            centre_indices = furthest_point_sample(seed_xyz.detach(), self.num_proposals, backend=self.fps_backend)
+        centres, features, _ = self.aggregation(vote_xyz, vote_features, centre_indices)
         raw = self.layers(features.transpose(1, 2)).transpose(1, 2)  # (B, K, D)
         return self.decode(centres, raw)
 
@@ -126,6 +155,6 @@ class VoteNet(nn.Module):
     def forward(self, points: torch.Tensor) -> dict[str, torch.Tensor]:
         seeds = self.backbone(points)
         vote_xyz, vote_features = self.voting(seeds.seed_xyz, seeds.seed_features)
-        out = self.proposal_head(vote_xyz, vote_features)
+        out = self.proposal_head(vote_xyz, vote_features, seeds.seed_xyz)
         out.update(seed_xyz=seeds.seed_xyz, seed_indices=seeds.seed_indices, vote_xyz=vote_xyz)
         return out
