@@ -66,30 +66,34 @@ def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None)
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
         except OmegaConfBaseException as error:
-            reason = str(getattr(error, "msg", error)).splitlines()[0]
             raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no key "
-                              f"{key!r}, or the value does not fit ({reason}); an option newer than the "
-                              f"checkpoint is added with +{key}=...") from error
+                              f"{key!r}, or the value does not fit ({_reason(error)}); an option newer than "
+                              f"the checkpoint is added with +{key}=...") from error
     OmegaConf.set_struct(cfg, False)
     return cfg
 
 
+_ABSENT = object()
+
+
 def _add_key(cfg: DictConfig, key: str, value: str, override: str) -> DictConfig:
-    parent, _, _ = key.rpartition(".")
+    parent, _, leaf = key.rpartition(".")
     if OmegaConf.select(cfg, key, default=_ABSENT) is not _ABSENT:
         raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has {key!r} "
                           f"already (change it with {key}=...)")
     if parent and not isinstance(OmegaConf.select(cfg, parent, default=None), DictConfig):
         raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no group "
-                          f"{parent!r} to add {key.rpartition('.')[2]!r} to")
+                          f"{parent!r} to add {leaf!r} to")
     try:
         with open_dict(cfg):
             return OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{key}={value}"]))
     except OmegaConfBaseException as error:
-        raise ConfigError(f"cannot apply override {override!r}: {getattr(error, 'msg', str(error))}") from error
+        raise ConfigError(f"cannot apply override {override!r}: {_reason(error)}") from error
 
 
-_ABSENT = object()
+def _reason(error: OmegaConfBaseException) -> str:
+    """OmegaConf's message without the full_key / object_type lines it appends (one-line errors)."""
+    return str(getattr(error, "msg", error)).splitlines()[0]
 
 
 def load_model(path: str | Path, overrides: list[str] | None = None):

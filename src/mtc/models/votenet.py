@@ -77,7 +77,6 @@ class ProposalHead(nn.Module):
                 raise ValueError(f"{name} must be one of {CLUSTER_SAMPLINGS}, got {value!r}")
         self.cluster_sampling = cluster_sampling
         self.eval_cluster_sampling = eval_cluster_sampling
-        self.fps_backend = fps_backend
         self.num_classes = int(num_classes)
         self.num_proposals = int(num_proposals)
         self.box_coder = box_coder or BoxCoder()
@@ -99,7 +98,8 @@ class ProposalHead(nn.Module):
                                  "needs the seeds' xyz and one vote per seed (vote_factor 1), got "
                                  f"{None if seed_xyz is None else tuple(seed_xyz.shape)} seeds for "
                                  f"{tuple(vote_xyz.shape)} votes")
-            centre_indices = furthest_point_sample(seed_xyz.detach(), self.num_proposals, backend=self.fps_backend)
+            centre_indices = furthest_point_sample(seed_xyz.detach(), self.num_proposals,
+                                                   backend=self.aggregation.fps_backend)
         centres, features, _ = self.aggregation(vote_xyz, vote_features, centre_indices)
         raw = self.layers(features.transpose(1, 2)).transpose(1, 2)  # (B, K, D)
         return self.decode(centres, raw)
