@@ -22,7 +22,7 @@ from mtc.models.refiner_network import RefinerPointNet
 from mtc.models.painting import bilinear_pixel_values, fusion_dropout_mask
 from mtc.models.refiner_points import sample_roi_points
 from mtc.models.refiner_targets import decode_residuals, encode_residuals, iou_target, refiner_targets
-from test_segmentation_stages import HEIGHT, WIDTH, camera_batch, proposer
+from test_segmentation_stages import HEIGHT, WIDTH, camera_batch, proposer, seg3dto2d
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
@@ -326,6 +326,30 @@ def test_loss_is_finite_and_the_box_term_vanishes_without_gt():
              "gt_valid": torch.zeros(2, 0, dtype=torch.bool)}
     losses = stage.compute_loss({**empty, **stage(empty)})
     assert float(losses["loss_box"].detach()) == 0.0 and torch.isfinite(losses["loss"])
+
+
+def test_a_batch_without_any_gt_box_trains_and_validates_the_whole_3d2d3d_cascade():
+    """M = 0 (no scene of the batch holds one of the 10 classes: collate pads to no box at all)
+    through every stage's loss, the backward pass and every stage's validation metrics."""
+    torch.manual_seed(5)
+    cascade = CascadeModule({"proposer": proposer(), "seg3dto2d": seg3dto2d(), "refiner": refiner(SEG)})
+    batch = camera_batch()
+    batch.update(gt_boxes=batch["gt_boxes"][:, :0], gt_labels=batch["gt_labels"][:, :0],
+                 gt_valid=batch["gt_valid"][:, :0])
+    losses = cascade.compute_losses(cascade.train()(batch))
+    assert set(losses) == {"proposer", "seg3dto2d", "refiner"}
+    assert all(torch.isfinite(value).all() for stage in losses.values() for value in stage.values())
+    assert float(losses["proposer"]["box"]) == 0.0 and float(losses["refiner"]["loss_box"]) == 0.0
+    sum(stage["loss"] for stage in losses.values()).backward()
+    grads = [p.grad for p in cascade.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    with torch.no_grad():
+        outputs = cascade.eval()(batch)
+    for stage in cascade.stages.values():
+        stage.update_metrics(outputs, "val")
+    metrics = {name: stage.compute_metrics("val") for name, stage in cascade.stages.items()}
+    assert metrics["seg3dto2d"] and all(math.isfinite(v) for v in metrics["seg3dto2d"].values())
+    assert len(cascade.detections(outputs)) == 2  # detections without GT: false positives, no crash
 
 
 def test_the_refiner_loss_trains_the_proposer_through_the_geometric_features():
