@@ -42,6 +42,10 @@ eval:
   seeds: [0, 1, 2]       # point-sampling seeds (the protocol group sets them: quick 3, paper 5)
   iou_thresholds: null   # null = 0.25:0.95:0.05 (the paper's mAP)
   pictures: 4            # validation scenes drawn with every 2D head next to the GT (evaluation/pictures/)
+  # The first seed's boxes of every 3D stage in every scene, with the ground truth, into
+  # evaluation/detections.npz (mtc.evaluation.saved_detections: load_detections(path).evaluate()
+  # recomputes the table's AP from it); false: not written.
+  detections: true
   # Also measure the trained model on its own training scenes, loaded as the validation scenes are
   # (eval mode, no augmentation, the first seed), into evaluation/train_split/: the "train" side of
   # Table 2's 2D gap. mtc-report reads it where every training of a setting has it, and otherwise

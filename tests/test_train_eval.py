@@ -8,12 +8,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import open_dict
 from tiny_runs import TINY_IMAGES, TINY_PROPOSER
 
 from mtc.engine.build import compose_run
+from mtc.evaluation.saved_detections import DETECTIONS_FILE, load_detections
 
 TINY = [
     "cascade=3d",
@@ -95,9 +97,12 @@ def test_mtc_eval_reproduces_the_training_figures(trained_run):
     # The same weights over the training scenes, loaded as val is: other scenes, other figures.
     on_train = tmp_path / "eval_train"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0]", "eval.split=train",
-                 f"eval.output_dir={on_train}", "eval.device=cpu", "eval.pictures=0", "viz.num_scenes=0"]) == 0
+                 f"eval.output_dir={on_train}", "eval.device=cpu", "eval.pictures=0", "viz.num_scenes=0",
+                 "eval.detections=false"]) == 0
     train_runs = json.loads((on_train / "metrics.json").read_text())["runs"]
     assert len(train_runs) == 1 and train_runs[0] != before["runs"][0]
+    assert not (on_train / DETECTIONS_FILE).exists() and (out / DETECTIONS_FILE).is_file()
+    assert load_detections(out / DETECTIONS_FILE).split == "val"
     assert "train split" in (on_train / "table.md").read_text()
     # eval.train_split=true: mtc-train measured the same, with the first of its evaluation seeds.
     during_training = tmp_path / "run" / "evaluation" / "train_split"
@@ -130,6 +135,8 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "eval.seeds=[0,: cannot parse the value" in capsys.readouterr().err
     assert main([checkpoint, "eval.pictures=1,2"]) == 2
     assert "eval.pictures=1,2: one value, not a sweep" in capsys.readouterr().err
+    assert main([checkpoint, "eval.detections=yes"]) == 2
+    assert "eval.detections must be true or false, got 'yes'" in capsys.readouterr().err
     assert main([checkpoint, "eval.iou_thresholds=[0.25,1.5]"]) == 2  # the stages refuse it as they are built
     assert "iou_thresholds must be a non-empty list of values in [0, 1), got (0.25, 1.5)" in capsys.readouterr().err
     assert main([checkpoint, "eval.device=gpu"]) == 2
@@ -409,10 +416,27 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     detectors = {"2d": [], "3d2d": ["proposer"], "2d3d": ["proposer"]}.get(cascade, ["proposer", "refiner"])
     operating_points = figures / "operating_points.json"
     assert (list(json.loads(operating_points.read_text())) if operating_points.exists() else []) == detectors
+    # Every 3D stage's boxes of the first seed's pass: the file alone gives that pass's AP, bit for bit.
+    saved = tmp_path / "run" / "evaluation" / DETECTIONS_FILE
+    assert saved.exists() == bool(detectors)
+    if detectors:
+        detections = load_detections(saved)
+        assert list(detections.stages) == detectors and detections.seed == 0 and detections.split == "val"
+        assert len(detections.scene_ids) == 2 and all(len(d) == 2 for d in detections.stages.values())
+        first_pass = before["runs"][0]
+        again = detections.evaluate().to_flat_dict()
+        assert all(first_pass[key] == value or (np.isnan(first_pass[key]) and np.isnan(value))
+                   for key, value in again.items())
     out = tmp_path / "eval"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
                  "eval.device=cpu"]) == 0
     assert json.loads((out / "metrics.json").read_text())["runs"] == before["runs"]
+    if detectors:
+        reread = load_detections(out / DETECTIONS_FILE)
+        assert reread.scene_ids == detections.scene_ids
+        for name, scenes in detections.stages.items():
+            for ours, theirs in zip(scenes, reread.stages[name]):
+                assert all(np.array_equal(ours[key], theirs[key]) for key in ("boxes", "scores", "labels"))
 
 
 def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):

@@ -15,6 +15,9 @@ evaluation itself:
     eval.device=cpu|cuda       default: cuda when available
     eval.pictures=N            validation scenes drawn with every 2D head next to the GT (default 4;
                                cascades with 2D stages), in <output_dir>/pictures/
+    eval.detections=true|false write the first seed's boxes of every 3D stage and scene, with the
+                               ground truth, to <output_dir>/detections.npz (default true; read it
+                               with mtc.evaluation.saved_detections.load_detections)
 
 and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/:
 
@@ -26,7 +29,7 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
                                validation split (figures/operating_points.json). Default: the run's
                                (null unless its configuration says)
 
-The seeds, counts, threshold and flag are written as mtc-train's overrides are (Hydra's grammar,
+The seeds, counts, threshold and flags are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`: ``null``, ``[0,1]``, ``true``) and refused with the same words; the split,
 the device and the folder are taken as written.
 """
@@ -40,7 +43,7 @@ from pathlib import Path
 from .values import check_flag, parse_value
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
-EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures"}
+EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
 VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
 
 
@@ -92,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     try:
         num_pictures = _setting(settings, "eval.pictures", check_count, 4)
+        keep_detections = _setting(settings, "eval.detections", check_flag, True)
     except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
@@ -135,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     datamodule = build_datamodule(cfg)
     datamodule.prepare_data()
     result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
-                            iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"))
+                            iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"), keep_detections=keep_detections)
     title = f"{checkpoint} (cascade {cfg.cascade.name}{'' if split == 'val' else f', {split} split'})"
     report_model_evaluation(model, result, output_dir, title=title)
     write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)

@@ -6,8 +6,10 @@ One pass gives a flat ``{metric: value}``: the 3D detection figures of the casca
 has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
 (heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
 :func:`evaluate_model` also keeps two things of its first pass (:class:`EvaluatedResult`): the
-precision-recall curves, which the report writes to ``pr_curves.npz`` / ``pr_curves.png``, and each 3D
-stage's best-F1 operating point, which the figures draw its boxes from (:mod:`mtc.engine.figures`).
+precision-recall curves, which the report writes to ``pr_curves.npz`` / ``pr_curves.png``, each 3D
+stage's best-F1 operating point, which the figures draw its boxes from (:mod:`mtc.engine.figures`), and
+every 3D stage's boxes of every scene, which the report writes to ``detections.npz``
+(:mod:`mtc.evaluation.saved_detections`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 from ..evaluation import RepeatedResult, evaluate_detections
 from ..evaluation.detection import EvaluationInputError, PRCurve, check_iou_thresholds
 from ..evaluation.operating_point import OPERATING_POINT_IOU, OperatingPoint, best_f1_operating_point
+from ..data.batch import SCENE_ID
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
@@ -82,16 +85,30 @@ def segmentation_stages(model) -> dict[str, SegmentationStage]:
 
 
 @dataclass(frozen=True)
+class PassDetections:
+    """One pass's boxes: per 3D stage in cascade order (the cascade's own last) one entry per scene,
+    the ground truth, and the scenes' ids -- what ``detections.npz`` holds
+    (:mod:`mtc.evaluation.saved_detections`)."""
+
+    scene_ids: tuple[str, ...]
+    stages: Mapping[str, list]
+    ground_truth: list
+    seed: int
+    split: str
+
+
+@dataclass(frozen=True)
 class EvaluatedResult(RepeatedResult):
     """A :class:`RepeatedResult` plus, of the pass with ``curve_seed``, the precision-recall curves
     (``{(threshold key, class): PRCurve}``) and every 3D stage's best-F1 operating point at IoU 0.25
-    (``{stage: OperatingPoint or None}``, None: no true positive); both None for a cascade without
-    3D output."""
+    (``{stage: OperatingPoint or None}``, None: no true positive) and its boxes (:class:`PassDetections`);
+    all None for a cascade without 3D output."""
 
     curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
     class_names: tuple[str, ...] = ()
     curve_seed: int | None = None
     operating_points: Mapping[str, OperatingPoint | None] | None = field(default=None, compare=False, repr=False)
+    detections: PassDetections | None = field(default=None, compare=False, repr=False)
 
 
 def best_f1_per_stage(detections: Mapping[str, list], ground_truth: list, class_names: Sequence[str],
@@ -124,34 +141,40 @@ def evaluation_loader(datamodule, split: str = "val"):
 @torch.no_grad()
 def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str = "val",
                   iou_thresholds: Sequence[float] | None = None, curves: list | None = None,
-                  operating_points: list | None = None) -> dict[str, float]:
+                  operating_points: list | None = None, detections: list | None = None) -> dict[str, float]:
     """Every metric of one pass over ``split`` with point-sampling ``seed``, as a flat dict. With a
     ``curves`` list, the pass's precision-recall curves are appended to it; with an ``operating_points``
-    list, each 3D stage's best-F1 operating point (``{stage: OperatingPoint or None}``; 3D cascades)."""
+    list, each 3D stage's best-F1 operating point (``{stage: OperatingPoint or None}``; 3D cascades);
+    with a ``detections`` list, the pass's :class:`PassDetections` (3D cascades)."""
     model.eval()
     datamodule.set_sampling_seed(seed)
     loader = evaluation_loader(datamodule, split)
     segmenters = segmentation_stages(model)
     for stage in segmenters.values():  # each 2D stage measures its heads with its own validation metrics
         stage.reset_metrics("val")
-    predictions, ground_truth = [], []
-    every_stage: dict[str, list] = {}   # with operating_points: each 3D stage's detections
+    keep_stages = operating_points is not None or detections is not None
+    predictions, ground_truth, scene_ids = [], [], []
+    every_stage: dict[str, list] = {}   # with keep_stages: each 3D stage's detections
     for batch in loader:
         outputs = model(move_batch(batch, device))
         if model.makes_detections:
-            if operating_points is None:
+            if not keep_stages:
                 predictions += model.detections(outputs)
             else:
-                for name, detections in stage_detections(model, outputs).items():
-                    every_stage.setdefault(name, []).extend(detections)
+                for name, boxes in stage_detections(model, outputs).items():
+                    every_stage.setdefault(name, []).extend(boxes)
             ground_truth += ground_truth_per_scene(outputs)
+            scene_ids += [str(scene) for scene in outputs[SCENE_ID]]
         for stage in segmenters.values():
             stage.update_metrics(outputs, "val")
     flat: dict[str, float] = {}
     if model.makes_detections:
-        if operating_points is not None:
+        if keep_stages:
             predictions = list(every_stage.values())[-1] if every_stage else []
+        if operating_points is not None:
             operating_points.append(best_f1_per_stage(every_stage, ground_truth, model.class_names))
+        if detections is not None:
+            detections.append(PassDetections(tuple(scene_ids), every_stage, ground_truth, seed, split))
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
         result = evaluate_detections(predictions, ground_truth, list(model.class_names),
                                      return_curves=curves is not None, **kwargs)
@@ -174,10 +197,11 @@ def depends_on_point_sampling(model) -> bool:
 
 
 def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device, split: str = "val",
-                   iou_thresholds: Sequence[float] | None = None) -> EvaluatedResult:
+                   iou_thresholds: Sequence[float] | None = None, keep_detections: bool = True) -> EvaluatedResult:
     """The paper's protocol: one evaluation per point-sampling seed, then mean ± std of every metric;
-    the precision-recall curves and operating points are those of the first seed's pass. A cascade
-    that never reads the points (the Painter alone) is evaluated once, with the first seed."""
+    the precision-recall curves, the operating points and (``keep_detections``) the boxes are those of
+    the first seed's pass. A cascade that never reads the points (the Painter alone) is evaluated
+    once, with the first seed."""
     from ..evaluation import evaluate_repeated
 
     datamodule.setup("validate")
@@ -185,16 +209,19 @@ def evaluate_model(model, datamodule, seeds: Sequence[int], device: torch.device
     seeds = tuple(seeds) if depends_on_point_sampling(model) else tuple(seeds)[:1]
     curves: list = []
     points: list = []
+    boxes: list = []
 
     def evaluate(seed: int) -> dict[str, float]:
         first = bool(seeds) and seed == seeds[0]
         return evaluate_once(model, datamodule, seed, device, split, iou_thresholds, curves=curves if first else None,
-                             operating_points=points if first else None)
+                             operating_points=points if first else None,
+                             detections=boxes if first and keep_detections else None)
 
     result = evaluate_repeated(evaluate, seeds=seeds)
     return EvaluatedResult(seeds=result.seeds, runs=result.runs, mean=result.mean, std=result.std, ddof=result.ddof,
                            curves=curves[0] if curves else None, class_names=tuple(model.class_names),
-                           curve_seed=seeds[0] if curves else None, operating_points=points[0] if points else None)
+                           curve_seed=seeds[0] if curves else None, operating_points=points[0] if points else None,
+                           detections=boxes[0] if boxes else None)
 
 
 def headline(model, result) -> tuple[str, float] | None:

@@ -57,7 +57,8 @@ def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, de
     ``table.json`` (the 3D table, or the 2D one for a 2D-only cascade), ``segmentation.json`` (the 2D
     table, if any) and ``metrics.json`` (every metric of every run); for a result that carries
     precision-recall curves (:class:`mtc.engine.evaluate.EvaluatedResult`), ``pr_curves.npz`` (IoU 0.25
-    and 0.5) and ``pr_curves.png``."""
+    and 0.5) and ``pr_curves.png``; for one that carries its first pass's boxes, ``detections.npz``
+    (:mod:`mtc.evaluation.saved_detections`)."""
     folder = Path(folder)
     tables = evaluation_tables(result, title, detection, segmentation_rows)
     for table in tables:
@@ -76,6 +77,12 @@ def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, de
         if save_pr_curves(folder / "pr_curves.npz", curves, class_names, seed=getattr(result, "curve_seed", None)):
             draw_pr_curves(curves, class_names, folder / "pr_curves.png",
                            title=f"seed {getattr(result, 'curve_seed', '')}")
+    boxes = getattr(result, "detections", None)
+    if boxes is not None:
+        from ..evaluation.saved_detections import DETECTIONS_FILE, save_detections
+
+        save_detections(folder / DETECTIONS_FILE, boxes.scene_ids, boxes.stages, boxes.ground_truth,
+                        getattr(result, "class_names", ()), seed=boxes.seed, split=boxes.split)
     return folder
 
 
@@ -105,6 +112,7 @@ def _machine_of(output_dir: Path) -> str | None:
 RUN_OUTPUTS = (
     ("checkpoints/last.ckpt", "checkpoint", "every stage's weights; loads with weights_only=True"),
     ("evaluation/table.md", "tables", "+ table.json, metrics.json beside it"),
+    ("evaluation/detections.npz", "detections", "every 3D stage's boxes of every scene (first seed)"),
     ("evaluation/figures", "figures", "the paper's Fig. 4 per scene: PNG + PLY"),
     ("evaluation/pictures", "2D pictures", "every 2D head next to the GT"),
     ("painter", "painter run", "the Painter's own run and its painted cache"),

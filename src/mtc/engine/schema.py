@@ -140,6 +140,8 @@ class EvalSchema:
     seeds: list[int] = field(default_factory=lambda: [0])
     iou_thresholds: Optional[list[float]] = None
     pictures: int = 4
+    # Write the first seed's boxes of every 3D stage, every scene (evaluation/detections.npz).
+    detections: bool = True
     # Also evaluate the training scenes (evaluation/train_split/, the train side of Table 2's gap).
     train_split: bool = False
     # name -> override strings ("refiner.eval_points_per_roi=1024"), each evaluated on the trained

@@ -157,7 +157,8 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
     output_dir = Path(cfg.paths.output_dir)
     device = trainer.strategy.root_device
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=device,
-                            iou_thresholds=cfg.eval.get("iou_thresholds"))
+                            iou_thresholds=cfg.eval.get("iou_thresholds"),
+                            keep_detections=cfg.eval.get("detections", True))
     report_model_evaluation(model, result, output_dir / "evaluation", title=f"cascade {cfg.cascade.name}")
     if cfg.eval.get("train_split", False):
         evaluate_training_split(cfg, model, datamodule, output_dir / "evaluation" / TRAIN_SPLIT_EVALUATION, device)
@@ -184,7 +185,8 @@ def evaluate_training_split(cfg: DictConfig, model, datamodule, folder: Path, de
     Table 2's 2D gap. One pass, not one per seed: the training split is several times the validation
     split, and the gap it measures (tens of mIoU points in the paper) dwarfs one pass's spread."""
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds)[:1], device=device, split="train",
-                            iou_thresholds=cfg.eval.get("iou_thresholds"))
+                            iou_thresholds=cfg.eval.get("iou_thresholds"),
+                            keep_detections=cfg.eval.get("detections", True))
     report_model_evaluation(model, result, folder, title=f"cascade {cfg.cascade.name}, training split")
 
 
@@ -231,7 +233,8 @@ def evaluate_variant(model, datamodule, name: str, overrides: list[str], folder:
         datamodule = build_datamodule(cfg)
         datamodule.prepare_data()
     result = evaluate_model(variant, datamodule, seeds=list(cfg.eval.seeds), device=device,
-                            iou_thresholds=cfg.eval.get("iou_thresholds"))
+                            iou_thresholds=cfg.eval.get("iou_thresholds"),
+                            keep_detections=cfg.eval.get("detections", True))
     report_model_evaluation(variant, result, folder, title=f"cascade {cfg.cascade.name}, variant {name}")
     atomic_write_text(folder / "overrides.json", json.dumps(overrides, indent=2))
     figure = headline(variant, result)
