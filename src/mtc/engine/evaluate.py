@@ -5,7 +5,7 @@ One pass gives a flat ``{metric: value}``: the 3D detection figures of the casca
 (``mAP``, ``AP@0.25``, ``AP/<class>@0.25``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
 has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
 (heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
-:func:`evaluate_model` also keeps two things of its first pass (:class:`EvaluatedResult`): the
+:func:`evaluate_model` also keeps three things of its first pass (:class:`EvaluatedResult`): the
 precision-recall curves, which the report writes to ``pr_curves.npz`` / ``pr_curves.png``, each 3D
 stage's best-F1 operating point, which the figures draw its boxes from (:mod:`mtc.engine.figures`), and
 every 3D stage's boxes of every scene, which the report writes to ``detections.npz``
@@ -19,10 +19,10 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..data.batch import SCENE_ID
 from ..evaluation import RepeatedResult, evaluate_detections
 from ..evaluation.detection import EvaluationInputError, PRCurve, check_iou_thresholds
 from ..evaluation.operating_point import OPERATING_POINT_IOU, OperatingPoint, best_f1_operating_point
-from ..data.batch import SCENE_ID
 from ..models.detector import DetectionStage, ground_truth_per_scene
 from ..models.segmenter import SegmentationStage
 
@@ -100,9 +100,9 @@ class PassDetections:
 @dataclass(frozen=True)
 class EvaluatedResult(RepeatedResult):
     """A :class:`RepeatedResult` plus, of the pass with ``curve_seed``, the precision-recall curves
-    (``{(threshold key, class): PRCurve}``) and every 3D stage's best-F1 operating point at IoU 0.25
-    (``{stage: OperatingPoint or None}``, None: no true positive) and its boxes (:class:`PassDetections`);
-    all None for a cascade without 3D output."""
+    (``{(threshold key, class): PRCurve}``), every 3D stage's best-F1 operating point at IoU 0.25
+    (``{stage: OperatingPoint or None}``, None: no true positive) and, where kept, every 3D stage's
+    boxes (:class:`PassDetections`); all None for a cascade without 3D output."""
 
     curves: Mapping[tuple[str, str], PRCurve] | None = field(default=None, compare=False, repr=False)
     class_names: tuple[str, ...] = ()

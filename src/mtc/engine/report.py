@@ -112,7 +112,7 @@ def _machine_of(output_dir: Path) -> str | None:
 RUN_OUTPUTS = (
     ("checkpoints/last.ckpt", "checkpoint", "every stage's weights; loads with weights_only=True"),
     ("evaluation/table.md", "tables", "+ table.json, metrics.json beside it"),
-    ("evaluation/detections.npz", "detections", "every 3D stage's boxes of every scene (first seed)"),
+    ("evaluation/detections.npz", "detections", "every 3D stage's boxes, every scene, the first seed"),
     ("evaluation/figures", "figures", "the paper's Fig. 4 per scene: PNG + PLY"),
     ("evaluation/pictures", "2D pictures", "every 2D head next to the GT"),
     ("painter", "painter run", "the Painter's own run and its painted cache"),
