@@ -30,7 +30,6 @@ table's AP from the file alone, bit for bit (the boxes are kept in the float32 t
 
 from __future__ import annotations
 
-import io
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -38,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write_bytes
-from .detection import MAP_IOU_THRESHOLDS, DetectionResult, evaluate_detections
+from ..io import atomic_write
+from .detection import MAP_IOU_THRESHOLDS, DetectionResult, _to_numpy, evaluate_detections
 
 __all__ = ["DETECTIONS_FILE", "SavedDetections", "save_detections", "load_detections"]
 
@@ -48,24 +47,22 @@ FORMAT = "mtc-detections-1"
 GROUND_TRUTH = "gt"
 
 
-def _numpy(value, dtype) -> np.ndarray:
-    if hasattr(value, "detach"):  # a torch tensor, on any device
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=dtype)
+def _concatenated(scenes: Sequence[Mapping], prefix: str, key: str, dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """``key`` of every scene as one array of ``dtype``, each scene's reshaped to ``shape`` (e.g. (-1, 7))."""
+    parts = [_to_numpy(scene[key], f"{prefix} scene {index} {key}").astype(dtype, copy=False).reshape(shape)
+             for index, scene in enumerate(scenes)]
+    return np.concatenate(parts) if parts else np.zeros((0, *shape[1:]), dtype)
 
 
 def _flatten(scenes: Sequence[Mapping], prefix: str, with_scores: bool) -> dict[str, np.ndarray]:
     """One scene list as concatenated arrays plus each box's scene index."""
-    boxes = [_numpy(scene["boxes"], np.float32).reshape(-1, 7) for scene in scenes]
     arrays = {
-        f"{prefix}/scene": np.repeat(np.arange(len(scenes), dtype=np.int32), [len(b) for b in boxes]),
-        f"{prefix}/boxes": np.concatenate(boxes) if boxes else np.zeros((0, 7), np.float32),
-        f"{prefix}/labels": (np.concatenate([_numpy(s["labels"], np.int64).reshape(-1) for s in scenes])
-                             if scenes else np.zeros(0, np.int64)),
+        f"{prefix}/scene": np.repeat(np.arange(len(scenes), dtype=np.int32), [len(s["boxes"]) for s in scenes]),
+        f"{prefix}/boxes": _concatenated(scenes, prefix, "boxes", np.float32, (-1, 7)),
+        f"{prefix}/labels": _concatenated(scenes, prefix, "labels", np.int64, (-1,)),
     }
     if with_scores:
-        arrays[f"{prefix}/scores"] = (np.concatenate([_numpy(s["scores"], np.float32).reshape(-1) for s in scenes])
-                                      if scenes else np.zeros(0, np.float32))
+        arrays[f"{prefix}/scores"] = _concatenated(scenes, prefix, "scores", np.float32, (-1,))
     return arrays
 
 
@@ -91,9 +88,9 @@ def save_detections(path: str | Path, scene_ids: Sequence[str], stages: Mapping[
             raise ValueError(f"{path}: stage {name!r} has {len(scenes)} scenes for {len(scene_ids)} scene ids")
         arrays.update(_flatten(scenes, name, with_scores=True))
     arrays.update(_flatten(ground_truth, GROUND_TRUTH, with_scores=False))
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    return atomic_write_bytes(path, buffer.getvalue())
+    with atomic_write(path) as stream:
+        np.savez_compressed(stream, **arrays)
+    return Path(path)
 
 
 @dataclass(frozen=True)
