@@ -415,6 +415,36 @@ def test_evaluation_is_deterministic():
         assert torch.equal(first[key], second[key]), key
 
 
+def test_evaluation_runs_the_pointnet_in_chunks_that_give_what_one_call_gives():
+    whole = refiner(SEG).eval()
+    chunked = refiner(SEG, eval_chunk_points=48 * 5).eval()  # 5 RoIs of 48 points a chunk
+    chunked.load_state_dict(whole.state_dict())
+    calls = []
+    chunked.network.register_forward_hook(lambda module, inputs, output: calls.append(inputs[0].shape[0]))
+    batch = with_segmentation(with_proposals(camera_batch()))
+    expected, out = whole(batch), chunked(batch)
+    valid = int(out[RAW]["roi_valid"].sum())
+    assert valid > 10 and max(calls) == 5 and sum(calls) == valid and len(calls) == -(-valid // 5)
+    for key in ("refined_boxes", "refined_class_probs", "refined_iou", "refined_confidence"):
+        torch.testing.assert_close(out[key], expected[key], rtol=1e-6, atol=1e-6)
+    # Training normalises over every RoI of the batch: one call, whatever the chunk size.
+    calls.clear()
+    chunked.train()(batch)
+    assert calls == [valid]
+
+
+def test_a_fused_refiner_takes_a_batch_without_proposals():
+    batch = with_segmentation(with_proposals(camera_batch()))
+    empty = {**batch, "proposal_boxes": batch["proposal_boxes"][:, :0],
+             "proposal_class_probs": batch["proposal_class_probs"][:, :0],
+             "proposal_objectness": batch["proposal_objectness"][:, :0]}
+    for stage in (refiner(SEG).eval(), refiner().eval()):  # the fused one raised in view(..., -1)
+        out = stage(empty)
+        assert out["refined_boxes"].shape == (batch["image"].shape[0], 0, 7)
+        scenes = stage.detections({**empty, **out})
+        assert len(scenes) == batch["image"].shape[0] and all(len(scene["boxes"]) == 0 for scene in scenes)
+
+
 # ------------------------------------------------------------------------------------------
 # 2D-to-3D fusion policies and fusion dropout
 # ------------------------------------------------------------------------------------------

@@ -96,6 +96,10 @@ DL3_FEATURES_SOURCE = "dl3_features"
 FUSION_TRAIN_SOURCES = ("aux", "dl3", DL3_FEATURES_SOURCE)
 FUSION_TEST_SOURCES = PROBABILITY_SOURCES + (DL3_FEATURES_SOURCE,)  # aux, dl3, dl3+aux, dl3_features
 SCORE_MODES = ("class_iou", "class", "iou", "objectness_iou")
+# RoI points per chunk of the evaluation PointNet (its 1024-wide layer: 1 GB of float32 a chunk). On
+# the 2-core CPU, one scene x 256 RoIs x 4096 points ran in 8.0-8.2 s and 3.3 GB peak in chunks of
+# 2^18, against 11.9-13.8 s and 10.0 GB in one call (the same outputs).
+EVAL_CHUNK_POINTS = 2 ** 18
 PROPOSAL_KEYS = (PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS)
 
 
@@ -140,6 +144,9 @@ class Refiner(DetectionStage):
         box_weight / cls_weight / iou_weight: weights of Eq. 4's terms (the paper: 1, 1, 1).
         smooth_l1_beta: the smooth-L1 transition point of Eq. 5.
         eval_sampling_seed: seeds the point draws of every evaluation-mode forward pass.
+        eval_chunk_points: in evaluation the PointNet runs over chunks of at most this many RoI points
+            (RoIs x points per RoI), which bounds its memory (default 2^18: the paper's 8 scenes x 256
+            RoIs x 512 points in 4 chunks, Table 4's 4096 points in 32).
         class_names: the C object classes (the network predicts C + 1).
         eval_iou_thresholds: IoU thresholds of the validation AP (None: 0.25:0.95:0.05).
     """
@@ -153,9 +160,11 @@ class Refiner(DetectionStage):
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
                  score_mode: str = "objectness_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
                  iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
-                 class_names: Sequence[str] = CLASS_NAMES, eval_iou_thresholds: Sequence[float] | None = None):
+                 eval_chunk_points: int = EVAL_CHUNK_POINTS, class_names: Sequence[str] = CLASS_NAMES,
+                 eval_iou_thresholds: Sequence[float] | None = None):
         super().__init__(postprocess, class_names, eval_iou_thresholds)
-        for name, value in (("points_per_roi", points_per_roi), ("eval_points_per_roi", eval_points_per_roi)):
+        for name, value in (("points_per_roi", points_per_roi), ("eval_points_per_roi", eval_points_per_roi),
+                            ("eval_chunk_points", eval_chunk_points)):
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"Refiner: {name} must be a positive integer, got {value!r}")
         if enlarge_ratio <= 0 or enlarge_margin < 0:
@@ -193,6 +202,7 @@ class Refiner(DetectionStage):
         self.loss_weights = {"box": float(box_weight), "cls": float(cls_weight), "iou": float(iou_weight)}
         self.smooth_l1_beta = float(smooth_l1_beta)
         self.eval_sampling_seed = int(eval_sampling_seed)
+        self.eval_chunk_points = eval_chunk_points
         expected = GEOMETRIC_FEATURE_DIM + self.fused_channels
         if network.in_channels != expected:
             raise ValueError(f"Refiner with segmentation_stage={segmentation_stage!r}, fusion_train={fusion_train!r} "
@@ -302,7 +312,8 @@ class Refiner(DetectionStage):
         if source is not None:
             values = self._fusion_maps(batch, source)  # (B, N, F)
             fused = torch.gather(values, 1, flat_index[..., None].expand(-1, -1, values.shape[-1]))
-            fused = fused.view(batch_size, num_proposals, num_samples, -1).to(proposals.dtype)
+            # The width named, not -1: with K = 0 proposals an empty tensor cannot infer it.
+            fused = fused.view(batch_size, num_proposals, num_samples, values.shape[-1]).to(proposals.dtype)
             if self.training and self.fusion_dropout > 0:
                 kept = fusion_dropout_mask(batch_size, self.fusion_dropout, generator, fused.device)
             else:
@@ -312,6 +323,18 @@ class Refiner(DetectionStage):
         features = torch.cat(parts, -1)
         features = torch.where(valid[..., None, None], features, torch.zeros_like(features))
         return RoIFeatures(features, sample.index, sample.count, valid, source, kept)
+
+    def _run_network(self, features: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The PointNet over (R, n, F) RoI features. In evaluation, in chunks of at most
+        ``eval_chunk_points`` points (R x n): its activations are R x n x 1024 floats per layer, 34 GB
+        for Table 4's 8 scenes x 256 RoIs x 4096 points. In evaluation BatchNorm normalises each
+        value by its running statistics, so the chunks give what one call gives; in training it takes
+        its statistics over every RoI, so training runs one call."""
+        per_chunk = max(1, self.eval_chunk_points // max(1, features.shape[1]))
+        if self.training or features.shape[0] <= per_chunk:
+            return self.network(features)
+        outputs = [self.network(chunk) for chunk in features.split(per_chunk)]
+        return {key: torch.cat([output[key] for output in outputs]) for key in outputs[0]}
 
     # -- the protocol ----------------------------------------------------------------------------------
     def forward(self, batch: dict) -> dict:
@@ -324,7 +347,7 @@ class Refiner(DetectionStage):
         class_logits = features.new_zeros(batch_size, num_proposals, self.num_classes + 1)
         iou_logits = features.new_zeros(batch_size, num_proposals)
         if valid.any():
-            out = self.network(features[valid])
+            out = self._run_network(features[valid])
             residuals = residuals.index_put((valid,), out["residuals"].to(dtype))
             class_logits = class_logits.index_put((valid,), out["class_logits"].to(dtype))
             iou_logits = iou_logits.index_put((valid,), out["iou_logits"].to(dtype))
