@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
+from omegaconf import OmegaConf, open_dict
 from test_train_eval import TINY_2D, compose_train
 
 from mtc.data.folds import HeldOutFold
@@ -76,6 +76,33 @@ def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
     train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", "ckpt_path=last"]))
     assert digest(painter) == before
     assert json.loads((tmp_path / "run" / "status.json").read_text())["status"] == "completed"
+
+
+def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(tmp_path):
+    """``ckpt_path=<old run>/checkpoints/last.ckpt`` into a new folder used to train a new Painter and
+    resume the Proposer on its paint; it now reads the cache the checkpoint was trained on."""
+    from mtc.engine.pointpainting import paint_of_resumed_run
+    from mtc.engine.train import stored_config, train
+
+    train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=1"]))
+    old_run = tmp_path / "run"
+    cache = old_run / "painter" / "painted"
+    checkpoint = last_checkpoint(old_run)
+    new_run = tmp_path / "elsewhere"
+    cfg = compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", f"ckpt_path={checkpoint}"])
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(new_run)
+    train(cfg)
+    assert not (new_run / "painter").exists()  # no Painter trained, nothing painted
+    stored = OmegaConf.load(new_run / "config.yaml")
+    assert stored.data.painter_cache_dir == str(cache)
+    assert stored.painter.ckpt == str(last_checkpoint(old_run / "painter"))
+    assert json.loads((new_run / "status.json").read_text())["status"] == "completed"
+    # The paint it was trained on is gone: said, naming the folder, before anything trains.
+    moved = tmp_path / "moved"
+    cache.rename(moved)
+    with pytest.raises(ConfigError, match=f"trained on the points painted in {cache}, which is gone"):
+        paint_of_resumed_run(cfg, stored_config(checkpoint), checkpoint)
 
 
 def test_cross_fit_paints_each_training_scene_with_a_painter_that_never_saw_it(tmp_path):

@@ -208,6 +208,33 @@ def test_input_the_user_can_fix_fails_in_one_line_before_training(tmp_path):
     assert json.loads((tmp_path / "r" / "status.json").read_text())["status"] == "failed"
 
 
+def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
+    """Lightning restores the optimiser and the scheduler (milestones, base LRs) from the checkpoint:
+    recipe values changed for the resume used to be written to config.yaml and never applied."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import check_resumed_recipe, fit_and_evaluate, stored_config
+
+    tmp_path, _, _ = trained_run
+    before = sorted((tmp_path / "run").rglob("*"))
+    stamps = [path.stat().st_mtime_ns for path in before]
+    checkpoint = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    for resume in ("ckpt_path=last", f"ckpt_path={checkpoint}"):
+        cfg = compose_train(tmp_path, TINY + [resume, "trainer.max_epochs=3", "recipe.optimizer.lr=0.1",
+                                              "recipe.scheduler.milestones=[1]"])
+        with pytest.raises(ConfigError) as error:
+            fit_and_evaluate(cfg)
+        message = str(error.value)
+        assert f"stored in {checkpoint}" in message and "recipe.optimizer.lr=0.1 (the checkpoint's: 0.002)" in message
+        assert "recipe.scheduler.milestones=[1] (the checkpoint's: [8])" in message
+        assert "weight_decay" not in message and "betas" not in message  # unchanged keys are not named
+    # Extending the run with the recipe it trained with passes the check.
+    same = compose_train(tmp_path, TINY + ["ckpt_path=last", "trainer.max_epochs=3"])
+    check_resumed_recipe(same, stored_config(checkpoint), checkpoint)
+    # Nothing of the run was touched: the check comes before config.yaml is rewritten.
+    assert sorted((tmp_path / "run").rglob("*")) == before
+    assert [path.stat().st_mtime_ns for path in before] == stamps
+
+
 def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path, caplog):
     from mtc.engine.build import ConfigError
     from mtc.engine.train import check_resume_checkpoint

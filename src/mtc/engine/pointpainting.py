@@ -29,7 +29,9 @@ Painter of step 1, which every later use of the model (mtc-eval, new scenes) pai
 **Resume.** ``mtc-train ... ckpt_path=last`` on a painted cascade's folder does not train its Painters
 again: a Painter run of this folder that completed is reused, one that was killed is resumed from its
 own last checkpoint. A fresh run into the folder retrains them and repaints its own cache from
-scratch (an old Painter's maps never mix with a new one's).
+scratch (an old Painter's maps never mix with a new one's). A resume from a checkpoint file
+(``ckpt_path=<run>/checkpoints/last.ckpt``, into any folder) trains on the paint that checkpoint
+was trained on, the cache its stored configuration names (:func:`paint_of_resumed_run`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,29 @@ CROSS_FIT_KEY = "cross_fit_folds"  # painter.cross_fit_folds
 
 def needs_painting(cfg: DictConfig) -> bool:
     return bool(cfg.cascade.get("painter", False)) and not cfg.data.get("painter_cache_dir")
+
+
+def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> DictConfig:
+    """``cfg`` resuming ``checkpoint`` (whose stored configuration is ``stored``) with the painter
+    cache the checkpoint was trained on, when ``cfg`` would paint afresh: a new Painter's paint is not
+    the paint the resumed Proposer learnt to read, and training it would cost a Painter's whole run.
+    ConfigError when that cache is gone."""
+    from .build import ConfigError
+
+    cache = stored.get("data", {}).get("painter_cache_dir")
+    if not needs_painting(cfg) or not cache:
+        return cfg
+    if not (Path(cache) / "meta.json").is_file():
+        raise ConfigError(f"ckpt_path={checkpoint}: its cascade was trained on the points painted in {cache}, "
+                          "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
+                          "cache (data.painter_cache_dir=PATH)")
+    log.info("resuming %s: its painter cache %s, not a new Painter", checkpoint, cache)
+    resumed = copy.deepcopy(cfg)
+    with open_dict(resumed):
+        resumed.data.painter_cache_dir = str(cache)
+        resumed.data.painter_channels = stored.data.get("painter_channels")
+        resumed.painter.ckpt = stored.get("painter", {}).get("ckpt")
+    return resumed
 
 
 def cross_fit_folds(cfg: DictConfig) -> int:

@@ -27,17 +27,20 @@ from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
 from .build import ConfigError, build_datamodule, build_model, build_trainer
-from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
+from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights, read_checkpoint
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
-from .pointpainting import needs_painting, prepare_painted_data
+from .pointpainting import needs_painting, paint_of_resumed_run, prepare_painted_data
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
 LIGHTNING_CHECKPOINT_NAMES = ("hpc", "registry")  # ckpt_path values Lightning resolves (registry:<name>:<version>)
+# What Lightning restores from a checkpoint on resume, whatever the configuration says (recipe.*):
+# the optimiser's hyperparameters, and the scheduler's state with its milestones and base LRs.
+RESTORED_RECIPE_KEYS = ("optimizer", "weight_decay", "scheduler")
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +65,11 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     variants = check_variants(cfg)
     check_resume_checkpoint(cfg)
     check_evaluation(cfg)
+    resumed = resumed_checkpoint(cfg)
+    if resumed is not None:
+        stored = stored_config(resumed)
+        check_resumed_recipe(cfg, stored, resumed)
+        cfg = paint_of_resumed_run(cfg, stored, resumed)
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         cfg = prepare_painted_data(cfg, train_painter)
@@ -107,6 +115,50 @@ def check_resume_checkpoint(cfg: DictConfig) -> None:
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
                           "hydra.run.dir=<run folder> resumes a run)")
+
+
+def resumed_checkpoint(cfg: DictConfig) -> Path | None:
+    """The file the fit resumes from: ``ckpt_path``, or for ``last`` the newest ``last*.ckpt`` of the
+    run's checkpoints folder (Lightning's pick); None when the fit starts afresh or Lightning resolves
+    the name itself."""
+    ckpt_path = cfg.get("ckpt_path")
+    if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
+        return None
+    if str(ckpt_path) != "last":
+        return Path(ckpt_path)
+    candidates = list((Path(cfg.paths.output_dir) / "checkpoints").glob("last*.ckpt"))
+    return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
+
+
+def stored_config(checkpoint: Path) -> DictConfig:
+    try:
+        return OmegaConf.create(read_checkpoint(checkpoint)["mtc_config"])
+    except CheckpointError as error:
+        raise ConfigError(f"ckpt_path: {error}") from error
+
+
+def _leaves(node, prefix: str) -> dict[str, object]:
+    if not isinstance(node, dict):
+        return {prefix: node}
+    return {key: value for name, child in node.items() for key, value in _leaves(child, f"{prefix}.{name}").items()}
+
+
+def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
+    """A resumed fit takes the optimiser's hyperparameters and the scheduler's state (milestones,
+    base LRs) from its checkpoint, whatever the configuration says: a recipe changed for the resume
+    would be recorded in config.yaml and the new checkpoint, and never applied. ConfigError naming
+    every such key (a key only one side has is not compared: a recipe option newer than the run)."""
+    def leaves(config) -> dict[str, object]:
+        recipe = OmegaConf.to_container(config.get("recipe") or OmegaConf.create(), resolve=True)
+        return {key: value for part in RESTORED_RECIPE_KEYS if part in recipe
+                for key, value in _leaves(recipe[part], f"recipe.{part}").items()}
+
+    now, then = leaves(cfg), leaves(stored)
+    changed = [f"{key}={now[key]} (the checkpoint's: {then[key]})" for key in now if key in then and now[key] != then[key]]
+    if changed:
+        raise ConfigError(f"ckpt_path={cfg.ckpt_path}: a resumed run continues the optimizer and learning-rate "
+                          f"schedule stored in {checkpoint}, so {', '.join(changed)} would not take effect; resume "
+                          "with the checkpoint's values, or start a new run from its weights (<stage>.ckpt=PATH)")
 
 
 def check_evaluation(cfg: DictConfig) -> None:
