@@ -241,13 +241,18 @@ def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path, caplog):
 
     cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
     with caplog.at_level("WARNING", logger="mtc.engine.train"):
-        check_resume_checkpoint(cfg)
+        assert check_resume_checkpoint(cfg) is None
     assert "holds no last.ckpt, so the run starts from scratch" in caplog.text
     caplog.clear()
     (tmp_path / "run" / "painter" / "checkpoints").mkdir(parents=True)  # a killed painted cascade's Painter
     (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").write_bytes(b"")
-    check_resume_checkpoint(cfg)
+    assert check_resume_checkpoint(cfg) is None  # the cascade resumes nothing; its Painter run resumes
     assert "starts from scratch" not in caplog.text
+    (tmp_path / "run" / "checkpoints").mkdir()
+    for name in ("last-v1.ckpt", "last.ckpt"):  # Lightning's pick: the newest
+        (tmp_path / "run" / "checkpoints" / name).write_bytes(b"")
+        os.utime(tmp_path / "run" / "checkpoints" / name, (1, 2 if name == "last.ckpt" else 1))
+    assert check_resume_checkpoint(cfg) == tmp_path / "run" / "checkpoints" / "last.ckpt"
     with pytest.raises(ConfigError, match="no such checkpoint file"):
         check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d", f"ckpt_path={tmp_path / 'nope.ckpt'}"]))
 

@@ -63,9 +63,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
     variants = check_variants(cfg)
-    check_resume_checkpoint(cfg)
+    resumed = check_resume_checkpoint(cfg)
     check_evaluation(cfg)
-    resumed = resumed_checkpoint(cfg)
     if resumed is not None:
         stored = stored_config(resumed)
         check_resumed_recipe(cfg, stored, resumed)
@@ -99,35 +98,26 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     return figures
 
 
-def check_resume_checkpoint(cfg: DictConfig) -> None:
+def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
     """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (the run folder's
     newest ``last*.ckpt``; said in the log when there is none, since Lightning then quietly starts
-    from scratch), or a name Lightning resolves itself (``hpc``, ``registry...``)."""
+    from scratch), or a name Lightning resolves itself (``hpc``, ``registry...``). Returns the file the
+    fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the run's checkpoints folder,
+    Lightning's pick -- or None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
-        return
+        return None
     if str(ckpt_path) == "last":
         run_dir = Path(cfg.paths.output_dir)
         if not any(run_dir.rglob("last*.ckpt")):  # the cascade's, or a Painter's of a painted cascade
             log.warning("ckpt_path=last: %s holds no last.ckpt, so the run starts from scratch (resume a run "
                         "with hydra.run.dir=<its folder>)", run_dir)
-        return
+        candidates = list((run_dir / "checkpoints").glob("last*.ckpt"))
+        return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
                           "hydra.run.dir=<run folder> resumes a run)")
-
-
-def resumed_checkpoint(cfg: DictConfig) -> Path | None:
-    """The file the fit resumes from: ``ckpt_path``, or for ``last`` the newest ``last*.ckpt`` of the
-    run's checkpoints folder (Lightning's pick); None when the fit starts afresh or Lightning resolves
-    the name itself."""
-    ckpt_path = cfg.get("ckpt_path")
-    if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
-        return None
-    if str(ckpt_path) != "last":
-        return Path(ckpt_path)
-    candidates = list((Path(cfg.paths.output_dir) / "checkpoints").glob("last*.ckpt"))
-    return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
+    return Path(ckpt_path)
 
 
 def stored_config(checkpoint: Path) -> DictConfig:

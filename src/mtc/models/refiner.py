@@ -330,7 +330,7 @@ class Refiner(DetectionStage):
         for Table 4's 8 scenes x 256 RoIs x 4096 points. In evaluation BatchNorm normalises each
         value by its running statistics, so the chunks give what one call gives; in training it takes
         its statistics over every RoI, so training runs one call."""
-        per_chunk = max(1, self.eval_chunk_points // max(1, features.shape[1]))
+        per_chunk = max(1, self.eval_chunk_points // features.shape[1])
         if self.training or features.shape[0] <= per_chunk:
             return self.network(features)
         outputs = [self.network(chunk) for chunk in features.split(per_chunk)]
