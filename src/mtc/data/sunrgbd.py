@@ -218,11 +218,23 @@ class SUNRGBDReader:
             lines = path.read_text().split()
         except OSError as error:
             raise DataError(f"cannot read split file ({error.strerror or error})", path=path) from error
-        ids = []
+        ids, entries = [], {}
         for number, token in enumerate(lines, 1):
             if not token.isdigit():
                 raise DataError(f"entry {number} ({token!r}) is not a scene number", path=path)
             ids.append(scene_file_name(token))
+            entries.setdefault(ids[-1], []).append(number)
+        # A scene listed twice would be trained on twice as often and counted twice in every AP and mIoU.
+        repeated = {scene: numbers for scene, numbers in entries.items() if len(numbers) > 1}
+        if repeated:
+            scene, numbers = next(iter(repeated.items()))
+            others = len(repeated) - 1
+            more = {0: "", 1: "; 1 more scene is listed more than once"}.get(
+                others, f"; {others} more scenes are listed more than once")
+            raise DataError(f"scene {scene} is listed {len(numbers)} times (entries "
+                            f"{', '.join(map(str, numbers))}){more}", path=path)
+        if not ids:
+            raise DataError("split file lists no scene", path=path)
         return ids
 
     def read_image(self, scene_id: str) -> np.ndarray:
