@@ -308,6 +308,7 @@ def test_evaluation_settings_are_refused_before_training(tmp_path, override, mes
     ("refiner.fusion_test=dl4", r"^refiner: Refiner: fusion_test must be one of"),
     ("recipe.optimizer.lr=-1", r"^recipe: the optimiser or its schedule refuses these settings: Invalid learning rate"),
     ("data.num_points=0", r"^data: num_points must be >= 1, got 0$"),
+    ("data.label_version=v3", r"^data: label_version must be one of \['v1', 'v2'\], got 'v3'$"),
     ("data.batch_size=1", r"^data.batch_size=1: seg3dto2d trains a DeepLabV3\+, whose image-pooling BatchNorm "),
 ])
 def test_a_painted_cascade_refuses_its_stages_settings_before_the_painter_trains(tmp_path, override, message):
