@@ -229,6 +229,25 @@ def test_the_report_has_the_spread_between_trainings_the_2d_train_val_gap_and_re
     assert [(r["setting"], r["metric"]) for r in refinement] == [("cascade=3d3d", "mAP")]   # 3d2d3d logged none
 
 
+def test_one_jobs_unreadable_training_log_leaves_the_report_written(table1_sweep, capsys):
+    """read_training_curves refuses a malformed CSV; that used to abort the whole report, unwritten."""
+    for number in range(5):
+        write_training_log(table1_sweep / str(number), [
+            {"epoch": 1, "step": 19, "val/proposer/mAP": 0.20, "val/refiner/mAP": 0.21 + 0.01 * number}])
+    bad = table1_sweep / "2" / "csv" / "version_0" / "metrics.csv"
+    bad.write_text("epoch,step\nx,1\n")
+    (table1_sweep / "7" / "evaluation" / "train_split").mkdir(parents=True)
+    (table1_sweep / "7" / "evaluation" / "train_split" / "metrics.json").write_text('{"seeds": [0], "mean": {')
+    report = make_report(table1_sweep)
+    assert len(report.rows[0].jobs) == 5   # the evaluations of all five trainings still count
+    markdown = (table1_sweep / "report" / "report.md").read_text()
+    assert "**Files left out**" in markdown and f"{bad}: cannot read the training log" in markdown
+    assert "7/evaluation/train_split/metrics.json" in markdown
+    # The Refiner's gain needs every training's log: left out, as for a training that logged none.
+    assert json.loads((table1_sweep / "report" / "report.json").read_text())["refinement"] == []
+    assert f"left out: {bad}" in capsys.readouterr().out
+
+
 def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path, monkeypatch):
     """Per-class AP@0.25 / AP@0.50: mean ± std over trainings of each training's mean; the paper's
     per-class row of the same cascade (Table 1's breakdown) under it."""

@@ -52,17 +52,27 @@ class TrainingLogs:
     def __init__(self) -> None:
         self._curves: dict[Path, dict[str, dict[int, float]]] = {}
         self._train_split: dict[Path, dict[str, float]] = {}
+        # Why a file was left out: one job's unreadable log must not cost the sweep its report.
+        self.unreadable: list[str] = []
 
     def __call__(self, folder: Path) -> dict[str, dict[int, float]]:
         if folder not in self._curves:
-            self._curves[folder] = read_training_curves(folder)
+            try:
+                self._curves[folder] = read_training_curves(folder)
+            except ValueError as error:
+                self.unreadable.append(f"{error} (its curves and training-batch figures are left out)")
+                self._curves[folder] = {}
         return self._curves[folder]
 
     def train_split(self, folder: Path) -> dict[str, float]:
         """``{metric: mean}`` of the folder's training-split evaluation; empty when it has none."""
         if folder not in self._train_split:
             path = folder / "evaluation" / TRAIN_SPLIT_EVALUATION / "metrics.json"
-            self._train_split[folder] = read_metrics(path).mean if path.is_file() else {}
+            try:
+                self._train_split[folder] = read_metrics(path).mean if path.is_file() else {}
+            except ValueError as error:
+                self.unreadable.append(f"{error} (left out)")
+                self._train_split[folder] = {}
         return self._train_split[folder]
 
 

@@ -152,15 +152,18 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
             markdown += "\n" + section
     if problems:
         markdown += "\n**Jobs without results**\n\n" + "\n".join(problems) + "\n"
-    files = [atomic_write_text(folder / "report.md", markdown),
-             atomic_write_text(folder / "report.csv", _csv(table, rows)),
-             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps, refinements, per_class))]
-
     curves: dict[str, dict] = {}
     for label, row in zip(table.rows, rows):
         if row.variant is None:   # a variant has the training curves of its setting
             jobs = [job for job in sweep.jobs if job.name in row.jobs]
             curves[label] = {job.name: logs(job.path) for job in jobs}
+    if logs.unreadable:
+        markdown += "\n**Files left out**\n\n" + "\n".join(f"- {line}" for line in logs.unreadable) + "\n"
+        for line in logs.unreadable:
+            (console or Console()).print(f"left out: {line}", markup=False, soft_wrap=True)
+    files = [atomic_write_text(folder / "report.md", markdown),
+             atomic_write_text(folder / "report.csv", _csv(table, rows)),
+             atomic_write_text(folder / "report.json", _json(sweep, table, rows, paper, gaps, refinements, per_class))]
     files += write_training_curves(curves, folder)
     return Report(sweep=sweep, rows=rows, paper=paper, folder=folder, files=files)
 
