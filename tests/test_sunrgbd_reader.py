@@ -143,20 +143,17 @@ def test_corrupt_cache_file(writable_mini):
     _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
 
 
-def test_bad_split_file(writable_mini):
-    (writable_mini / "val_data_idx.txt").write_text("3\nfour\n")
-    with pytest.raises(DataError, match=r"val_data_idx.txt: entry 2 \('four'\) is not a scene number"):
-        SUNRGBDReader(writable_mini).scene_ids("val")
+@pytest.mark.parametrize(("split", "text", "message"), [
+    ("val", "3\nfour\n", r"val_data_idx.txt: entry 2 \('four'\) is not a scene number"),
     # A scene listed twice (03 and 3 are one scene) would count twice in every AP and mIoU.
-    (writable_mini / "val_data_idx.txt").write_text("3\n4\n3\n03\n")
-    with pytest.raises(DataError, match=r"val_data_idx.txt: scene 000003 is listed 3 times \(entries 1, 3, 4\)$"):
-        SUNRGBDReader(writable_mini).scene_ids("val")
-    (writable_mini / "val_data_idx.txt").write_text("3\n4\n3\n4\n")
-    with pytest.raises(DataError, match=r"listed 2 times \(entries 1, 3\); 1 more scene is listed more than once$"):
-        SUNRGBDReader(writable_mini).scene_ids("val")
-    (writable_mini / "train_data_idx.txt").write_text("\n")
-    with pytest.raises(DataError, match=r"train_data_idx.txt: split file lists no scene"):
-        SUNRGBDReader(writable_mini).scene_ids("train")
+    ("val", "3\n4\n3\n03\n", r"val_data_idx.txt: scene 000003 is listed 3 times \(entries 1, 3, 4\)$"),
+    ("val", "3\n4\n3\n4\n", r"listed 2 times \(entries 1, 3\); 1 more scene is listed more than once$"),
+    ("train", "\n", r"train_data_idx.txt: split file lists no scene"),
+])
+def test_bad_split_file(writable_mini, split, text, message):
+    (writable_mini / f"{split}_data_idx.txt").write_text(text)
+    with pytest.raises(DataError, match=message):
+        SUNRGBDReader(writable_mini).scene_ids(split)
 
 
 def test_check_reports_every_bad_file(writable_mini, capsys):
