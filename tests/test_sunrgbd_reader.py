@@ -136,11 +136,28 @@ def test_image_size_disagreeing_with_calibration(writable_mini):
     _expect(SUNRGBDReader(writable_mini), "000002", "image/000002.jpg", "image size disagrees with the calibration")
 
 
-def test_corrupt_cache_file(writable_mini):
+def test_corrupt_cache_file(writable_mini, capsys):
     assert cache_dataset(writable_mini, workers=1) == 0
     reader = SUNRGBDReader(writable_mini)
     reader.cache.path("000001").write_bytes(b"\x93NUMPY broken")
     _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
+    # What the errors say to do -- rerun `mtc-data cache` -- repairs each corrupt file, without --force.
+    whole = reader.cache.path("000002").read_bytes()
+    reader.cache.path("000002").write_bytes(whole[: len(whole) // 2])   # truncated: its record still matches
+    reader.cache.source_record_path("000003").write_text("{")
+    reader.cache.maps_path("000004", "v2").write_bytes(b"junk")
+    capsys.readouterr()
+    assert cache_dataset(writable_mini, workers=1) == 0
+    assert "4 written, 0 already cached, 0 failed" in " ".join(capsys.readouterr().out.split())
+    for scene in ("000001", "000002", "000003", "000004"):
+        assert len(SUNRGBDReader(writable_mini).read_scene(scene, with_maps=True).points) > 1000
+
+
+def test_a_scene_that_fails_after_its_points_were_cached_counts_as_failed_only(writable_mini, capsys):
+    label = writable_mini / "label" / "000001.txt"
+    label.write_text(label.read_text().replace("bed 328 152 346", "bed 328 152", 1))
+    assert cache_dataset(writable_mini, workers=1) == 1
+    assert "3 written, 0 already cached, 1 failed" in " ".join(capsys.readouterr().out.split())  # was 4, -1
 
 
 @pytest.mark.parametrize(("split", "text", "message"), [

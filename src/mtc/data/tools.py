@@ -74,6 +74,31 @@ def format_scene_ids(scene_ids: list[str]) -> str:
 
 
 # -- cache ----------------------------------------------------------------------------------------
+def _usable_points_status(reader: SUNRGBDReader, scene_id: str, depth_path: Path) -> str | None:
+    """The cache status of the scene's point cloud when it can be kept (USABLE), else None: absent,
+    stale, or a record or .npy that is corrupt -- the reader's errors for those say to rerun
+    ``mtc-data cache``, so it must rewrite them rather than trust a record of a broken file."""
+    try:
+        status = reader.cache.status(scene_id, depth_path)
+    except DataError:  # a corrupt source record
+        return None
+    if status not in USABLE:
+        return None
+    try:  # the header parses and the data are all there (a truncated file cannot be mapped), unread
+        np.load(reader.cache.path(scene_id), mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError, EOFError):
+        return None
+    return status
+
+
+def _has_maps(reader: SUNRGBDReader, scene_id: str, label_version: str, key: str) -> bool:
+    """Whether valid 2D maps of exactly these source files are cached (corrupt ones are not)."""
+    try:
+        return reader.cache.load_maps(scene_id, label_version, key) is not None
+    except DataError:
+        return False
+
+
 @dataclass(frozen=True)
 class _CacheJob:
     root: Path
@@ -88,8 +113,8 @@ class _CacheJob:
         wrote = restamped = False
         try:
             depth_path = reader.depth_path(scene_id)
-            status = reader.cache.status(scene_id, depth_path)
-            if self.force or status not in USABLE:
+            status = None if self.force else _usable_points_status(reader, scene_id, depth_path)
+            if status is None:
                 reader.cache_points(scene_id)
                 wrote = True
             elif status == COPIED:
@@ -97,8 +122,10 @@ class _CacheJob:
                 restamped = True
             key = reader.maps_key(scene_id)
             # key None: a cloud of unknown origin whose .mat is gone; its maps are computed on each read
-            if key is not None and (self.force or reader.cache.load_maps(scene_id, self.label_version, key) is None):
-                scene = reader.read_scene(scene_id, with_maps=True)  # computed: no valid maps cached
+            if key is not None and (self.force or not _has_maps(reader, scene_id, self.label_version, key)):
+                # Computed: no valid maps are cached; a corrupt file goes first, or the read would raise on it.
+                reader.cache.maps_path(scene_id, self.label_version).unlink(missing_ok=True)
+                scene = reader.read_scene(scene_id, with_maps=True)
                 reader.cache.save_maps(scene_id, self.label_version, key, scene.seg_gt, scene.depth_image)
                 wrote = True
         except DataError as error:
@@ -119,8 +146,9 @@ def cache_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     job = _CacheJob(Path(root), cache_dir, label_version, force)
     results = _map(job, ids, _workers(workers, len(ids)))
     failures = [error for _, error, _, _ in results if error]
-    written = sum(wrote for _, _, wrote, _ in results)
-    restamped = sum(restamped and not wrote for _, _, wrote, restamped in results)
+    # A scene whose points were written before its label failed counts as failed only.
+    written = sum(wrote and not error for _, error, wrote, _ in results)
+    restamped = sum(restamped and not wrote and not error for _, error, wrote, restamped in results)
     restamped_text = f", {restamped} re-stamped (depth .mat copied, bytes unchanged)" if restamped else ""
     console.print(f"scene cache {reader.cache.root} (labels {label_version}): {written} written{restamped_text}, "
                   f"{len(ids) - written - restamped - len(failures)} already cached, {len(failures)} failed")
