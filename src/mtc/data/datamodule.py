@@ -29,7 +29,7 @@ from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
 from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset
 from .errors import DataError
 from .folds import HeldOutFold
-from .sunrgbd import LABEL_DIRS, SUNRGBDReader
+from .sunrgbd import SUNRGBDReader, check_label_version
 from .transforms import DEFAULT_MAX_DEPTH, AugmentationConfig
 
 _SEED_MODULUS = 2**31
@@ -89,10 +89,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
         if num_points < 1:  # here, not only in the datasets: they are made in setup, once the fit has begun
             raise ValueError(f"num_points must be >= 1, got {num_points}")
-        if label_version not in LABEL_DIRS:  # the same: the reader checks it only in setup
-            raise ValueError(f"label_version must be one of {sorted(LABEL_DIRS)}, got {label_version!r}")
         self.root = Path(root)
-        self.label_version = label_version
+        self.label_version = check_label_version(label_version)  # the same: the reader is made in setup
         self.num_points = num_points
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size

@@ -42,11 +42,19 @@ from .seg_gt import rasterize_depth, seg_gt_from_boxes
 LABEL_FIELDS = 13
 SPLITS = ("train", "val")
 LABEL_DIRS = {"v2": "label", "v1": "label_v1"}
+
 # How far (pixels) a projected depth point may fall outside the image before the image and the
 # calibration are declared inconsistent: a correct point lands within 0.01 px of a pixel centre.
 PROJECTION_TOLERANCE_PX = 0.5
 # With cached 2D maps, every this-many-th point is projected to check the image against the calibration.
 CACHED_CHECK_STRIDE = 16
+
+
+def check_label_version(label_version: str) -> str:
+    """``label_version`` if it names a label folder (``v2``, ``v1``); ValueError otherwise."""
+    if label_version not in LABEL_DIRS:
+        raise ValueError(f"label_version must be one of {sorted(LABEL_DIRS)}, got {label_version!r}")
+    return label_version
 
 
 @dataclass
@@ -185,8 +193,7 @@ class SUNRGBDReader:
     def __init__(self, root: str | Path, label_version: str = "v2", cache_dir: str | Path | None = None,
                  use_cache: bool = True):
         self.root = Path(root)
-        if label_version not in LABEL_DIRS:
-            raise ValueError(f"label_version must be one of {sorted(LABEL_DIRS)}, got {label_version!r}")
+        check_label_version(label_version)
         if not self.root.is_dir():
             raise DataError("SUN RGB-D root folder does not exist", path=self.root)
         self.label_version = label_version
