@@ -73,12 +73,7 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
                           "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
                           "cache (data.painter_cache_dir=PATH)")
     log.info("resuming %s: its painter cache %s, not a new Painter", checkpoint, cache)
-    resumed = copy.deepcopy(cfg)
-    with open_dict(resumed):
-        resumed.data.painter_cache_dir = str(cache)
-        resumed.data.painter_channels = stored.data.get("painter_channels")
-        resumed.painter.ckpt = stored.get("painter", {}).get("ckpt")
-    return resumed
+    return _painted_config(cfg, cache, stored.data.get("painter_channels"), stored.get("painter", {}).get("ckpt"))
 
 
 def cross_fit_folds(cfg: DictConfig) -> int:
@@ -196,11 +191,17 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
             _fresh_cache(cache_dir)
         cache_dir = cache_dir or default_output_dir(cfg.data.root, checkpoint)
         channels = _paint_and_log(painter, datamodule, cache_dir, source=source)
+    return _painted_config(cfg, cache_dir, channels, checkpoint)
+
+
+def _painted_config(cfg: DictConfig, cache_dir, channels: int | None, checkpoint) -> DictConfig:
+    """``cfg`` training on the painter cache ``cache_dir`` (``channels`` wide); the stored config says
+    which Painter (``checkpoint``) painted the points."""
     painted = copy.deepcopy(cfg)
     with open_dict(painted):
         painted.data.painter_cache_dir = str(cache_dir)
         painted.data.painter_channels = channels
-        painted.painter.ckpt = str(checkpoint)  # the stored config says which Painter painted the points
+        painted.painter.ckpt = None if checkpoint is None else str(checkpoint)
     return painted
 
 
