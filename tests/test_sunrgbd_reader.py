@@ -166,11 +166,29 @@ def test_a_scene_that_fails_after_its_points_were_cached_counts_as_failed_only(w
     ("val", "3\n4\n3\n03\n", r"val_data_idx.txt: scene 000003 is listed 3 times \(entries 1, 3, 4\)$"),
     ("val", "3\n4\n3\n4\n", r"listed 2 times \(entries 1, 3\); 1 more scene is listed more than once$"),
     ("train", "\n", r"train_data_idx.txt: split file lists no scene"),
+    ("val", "3\n\u00b2\n", r"val_data_idx.txt: entry 2 \('\u00b2'\) is not a scene number"),  # isdigit, not int
+    ("val", b"3\n\xff\xfe4\n", r"val_data_idx.txt: split file is not UTF-8 text"),
 ])
 def test_bad_split_file(writable_mini, split, text, message):
-    (writable_mini / f"{split}_data_idx.txt").write_text(text)
+    path = writable_mini / f"{split}_data_idx.txt"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
     with pytest.raises(DataError, match=message):
         SUNRGBDReader(writable_mini).scene_ids(split)
+
+
+def test_a_byte_order_mark_is_not_part_of_the_first_entry(writable_mini):
+    """Notepad saves UTF-8 with a BOM; it would have glued itself to the first class name ("\\ufeffbed",
+    an unknown class, skipped without a word), to the first split entry and to the first Rtilt value."""
+    reader = SUNRGBDReader(writable_mini)
+    labels, calib = reader.read_labels("000001"), reader.read_calib("000001")
+    for path in (writable_mini / "label" / "000001.txt", writable_mini / "calib" / "000001.txt",
+                 writable_mini / "train_data_idx.txt"):
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    reader = SUNRGBDReader(writable_mini)
+    assert reader.read_labels("000001").skipped_names == labels.skipped_names
+    np.testing.assert_array_equal(reader.read_labels("000001").boxes, labels.boxes)
+    np.testing.assert_array_equal(reader.read_calib("000001").Rtilt, calib.Rtilt)
+    assert SUNRGBDReader(writable_mini).scene_ids("train") == ["000001", "000002"]
 
 
 def test_check_reports_every_bad_file(writable_mini, capsys):

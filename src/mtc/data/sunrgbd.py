@@ -222,12 +222,15 @@ class SUNRGBDReader:
     def scene_ids(self, split: str) -> list[str]:
         path = self.split_path(split)
         try:
-            lines = path.read_text().split()
+            # utf-8-sig: an editor's byte-order mark is not part of the first entry.
+            lines = path.read_text(encoding="utf-8-sig").split()
         except OSError as error:
             raise DataError(f"cannot read split file ({error.strerror or error})", path=path) from error
+        except UnicodeDecodeError as error:
+            raise DataError(f"split file is not UTF-8 text ({error})", path=path) from error
         ids, entries = [], {}
         for number, token in enumerate(lines, 1):
-            if not token.isdigit():
+            if not (token.isascii() and token.isdigit()):
                 raise DataError(f"entry {number} ({token!r}) is not a scene number", path=path)
             ids.append(scene_file_name(token))
             entries.setdefault(ids[-1], []).append(number)
@@ -292,7 +295,9 @@ class SUNRGBDReader:
         path = self.label_path(scene_id)
         try:
             raw = path.read_bytes()
-            text = raw.decode()
+            # utf-8-sig: a byte-order mark left by an editor would otherwise glue itself to the first
+            # class name, and that object would be skipped as an unknown class without a word.
+            text = raw.decode("utf-8-sig")
         except FileNotFoundError as error:
             raise DataError("label file is missing", scene_id, path) from error
         except (OSError, UnicodeDecodeError) as error:

@@ -116,7 +116,7 @@ class Calibration:
     def from_file(cls, path: str | Path) -> "Calibration":
         path = Path(path)
         try:
-            lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+            lines = [line.split() for line in path.read_text(encoding="utf-8-sig").splitlines() if line.strip()]
         except OSError as error:
             raise CalibrationError(f"{path}: cannot read calibration ({error.strerror or error})") from error
         except UnicodeDecodeError as error:
