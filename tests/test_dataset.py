@@ -234,8 +234,24 @@ def test_bad_arguments_and_missing_scenes_are_reported(make_dataset):
         make_dataset(max_depth=0)
     with pytest.raises(IndexError):
         make_dataset().prepare(4)
-    with pytest.raises(DataError, match=r"scene 000099: .*image file is missing"):
-        make_dataset(scene_ids=["99"])[0]
+    with pytest.raises(DataError, match=r"1 of the 1 train scenes have missing files \(000099: image/000099.jpg, "
+                                        r"depth/000099.mat, calib/000099.txt, label/000099.txt\)"):
+        make_dataset(scene_ids=["99"])
+
+
+def test_missing_scene_files_are_found_when_the_dataset_is_made(writable_mini):
+    """Not when a loader worker first meets the scene, maybe hours into an epoch. A depth .mat whose
+    cloud is cached is not missing: the reader loads the cache."""
+    from mtc.data.sunrgbd import SUNRGBDReader
+
+    SUNRGBDReader(writable_mini).cache_points("000002")
+    (writable_mini / "depth" / "000002.mat").unlink()
+    assert len(SUNRGBDDataset(writable_mini, "train")) == 2
+    (writable_mini / "depth" / "000001.mat").unlink()
+    (writable_mini / "label" / "000002.txt").unlink()
+    with pytest.raises(DataError, match=r"sunrgbd_trainval: 2 of the 2 train scenes have missing files "
+                                        r"\(000001: depth/000001.mat; 000002: label/000002.txt\)"):
+        SUNRGBDDataset(writable_mini, "train")
 
 
 # -- collate ------------------------------------------------------------------------------------

@@ -47,9 +47,13 @@ def test_bad_folds_are_named(value, match):
 
 @pytest.fixture()
 def split_files(tmp_path) -> Path:
-    """A root with split files only: which scenes a dataset holds is decided before any is read."""
+    """A root with split files and empty scene files: which scenes a dataset holds is decided before
+    any is read (the dataset only checks that they are there)."""
     root = tmp_path / "sunrgbd_trainval"
-    root.mkdir()
+    for folder, suffix in (("image", "jpg"), ("depth", "mat"), ("calib", "txt"), ("label", "txt")):
+        (root / folder).mkdir(parents=True)
+        for scene in [*SCENES, "000004", "000006"]:
+            (root / folder / f"{scene}.{suffix}").touch()
     (root / "train_data_idx.txt").write_text("".join(f"{int(s)}\n" for s in SCENES))
     (root / "val_data_idx.txt").write_text("4\n6\n")
     return root

@@ -269,6 +269,7 @@ class SUNRGBDDataset(Dataset):
         self.train = bool(train)
         self.augmentation = AugmentationConfig.from_value(augmentation)
         self.eval_short_side = eval_short_side
+        self._check_scene_files()
         self.painter = PainterCache(painter_cache_dir, painter_channels) if painter_cache_dir is not None else None
         if self.painter is not None:
             self._check_painted()
@@ -276,6 +277,18 @@ class SUNRGBDDataset(Dataset):
         self.sampling_seed = int(sampling_seed)
         self.max_depth = float(max_depth)
         self.epoch = 0
+
+    def _check_scene_files(self) -> None:
+        """Every scene's files are there, checked here (four stats a scene: 0.1 ms on a busy 2-core VM,
+        about a second for all of SUN RGB-D) rather than when a loader worker first meets the gap,
+        maybe hours into training."""
+        missing = {scene_id: paths for scene_id in self.scene_ids if (paths := self.reader.missing_files(scene_id))}
+        if missing:
+            shown = "; ".join(f"{scene_id}: {', '.join(str(path.relative_to(self.reader.root)) for path in paths)}"
+                              for scene_id, paths in list(missing.items())[:5])
+            more = f"; and {len(missing) - 5} more scenes" if len(missing) > 5 else ""
+            raise DataError(f"{len(missing)} of the {len(self.scene_ids)} {self.split} scenes have missing files "
+                            f"({shown}{more}); `mtc-data check` lists every bad file", path=self.reader.root)
 
     def _check_painted(self) -> None:
         """Every scene has its map, checked here (a stat each) rather than when a loader worker first

@@ -213,6 +213,16 @@ class SUNRGBDReader:
     def label_path(self, scene_id: str) -> Path:
         return self.root / LABEL_DIRS[self.label_version] / f"{scene_file_name(scene_id)}.txt"
 
+    def missing_files(self, scene_id: str) -> list[Path]:
+        """The scene's files that are not there (a stat each; nothing is read). The depth .mat counts
+        as there when the point cache holds the scene's cloud: the reader then loads that."""
+        missing = [path for path in (self.image_path(scene_id), self.calib_path(scene_id), self.label_path(scene_id))
+                   if not path.is_file()]
+        depth = self.depth_path(scene_id)
+        if not depth.is_file() and not (self.use_cache and self.cache.path(scene_id).is_file()):
+            missing.insert(1, depth)
+        return missing
+
     def split_path(self, split: str) -> Path:
         if split not in SPLITS:
             raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
