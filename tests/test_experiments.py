@@ -307,13 +307,17 @@ def test_job_status_records_success_and_failure(tmp_path):
 
 def test_slurm_launcher_composes_with_overridable_keys():
     with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
-        slurm = compose("train", overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu",
-                                            "hydra.launcher.gpus_per_node=4"], return_hydra_config=True)
+        slurm = compose("train", overrides=["hydra/launcher=slurm", "hydra.launcher.partition=gpu"],
+                        return_hydra_config=True)
+        # The GPUs are said once, to Lightning: the job asks SLURM for as many, and a task per GPU.
+        ddp = compose("train", overrides=["hydra/launcher=slurm", "trainer=ddp", "trainer.devices=4",
+                                          "trainer.num_nodes=2"], return_hydra_config=True)
         local = compose("train", overrides=["hydra/launcher=submitit_local"], return_hydra_config=True)
     launcher = slurm.hydra.launcher
     assert launcher._target_ == "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
-    assert launcher.partition == "gpu" and launcher.gpus_per_node == 4 and launcher.tasks_per_node == 4
+    assert launcher.partition == "gpu" and launcher.gpus_per_node == 1 and launcher.tasks_per_node == 1
     assert launcher.timeout_min > 0 and launcher.nodes == 1
+    assert (ddp.hydra.launcher.nodes, ddp.hydra.launcher.gpus_per_node, ddp.hydra.launcher.tasks_per_node) == (2, 4, 4)
     assert local.hydra.launcher._target_.endswith("submitit_launcher.LocalLauncher")
 
 

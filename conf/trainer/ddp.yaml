@@ -3,8 +3,9 @@
 #   mtc-train trainer=ddp trainer.accelerator=cpu trainer.devices=2 trainer.sync_batchnorm=false  # 2 CPU processes (gloo)
 # Multi-node: run the same command on every node, with trainer.num_nodes=N and the rendezvous in the
 # environment: MASTER_ADDR (node 0's address), MASTER_PORT, NODE_RANK (0..N-1), WORLD_SIZE (N x devices);
-# under SLURM (srun, or hydra/launcher=submitit_slurm with tasks_per_node=devices) Lightning reads these
-# from SLURM's variables itself. Lightning launches the other local processes by re-running the command.
+# under SLURM (srun, or hydra/launcher=slurm, which asks for trainer.num_nodes nodes and trainer.devices
+# GPUs and tasks per node) Lightning reads these from SLURM's variables itself. Lightning launches the
+# other local processes by re-running the command.
 #
 # data.batch_size is per process: the paper's batch of 8 on 4 GPUs is data.batch_size=2. Each process
 # trains on its own shard (EpochSampler shards itself); validation shards without padding, and the

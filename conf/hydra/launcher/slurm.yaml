@@ -4,9 +4,11 @@
 # Every key below is the plugin's (SlurmQueueConf); the rest keep its defaults (qos, account, constraint,
 # additional_parameters: {mail-user: ...}, setup: ["module load cuda"], ...). For a local try of the
 # same machinery: hydra/launcher=submitit_local (the plugin's own config).
-# Multi-GPU jobs: Lightning's DDP reads SLURM's variables, one process per GPU -- set trainer.devices and
-# trainer.num_nodes to gpus_per_node and nodes (trainer=ddp). Each task sees every GPU of its node:
-# Lightning picks cuda:<local rank>, so GPUs are not bound per task.
+# Multi-GPU jobs: say it once, to Lightning -- `trainer=ddp trainer.devices=4 trainer.num_nodes=2` -- and
+# the job asks SLURM for those nodes, GPUs and one task per GPU (Lightning's DDP reads SLURM's variables
+# and refuses a job whose tasks per node differ from trainer.devices, but only once it has queued and
+# started). Each task sees every GPU of its node: Lightning picks cuda:<local rank>, so GPUs are not
+# bound per task.
 defaults:
   - submitit_slurm
   - _self_
@@ -14,8 +16,8 @@ defaults:
 partition: null            # sbatch --partition; null: the cluster's default partition
 timeout_min: 4320          # minutes per job: 3 days, a 240-epoch SUN RGB-D training on one GPU with room
                            # to spare; a job killed at the limit resumes with ckpt_path=last
-nodes: 1
-gpus_per_node: 1           # GPUs per node, all visible to every task of the node
+nodes: ${trainer.num_nodes}
+gpus_per_node: ${trainer.devices}  # GPUs per node, all visible to every task of the node
 tasks_per_node: ${.gpus_per_node}  # one task (process) per GPU, as Lightning's DDP expects under SLURM
 cpus_per_task: 8           # data-loading workers (data.num_workers) + the main process
 mem_gb: 64                 # per node
