@@ -47,7 +47,7 @@ train: install
 
 # Look at the data: synthesise (once), cache, validate every scene, write previews.
 data: install
-	@test -f $(SYNTH_ROOT)/train_data_idx.txt || mtc-data synth $(SYNTH_ROOT) --train 200 --val 50 --seed 0
+	mtc-data synth $(SYNTH_ROOT) --train 200 --val 50 --seed 0 --reuse
 	mtc-data cache $(SYNTH_ROOT)
 	mtc-data check $(SYNTH_ROOT)
 	@for id in 1 2 3; do mtc-data preview $(SYNTH_ROOT) $$id --out $(OUTPUT)/preview_$$id.png || exit 1; done

@@ -9,6 +9,7 @@ module's projection for pixels.
 from __future__ import annotations
 
 import io
+import json
 import math
 from pathlib import Path
 
@@ -258,7 +259,9 @@ def test_points_land_on_their_pixel_with_its_colour(scenes):
 
 
 def test_object_points_lie_inside_their_boxes(scenes):
-    checked = 0
+    """The measured points too, without tolerance: the reader's 2D GT and vote targets test the
+    labelled box as it is. A tight box lost a quarter of them to the depth noise (LABEL_SLACK)."""
+    checked, inside, measured_points = 0, 0, 0
     for scene in scenes:
         hits = cast_scene(scene.layout, H, W)   # noise-free geometry of the same layout
         true_points = (hits.rays * hits.depth[..., None]).astype(np.float64)
@@ -268,13 +271,14 @@ def test_object_points_lie_inside_their_boxes(scenes):
             measured = mask & (scene.depth > 0)
             noisy = (hits.rays[measured] * scene.depth[measured][:, None]).astype(np.float64)
             if len(noisy) >= 30:
-                assert points_in_boxes(noisy, obj.box[None], eps=0.05).mean() > 0.9
-                checked += 1
+                in_box = np.asarray(points_in_boxes(noisy, obj.box[None]))
+                assert in_box.mean() > 0.8, (k, obj.classname)
+                inside, measured_points, checked = inside + in_box.sum(), measured_points + len(noisy), checked + 1
             # The 2D box is the bounding rectangle of the object's visible pixels.
             rows, cols = np.nonzero(mask)
             np.testing.assert_array_equal(obj.box2d, [cols.min(), rows.min(), cols.max(), rows.max()])
         assert set(np.unique(scene.instance)) <= set(range(-1, len(scene.objects))) | {UNLABELLED}
-    assert checked >= 6
+    assert checked >= 6 and inside / measured_points > 0.95
 
 
 def test_generate_scene_is_deterministic_and_seed_dependent():
@@ -460,6 +464,96 @@ def test_generate_dataset_rejects_bad_arguments(tmp_path, kwargs, field):
     with pytest.raises(ValueError, match=field):
         generate_dataset(tmp_path / "out", **arguments)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_dataset_written_meanwhile_by_another_process_is_not_replaced(tmp_path, monkeypatch):
+    """Two first runs at once: the one that finishes second used to replace the other's dataset."""
+    out = tmp_path / "data"
+    real = writer_module.generate_scene
+
+    def other_process_finishes_first(rng, height, width):
+        if not other_process_finishes_first.done:
+            other_process_finishes_first.done = True
+            generate_dataset(out, 1, 1, seed=7, height=H, width=W)
+        return real(rng, height, width)
+
+    other_process_finishes_first.done = False
+
+    monkeypatch.setattr(writer_module, "generate_scene", other_process_finishes_first)
+    with pytest.raises(FileExistsError, match="another process wrote a dataset there"):
+        generate_dataset(out, 2, 1, seed=0, height=H, width=W)
+    assert (out / "train_data_idx.txt").read_text() == "1\n"     # the other's, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+def test_what_a_killed_run_left_is_removed_and_a_live_run_is_left_alone(tmp_path):
+    import os
+    import socket
+
+    host = socket.gethostname()
+    dead = tmp_path / f".data.tmp-{host}-{2**22 + 12345}-abcd"     # above pid_max's default
+    alive = tmp_path / f".data.tmp-{host}-{os.getpid()}-efgh"
+    elsewhere = tmp_path / f".data.tmp-another-host-{2**22 + 12345}-ijkl"
+    for folder in (dead, alive, elsewhere):
+        (folder / "image").mkdir(parents=True)
+    generate_dataset(tmp_path / "data", 1, 1, seed=0, height=H, width=W)
+    assert not dead.exists() and alive.exists() and elsewhere.exists()
+
+
+def test_a_link_is_written_through(tmp_path):
+    target = tmp_path / "target"
+    target.mkdir()
+    link = tmp_path / "link"
+    link.symlink_to(target)
+    generate_dataset(link, 1, 1, seed=0, height=H, width=W)
+    assert link.is_symlink() and (target / "train_data_idx.txt").is_file()
+    generate_dataset(link, 2, 1, seed=0, height=H, width=W, overwrite=True)
+    assert link.is_symlink() and (target / "train_data_idx.txt").read_text() == "1\n2\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "target"]
+
+
+def test_ensure_dataset_reuses_replaces_or_refuses(tmp_path):
+    from mtc.data.errors import DataError
+    from mtc.data.synth.writer import GENERATOR_VERSION, META_FILE, ensure_dataset
+
+    out = tmp_path / "data"
+    assert ensure_dataset(out, 2, 1, seed=0, height=H, width=W) == "written"
+    label = out / "label" / "000001.txt"
+    written = label.stat().st_mtime_ns
+    assert ensure_dataset(out, 2, 1, seed=0, height=H, width=W) == "reused"
+    assert label.stat().st_mtime_ns == written
+    # An older generator's data (its record has no version) are made afresh.
+    meta = json.loads((out / META_FILE).read_text())
+    assert meta["version"] == GENERATOR_VERSION
+    del meta["version"]
+    (out / META_FILE).write_text(json.dumps(meta))
+    label.write_text("stale\n")
+    assert ensure_dataset(out, 2, 1, seed=0, height=H, width=W) == "replaced"
+    assert label.read_text() != "stale\n" and json.loads((out / META_FILE).read_text())["version"] == GENERATOR_VERSION
+    with pytest.raises(DataError, match=r"data: this folder holds synthetic data of other settings: seed 0 "
+                                        r"\(asked: 3\), num_train 2 \(asked: 5\)"):
+        ensure_dataset(out, 5, 1, seed=3, height=H, width=W)
+    (out / META_FILE).unlink()          # a dataset of the user's own: taken as it is
+    assert ensure_dataset(out, 5, 1, seed=3, height=H, width=W) == "reused"
+
+
+def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):
+    from mtc.cli.data import main
+
+    out = tmp_path / "data"
+    size = ["--height", str(H), "--width", str(W)]
+    assert main(["synth", str(out), "--train", "1", "--val", "1", "--reuse", *size]) == 0
+    assert main(["synth", str(out), "--train", "1", "--val", "1", "--reuse", *size]) == 0
+    printed = capsys.readouterr().out
+    assert f"{out}: written" in printed and f"{out}: reused" in printed
+    assert main(["synth", str(out), "--train", "2", "--val", "1", "--reuse", *size]) == 2
+    assert "num_train 1 (asked: 2)" in capsys.readouterr().err
+    assert main(["synth", str(out), "--train", "1", "--val", "1", "--reuse", "--overwrite", *size]) == 2
+    assert "exclude each other" in capsys.readouterr().err
+    # An OSError (here: a file where a parent folder should be) is one line, not a traceback.
+    (tmp_path / "afile").write_text("x")
+    assert main(["synth", str(tmp_path / "afile" / "data"), "--train", "1", "--val", "1", *size]) == 2
+    assert capsys.readouterr().err.startswith("mtc-data synth: error: ")
 
 
 def test_generate_dataset_refuses_a_file_as_output(tmp_path):

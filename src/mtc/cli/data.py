@@ -4,7 +4,7 @@
     mtc-data cache ROOT [--cache-dir DIR] [--workers N]
     mtc-data check ROOT [--label-version v2|v1] [--workers N] [--no-cache] [--cache-dir DIR] [--painted DIR]
     mtc-data preview ROOT ID --out FILE.png
-    mtc-data synth OUT --train N --val M --seed S [--height H --width W]
+    mtc-data synth OUT --train N --val M --seed S [--height H --width W] [--reuse | --overwrite]
 """
 
 from __future__ import annotations
@@ -65,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--width", type=int, default=320)
     synth.add_argument("--workers", type=int, default=1)
     synth.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
+    synth.add_argument("--reuse", action="store_true",
+                       help="keep a dataset at OUT made with these settings by this generator (what mtc-train "
+                            "does on first use); one of an older generator is made afresh, other settings refused")
     return parser
 
 
@@ -90,7 +93,15 @@ def main(argv: list[str] | None = None) -> int:
             return preview_scene(args.root, args.scene_id, args.out, args.cache_dir, args.label_version)
         if args.command == "synth":
             from ..data.synth import generate_dataset
+            from ..data.synth.writer import ensure_dataset
 
+            if args.reuse and args.overwrite:
+                raise ValueError("--reuse and --overwrite exclude each other")
+            if args.reuse:
+                outcome = ensure_dataset(args.out, args.train, args.val, args.seed, height=args.height,
+                                         width=args.width, num_workers=args.workers)
+                print(f"{args.out}: {outcome} ({args.train} train + {args.val} val synthetic scenes, seed {args.seed})")
+                return 0
             summary = generate_dataset(args.out, args.train, args.val, args.seed, height=args.height,
                                        width=args.width, num_workers=args.workers, overwrite=args.overwrite)
             print(f"wrote {args.train} train + {args.val} val synthetic scenes to {args.out}")
@@ -98,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
                 for key, value in summary.items():
                     print(f"  {key}: {value}")
             return 0
-    except (DataError, FileExistsError, ValueError) as error:
+    except (DataError, OSError, ValueError) as error:  # OSError: FileExistsError, an unwritable folder, ...
         print(f"mtc-data {args.command}: error: {error}", file=sys.stderr)
         return 2
     raise AssertionError(f"unhandled command {args.command}")

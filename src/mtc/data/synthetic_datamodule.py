@@ -13,7 +13,9 @@ SYNTHESIS_KEYS = {"train", "val", "seed", "height", "width", "workers"}
 
 class SyntheticDataModule(SUNRGBDDataModule):
     """``SUNRGBDDataModule`` plus ``synthesize``: the ``mtc-data synth`` settings used when ``root``
-    holds no dataset yet (``train``, ``val``, ``seed``, ``height``, ``width``, ``workers``).
+    holds no dataset yet (``train``, ``val``, ``seed``, ``height``, ``width``, ``workers``). Data
+    there of other settings are refused, and those of an older generator made afresh
+    (:func:`mtc.data.synth.writer.ensure_dataset`).
 
     Generation happens in ``prepare_data`` -- once per machine, before any worker starts -- and is
     atomic, so an interrupted first run leaves nothing half-written at ``root``. The scene cache
@@ -33,14 +35,17 @@ class SyntheticDataModule(SUNRGBDDataModule):
         return (Path(self.root) / "train_data_idx.txt").is_file()
 
     def prepare_data(self) -> None:
-        if not self.dataset_exists() and self.synthesize:
-            from .synth import generate_dataset
+        if self.synthesize:
+            from .synth.writer import ensure_dataset
 
             s = self.synthesize
-            print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
-            generate_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
-                             height=s.get("height", 240), width=s.get("width", 320),
-                             num_workers=s.get("workers", 1))
+            if not self.dataset_exists():
+                print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
+            outcome = ensure_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
+                                     height=s.get("height", 240), width=s.get("width", 320),
+                                     num_workers=s.get("workers", 1))
+            if outcome == "replaced":
+                print(f"re-synthesised {self.root}: its scenes came from an older generator")
         if self.dataset_exists():
             from .tools import cache_dataset
 

@@ -21,6 +21,8 @@ A scene (see the submodules):
 * :mod:`.appearance` -- per-class palettes, solid textures, Lambert + fill shading, colour
   jitter, random lighting, exposure, white balance, vignetting and image noise.
 * :mod:`.sensor` -- depth noise growing with distance and missing-depth holes.
+* the labels -- each object's box with 3 cm of annotation slack on the sides and the top
+  (``scene.LABEL_SLACK``), so that the noisy points of its faces stay inside it.
 
 Shape twins: ``table``/``desk`` and ``dresser``/``night_stand`` share size distribution, part
 builder and placement prior and differ only in appearance (table: wood; desk: laminate on metal

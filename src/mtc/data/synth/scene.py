@@ -25,12 +25,20 @@ MIN_VISIBLE_FRACTION = 0.001  # of the image's pixels, for an object to be label
 MIN_VISIBLE_PIXELS = 8
 MIN_OBJECT_POINTS = 5
 UNLABELLED = -2               # ``SynthScene.instance`` of objects too hidden to be labelled
+# Annotation slack (metres) on the sides and the top of every labelled box. A box drawn tight around
+# the exact object loses every surface that lies on one of its faces (table tops, chair backs, the
+# sides of shelves and dressers) to the depth noise: half their points fall just outside, the reader
+# (seg_gt, the vote targets) calls them background, and 25% of the objects' points (21% of their 2D
+# GT pixels) were lost that way. With 3 cm, 98% of an object's measured points lie in its box, and the
+# share of a box's points that are not its object's goes from 2.7% to 3.0% (25 scenes of seed 0).
+# The bottom stays on the floor, as SUN RGB-D's annotators drew it.
+LABEL_SLACK = 0.03
 JPEG_QUALITY = (80, 96)       # drawn per scene, [low, high)
 
 
 class SynthObject(NamedTuple):
-    """A labelled object: class (or distractor) name, box ``[x, y, z, dx, dy, dz, yaw]`` and its
-    2D box ``[xmin, ymin, xmax, ymax]``: the first and last *0-based* pixel columns/rows it covers."""
+    """A labelled object: class (or distractor) name, box ``[x, y, z, dx, dy, dz, yaw]`` (as annotated:
+    :func:`labelled_box` of the object's exact box) and its 2D box ``[xmin, ymin, xmax, ymax]``: the first and last *0-based* pixel columns/rows it covers."""
 
     classname: str
     box: np.ndarray
@@ -217,8 +225,18 @@ def _label_objects(layout: Layout, owner: np.ndarray, depth: np.ndarray) -> tupl
         cols = np.flatnonzero(mask.any(0))
         instance[mask] = len(objects)
         box2d = np.array([cols[0], rows[0], cols[-1], rows[-1]], dtype=np.float64)
-        objects.append(SynthObject(obj.classname, obj.box.copy(), box2d))
+        objects.append(SynthObject(obj.classname, labelled_box(obj.box), box2d))
     return objects, instance
+
+
+def labelled_box(box: np.ndarray) -> np.ndarray:
+    """The annotated box of an object whose exact box is ``box``: LABEL_SLACK wider on each side and
+    higher at the top, the bottom face and the centre's ground position unchanged."""
+    labelled = np.array(box, dtype=np.float64)
+    labelled[3:5] += 2 * LABEL_SLACK
+    labelled[5] += LABEL_SLACK
+    labelled[2] += LABEL_SLACK / 2
+    return labelled
 
 
 def generate_scene(rng_or_seed, height: int = 240, width: int = 320) -> SynthScene:

@@ -7,16 +7,24 @@ Label lines are the exact inverse of the reader's (MMDetection3D's) conversion: 
 0-based columns ``col0``/``col1`` (rows likewise), so that ``xmin + w2d`` is the last column.
 
 A dataset is written into a hidden temporary sibling of ``OUT`` and renamed into place at the
-end, so an interrupted run never leaves a half-written dataset at ``OUT``.
+end, so an interrupted run never leaves a half-written dataset at ``OUT``. The sibling's name holds
+the host and process id, so that the next run removes what a killed one left (``kill -9`` runs no
+clean-up); a run still alive keeps its own. Without ``overwrite`` the rename itself refuses an
+``OUT`` that another process filled in the meantime.
+
+``synth_meta.json`` records ``GENERATOR_VERSION``: it changes whenever the same seed would give other
+files, so that data of an older generator is not taken for the current one's.
 """
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
 import os
 import shutil
+import socket
 import tempfile
 import time
 import uuid
@@ -29,10 +37,13 @@ import numpy as np
 import scipy.io
 
 from ..classes import CLASS_NAMES
+from ..errors import DataError
 from .scene import SynthObject, SynthScene, _check_size, generate_scene, scene_rng
 
 SUBDIRS = ("image", "depth", "calib", "label", "label_v1")
 META_FILE = "synth_meta.json"
+# 2: labelled boxes carry LABEL_SLACK (scene.py). 1: everything before (no "version" in the meta file).
+GENERATOR_VERSION = 2
 # savemat stamps the creation time into the MAT header; a fixed text keeps files byte-identical
 # for a given seed. The header's description field is 116 bytes of text (MAT-file v5 format).
 _MAT_DESCRIPTION = b"MATLAB 5.0 MAT-file, written by mtc.data.synth"
@@ -102,17 +113,39 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
                               "(--overwrite) to replace it")
 
 
-def _move_into_place(temporary: Path, out: Path) -> None:
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        else:
-            old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
-            os.rename(out, old)
-            os.rename(temporary, out)
-            shutil.rmtree(old, ignore_errors=True)
-            return
-    os.rename(temporary, out)
+def _move_into_place(temporary: Path, out: Path, overwrite: bool) -> None:
+    if overwrite and out.is_dir() and any(out.iterdir()):
+        old = out.with_name(f".{out.name}.old-{uuid.uuid4().hex[:8]}")
+        os.rename(out, old)
+        os.rename(temporary, out)
+        shutil.rmtree(old, ignore_errors=True)
+        return
+    try:  # onto nothing or an empty folder; a folder filled since _prepare_out fails here, atomically
+        os.rename(temporary, out)
+    except OSError as error:
+        if error.errno not in (errno.ENOTEMPTY, errno.EEXIST):
+            raise
+        raise FileExistsError(f"{out}: another process wrote a dataset there while this one was being "
+                              "generated; pass overwrite=True (--overwrite) to replace it") from error
+
+
+def _temporary_prefix(out: Path) -> str:
+    return f".{out.name}.tmp-{socket.gethostname()}-"
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """Remove the temporary siblings of ``out`` that killed runs of this host left behind."""
+    prefix = _temporary_prefix(out)
+    for candidate in out.parent.iterdir():
+        pid = candidate.name[len(prefix):].split("-", 1)[0]
+        if not candidate.name.startswith(prefix) or not pid.isdigit() or not candidate.is_dir():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(candidate, ignore_errors=True)
+        except PermissionError:
+            pass  # alive, another user's
 
 
 def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: int, height: int = 240,
@@ -133,12 +166,14 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
     seed = _check_count("seed", seed, 0)
     num_workers = _check_count("num_workers", num_workers, 1)
     _check_size(height, width)
-    out = Path(out_dir)
+    # A link is written through: the dataset lands in its target, and the link stays a link.
+    out = Path(out_dir).resolve() if Path(out_dir).is_symlink() else Path(out_dir)
     _prepare_out(out, overwrite)
     out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temporaries(out)
 
     start = time.perf_counter()
-    temporary = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    temporary = Path(tempfile.mkdtemp(prefix=f"{_temporary_prefix(out)}{os.getpid()}-", dir=out.parent))
     try:
         # mkdtemp makes the folder private (0700); the dataset gets a plain mkdir's permissions.
         umask = os.umask(0)
@@ -164,11 +199,56 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
             "distractor_counts": {n: k for n, k in sorted(names.items()) if n not in CLASS_NAMES},
             "mean_points": float(np.mean([s["points"] for s in stats])),
         }
-        (temporary / META_FILE).write_text(json.dumps({"generator": "mtc.data.synth", **summary}, indent=2) + "\n")
-        _move_into_place(temporary, out)
+        meta = {"generator": "mtc.data.synth", "version": GENERATOR_VERSION, **summary}
+        (temporary / META_FILE).write_text(json.dumps(meta, indent=2) + "\n")
+        _move_into_place(temporary, out, overwrite)
     except BaseException:
         shutil.rmtree(temporary, ignore_errors=True)
         raise
     seconds = time.perf_counter() - start
     return {"out_dir": str(out), **summary, "seconds": round(seconds, 3),
             "scenes_per_second": round(len(ids) / seconds, 2)}
+
+
+def ensure_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: int, height: int = 240,
+                   width: int = 320, num_workers: int = 1) -> str:
+    """Make ``out_dir`` hold these synthetic scenes, generating only what is not already there.
+
+    Returns ``"reused"`` (the folder's ``synth_meta.json`` records these settings and this generator
+    version), ``"written"`` (nothing there yet; also when another process wrote the same meanwhile)
+    or ``"replaced"`` (the same settings of an older generator: the data are mtc's own, derived from
+    the settings, and made afresh). Other settings raise ``DataError``: a run would train on other
+    scenes than its configuration says. A dataset without ``synth_meta.json`` (the user's own) is
+    reused as it is.
+    """
+    out = Path(out_dir)
+    requested = {"version": GENERATOR_VERSION, "seed": seed, "num_train": num_train, "num_val": num_val,
+                 "height": height, "width": width}
+    arguments = dict(num_train=num_train, num_val=num_val, seed=seed, height=height, width=width,
+                     num_workers=num_workers)
+    if not (out / "train_data_idx.txt").is_file():
+        try:
+            generate_dataset(out, **arguments)
+            return "written"
+        except FileExistsError:
+            if not (out / "train_data_idx.txt").is_file():
+                raise  # not a dataset: the folder holds something else
+    meta_path = out / META_FILE
+    if not meta_path.is_file():
+        return "reused"
+    try:
+        meta = json.loads(meta_path.read_text())
+        found = {key: meta.get(key, 1 if key == "version" else None) for key in requested}
+    except (OSError, ValueError, AttributeError) as error:
+        raise DataError(f"cannot read the synthetic dataset's record ({error}); delete the folder to "
+                        "synthesise it afresh", path=meta_path) from error
+    if found == requested:
+        return "reused"
+    if {**found, "version": GENERATOR_VERSION} == requested:
+        generate_dataset(out, **arguments, overwrite=True)
+        return "replaced"
+    differences = ", ".join(f"{key} {found[key]} (asked: {value})" for key, value in requested.items()
+                            if found[key] != value)
+    raise DataError(f"this folder holds synthetic data of other settings: {differences}. Give these settings "
+                    "another folder (data.root), or delete it to synthesise it afresh", path=out)
+
