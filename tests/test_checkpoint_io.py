@@ -156,3 +156,25 @@ def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpo
     ]:
         with pytest.raises(ConfigError, match=message):
             config_from_checkpoint(stored, [override])
+
+
+def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, monkeypatch):
+    """The stored configuration is rebuilt with instantiate: an edited one, still weights_only-safe,
+    named numpy.savetxt and mtc-eval wrote a file of the checkpoint's choosing."""
+    from mtc.engine.checkpoint import CheckpointError, configured_targets, read_checkpoint
+
+    assert {"mtc.models.proposer.Proposer", "torch.optim.AdamW", "pytorch_lightning.Trainer"} <= configured_targets()
+    stored = {"proposer": {"_target_": "mtc.models.proposer.Proposer",
+                           "network": [{"_target_": "numpy.savetxt", "fname": "pwned.txt", "X": [1]}]}}
+    path = tmp_path / "edited.ckpt"
+    torch.save({"state_dict": {}, "mtc_config": stored}, path)
+    with pytest.raises(CheckpointError, match=r"edited.ckpt: its stored configuration would instantiate "
+                                              r"'numpy.savetxt' \(proposer.network.0._target_\)"):
+        read_checkpoint(path)
+    monkeypatch.setenv("MTC_TRUSTED_TARGETS", "mylab.models., numpy.savetxt")
+    assert read_checkpoint(path)["mtc_config"] == stored
+    monkeypatch.setenv("MTC_TRUSTED_TARGETS", "numpy.")
+    assert read_checkpoint(path)
+    monkeypatch.setenv("MTC_TRUSTED_TARGETS", "numpy.save")     # a name, not a prefix
+    with pytest.raises(CheckpointError, match="numpy.savetxt"):
+        read_checkpoint(path)

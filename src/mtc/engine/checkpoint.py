@@ -2,12 +2,20 @@
 
 A checkpoint from elsewhere cannot run code on load: only tensors and plain containers are read.
 The model is rebuilt from ``checkpoint["mtc_config"]`` -- the configuration it was trained with --
-never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it.
+never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it. That rebuild
+instantiates the stored ``_target_`` names, so a stored configuration may name only the classes of
+mtc's own configuration files (an edited one could name ``numpy.savetxt`` and write any file);
+``MTC_TRUSTED_TARGETS`` (comma-separated names; ``package.`` trusts a whole package) adds those of
+a user's own components.
 """
 
 from __future__ import annotations
 
+import functools
+import os
+import re
 import zipfile
+from importlib import resources
 from pathlib import Path
 
 import torch
@@ -33,7 +41,48 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
     if "mtc_config" not in checkpoint:
         raise CheckpointError(f"{path}: has no stored mtc configuration; it was not written by mtc-train")
+    _check_stored_targets(checkpoint["mtc_config"], path)
     return checkpoint
+
+
+TRUSTED_TARGETS_VARIABLE = "MTC_TRUSTED_TARGETS"
+
+
+@functools.cache
+def configured_targets() -> frozenset[str]:
+    """Every ``_target_`` that mtc's own configuration files name."""
+    pattern = re.compile(r"^\s*_target_:\s*([\w.]+)", re.MULTILINE)
+    conf = resources.files("mtc") / "conf"
+    found: set[str] = set()
+    stack = [conf]
+    while stack:
+        for entry in stack.pop().iterdir():
+            if entry.is_dir():
+                stack.append(entry)
+            elif entry.name.endswith(".yaml"):
+                found.update(pattern.findall(entry.read_text()))
+    return frozenset(found)
+
+
+def _trusted(target: str) -> bool:
+    if target in configured_targets():
+        return True
+    extra = [name.strip() for name in os.environ.get(TRUSTED_TARGETS_VARIABLE, "").split(",") if name.strip()]
+    return any(target == name or (name.endswith(".") and target.startswith(name)) for name in extra)
+
+
+def _check_stored_targets(config, path: Path, where: str = "") -> None:
+    if isinstance(config, dict):
+        for key, value in config.items():
+            if key == "_target_" and not (isinstance(value, str) and _trusted(value)):
+                raise CheckpointError(
+                    f"{path}: its stored configuration would instantiate {value!r} ({where}_target_), which "
+                    f"no mtc configuration names; a checkpoint's configuration may name only mtc's own "
+                    f"classes (set {TRUSTED_TARGETS_VARIABLE}={value} if it is a component of yours)")
+            _check_stored_targets(value, path, f"{where}{key}.")
+    elif isinstance(config, (list, tuple)):
+        for index, value in enumerate(config):
+            _check_stored_targets(value, path, f"{where}{index}.")
 
 
 def _unreadable_because(path: Path, error: Exception) -> str:
