@@ -178,3 +178,17 @@ def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, 
     monkeypatch.setenv("MTC_TRUSTED_TARGETS", "numpy.save")     # a name, not a prefix
     with pytest.raises(CheckpointError, match="numpy.savetxt"):
         read_checkpoint(path)
+
+
+def test_a_model_whose_weights_a_checkpoint_brings_reads_no_pretrained_file(tmp_path):
+    """mtc-eval, mtc-paint and a resumed run rebuild the model and then load the checkpoint: its
+    pretrained weights were read (downloaded, for imagenet) only to be overwritten, and a file moved
+    since stopped the evaluation."""
+    from mtc.engine.build import ConfigError, build_model, compose_run
+
+    cfg = compose_run(["cascade=3d2d", "seg3dto2d=deeplab_small",
+                       f"seg3dto2d.network.backbone.pretrained={tmp_path / 'moved.pth'}"], tmp_path, tmp_path / "run")
+    with pytest.raises(ConfigError, match="seg3dto2d: pretrained weights file .*moved.pth does not exist"):
+        build_model(cfg)
+    model = build_model(cfg, load_init_weights=False)
+    assert model.mtc_config["seg3dto2d"]["network"]["backbone"]["pretrained"] == str(tmp_path / "moved.pth")

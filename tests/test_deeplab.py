@@ -188,11 +188,12 @@ def test_bad_backbone_arguments(kwargs, match):
 
 @pytest.fixture()
 def rgb_resnet18(tmp_path) -> tuple[torch.nn.Module, Path]:
-    """A torchvision ResNet18 with random weights, saved as torchvision saves its ImageNet file (fc included)."""
+    """A torchvision ResNet18 with random weights, saved as torchvision's ImageNet file is: fc included,
+    and without BatchNorm's num_batches_tracked (the file predates it; its size says so)."""
     torch.manual_seed(0)
     model = randomised(torchvision.models.resnet18(weights=None), seed=1)
     path = tmp_path / "resnet18.pth"
-    torch.save(model.state_dict(), path)
+    torch.save({k: v for k, v in model.state_dict().items() if not k.endswith("num_batches_tracked")}, path)
     return model, path
 
 

@@ -114,6 +114,19 @@ def fill_input_widths(cfg: DictConfig, name: str, node: dict) -> None:
             int(node.get("num_seg_classes", NUM_SEG_CLASSES)), int(node.get("dl3_feature_channels", 128)))
 
 
+def _skip_pretrained(node) -> None:
+    """No ``pretrained`` weights for a model whose weights a checkpoint brings: they would be read
+    (downloaded, for ``imagenet``) only to be overwritten, and a file moved since would stop it."""
+    if isinstance(node, dict):
+        if node.get("pretrained") is not None:
+            node["pretrained"] = None
+        for value in node.values():
+            _skip_pretrained(value)
+    elif isinstance(node, list):
+        for value in node:
+            _skip_pretrained(value)
+
+
 def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
     node = cfg.get(name)
     if node is None:
@@ -124,6 +137,8 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
     for key in PREPARATION_KEYS:
         node.pop(key, None)
     fill_input_widths(cfg, name, node)
+    if not load_init_weights:
+        _skip_pretrained(node)
     extra = {}
     if name in ("proposer", "refiner"):  # the 3D stages measure AP
         extra["eval_iou_thresholds"] = cfg.get("eval", {}).get("iou_thresholds")
@@ -162,7 +177,7 @@ def compose_run(overrides: list[str], root_dir: str | Path, output_dir: str | Pa
 
 def build_model(cfg: DictConfig, load_init_weights: bool = True) -> CascadeModule:
     """The cascade of ``cfg.cascade.stages``. ``load_init_weights=False`` skips the stages' ``ckpt``
-    (a checkpoint being restored brings all weights itself)."""
+    and the 2D backbones' ``pretrained`` weights (a checkpoint being restored brings all weights itself)."""
     stages = {name: build_stage(cfg, name, load_init_weights) for name in cascade_stage_names(cfg)}
     cascade = cfg.cascade
     recipe = recipe_kwargs(cfg)

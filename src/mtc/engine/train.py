@@ -79,7 +79,9 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
 
     datamodule = build_datamodule(cfg)
-    model = build_model(cfg)
+    # A resumed run's checkpoint brings every weight: its <stage>.ckpt and pretrained files are not
+    # read again (they may be gone since).
+    model = build_model(cfg, load_init_weights=resumed is None)
     check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
     for logger in trainer.loggers:

@@ -219,6 +219,11 @@ class ResNetBackbone(nn.Module):
         if "conv1.weight" in state:
             state["conv1.weight"] = adapt_first_conv(state["conv1.weight"], self.in_channels, self.extra_channel_init)
         expected = self.state_dict()
+        # torchvision's ImageNet files predate BatchNorm's num_batches_tracked; its own loader fills
+        # the counter in, and so do we (it only matters for momentum=None).
+        for key in expected:
+            if key.endswith("num_batches_tracked"):
+                state.setdefault(key, expected[key])
         missing = sorted(set(expected) - set(state))
         unexpected = sorted(set(state) - set(expected))
         if missing or unexpected:
