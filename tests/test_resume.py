@@ -186,3 +186,15 @@ def test_same_seed_same_metrics_other_seed_other_metrics(uninterrupted):
         assert torch.equal(value, model_b.state_dict()[key]), key
     assert figures_c != figures_a
     assert any(not torch.equal(value, model_c.state_dict()[key]) for key, value in model_a.state_dict().items())
+
+
+def test_last_checkpoint_holds_the_weights_the_run_ends_with(tmp_path):
+    """Validation every 2 epochs of 3, a step checkpoint every 2 of 9 steps: Lightning left last.ckpt
+    at step 8, and mtc-eval of it gave other boxes than the run's own evaluation."""
+    model, _ = fit(tmp_path, tmp_path / "run", ["trainer.max_epochs=3", "trainer.check_val_every_n_epoch=2"])
+    checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)
+    assert checkpoint["global_step"] == 3 * STEPS_PER_EPOCH
+    final = model.state_dict()
+    assert checkpoint["state_dict"].keys() == final.keys()
+    for key, value in checkpoint["state_dict"].items():
+        assert torch.equal(value, final[key]), key

@@ -149,6 +149,13 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert main([checkpoint, "refiner.fusion_test=dl3"]) == 2  # cascade 3d: no Refiner, the table would not move
     assert ("mtc-eval: error: refiner.fusion_test=dl3: cascade 3d has no such stage (its stages: proposer), "
             "so this changes nothing" in capsys.readouterr().err)
+    # Found before the evaluation (it used to fail after it, as a traceback), and a data error is a line.
+    (run / "afile").write_text("x")
+    assert main([checkpoint, f"eval.output_dir={run / 'afile' / 'sub'}"]) == 2
+    assert f"eval.output_dir={run / 'afile' / 'sub'}: {run / 'afile'} is not a folder" in capsys.readouterr().err
+    assert main([checkpoint, f"data.root={run / 'gone'}", "data.synthesize=null"]) == 2
+    error = capsys.readouterr().err
+    assert "root folder does not exist" in error and "data.root=PATH" in error and "Traceback" not in error
 
 
 def test_overrides_of_stages_a_cascade_lacks_are_found():

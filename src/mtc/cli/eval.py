@@ -36,6 +36,7 @@ the device and the folder are taken as written.
 
 from __future__ import annotations
 
+import os
 import sys
 from datetime import datetime
 from pathlib import Path
@@ -45,6 +46,20 @@ from .values import check_flag, parse_value
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
 VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
+
+
+def unwritable_folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` could not be created and written (None: it can), found without creating it."""
+    existing = folder
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
@@ -84,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ..data.datamodule import EVALUATION_SPLITS
+    from ..data.errors import DataError
     from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
@@ -136,10 +152,19 @@ def main(argv: list[str] | None = None) -> int:
     seeds = requested_seeds or list(cfg.get("eval", {}).get("seeds") or PAPER_SEEDS)
     default_dir = checkpoint.resolve().parent.parent / f"eval_{datetime.now():%Y-%m-%d_%H-%M-%S}"
     output_dir = Path(settings.get("eval.output_dir") or default_dir)
-    datamodule = build_datamodule(cfg)
-    datamodule.prepare_data()
-    result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
-                            iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"), keep_detections=keep_detections)
+    problem = unwritable_folder_problem(output_dir)
+    if problem:  # before the evaluation, not after minutes of it
+        print(f"mtc-eval: error: eval.output_dir={output_dir}: {problem}", file=sys.stderr)
+        return 2
+    try:
+        datamodule = build_datamodule(cfg)
+        datamodule.prepare_data()
+        result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
+                                iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"),
+                                keep_detections=keep_detections)
+    except DataError as error:  # e.g. a data.root that is gone since the run: the override to use is named
+        print(f"mtc-eval: error: {error} (data.root=PATH evaluates on the data elsewhere)", file=sys.stderr)
+        return 2
     title = f"{checkpoint} (cascade {cfg.cascade.name}{'' if split == 'val' else f', {split} split'})"
     report_model_evaluation(model, result, output_dir, title=title)
     write_pictures(model, datamodule, output_dir / "pictures", num_pictures, device=device)

@@ -74,6 +74,8 @@ def _trusted(target: str) -> bool:
 def _check_stored_targets(config, path: Path, where: str = "") -> None:
     if isinstance(config, dict):
         for key, value in config.items():
+            if not where and key == "hydra":
+                continue  # Hydra's own node (configurations composed outside a run keep it): never built
             if key == "_target_" and not (isinstance(value, str) and _trusted(value)):
                 raise CheckpointError(
                     f"{path}: its stored configuration would instantiate {value!r} ({where}_target_), which "

@@ -88,6 +88,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
         trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        save_final_last_checkpoint(trainer)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
             # and the evaluation sampler yields every scene once the group is gone.
@@ -98,6 +99,25 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         raise
     finish_loggers(trainer.loggers)
     return figures
+
+
+def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
+    """``last.ckpt`` holds the weights the run ends with. Lightning's ModelCheckpoint writes it when
+    it checkpoints (validation ends, every N steps) and at the end of training only when it never
+    did before: with validation every 3 epochs, ``trainer.max_epochs=20`` left epoch 18's weights
+    there, which mtc-eval and the Painter's painting then used instead of the evaluated ones.
+    Called on every rank (``save_checkpoint`` synchronises them); each reads the same file."""
+    for callback in trainer.checkpoint_callbacks:
+        if not getattr(callback, "save_last", False) or not callback.dirpath:
+            continue
+        path = Path(callback.dirpath) / f"{callback.CHECKPOINT_NAME_LAST}{callback.FILE_EXTENSION}"
+        saved_step = None
+        if path.is_file():
+            saved_step = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step")
+        if saved_step != trainer.global_step:
+            log.info("saving %s at step %d (it held step %s)", path, trainer.global_step, saved_step)
+            trainer.save_checkpoint(path)
+        return
 
 
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
