@@ -182,3 +182,29 @@ def test_ddp_validation_equals_a_single_process_validation_of_the_same_weights(d
     assert single.keys() == gathered.keys()
     assert single == pytest.approx(gathered, rel=1e-6, abs=1e-7)
     assert not torch.distributed.is_initialized()
+
+
+def test_fewer_validation_batches_than_processes_is_refused_before_the_fit(tmp_path):
+    """A rank without a validation batch failed at the first validation, after the training before it."""
+    from omegaconf import OmegaConf
+
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import check_validation_shards
+
+    def cfg(val, eval_batch_size, **trainer):
+        return OmegaConf.create({"trainer": trainer, "data": {
+            "root": str(tmp_path / "not_yet"), "batch_size": 2, "eval_batch_size": eval_batch_size,
+            "synthesize": {"val": val}}})
+
+    with pytest.raises(ConfigError, match=r"the 5 validation scenes make 1 batch\(es\) of data.eval_batch_size=8, "
+                                          r"fewer than the 2 DDP processes .*use data.eval_batch_size<=4$"):
+        check_validation_shards(cfg(5, 8), 2)
+    with pytest.raises(ConfigError, match="use at most 3 processes, or more validation scenes"):
+        check_validation_shards(cfg(3, None), 4)
+    for ok in [(cfg(5, 4), 2), (cfg(5, 8), 1), (cfg(5, 8, limit_val_batches=0), 2), (cfg(3, 1), 3)]:
+        check_validation_shards(*ok)
+    # The split file, when there is one, counts the scenes.
+    (tmp_path / "not_yet").mkdir()
+    (tmp_path / "not_yet" / "val_data_idx.txt").write_text("1\n2\n")
+    with pytest.raises(ConfigError, match="the 2 validation scenes"):
+        check_validation_shards(cfg(50, 2), 2)

@@ -4,6 +4,7 @@ cross-fitted painting (painter.cross_fit_folds), on the real configs with tiny t
 from __future__ import annotations
 
 import hashlib
+import shutil
 import json
 from pathlib import Path
 
@@ -153,3 +154,57 @@ def test_cross_fit_paints_each_training_scene_with_a_painter_that_never_saw_it(t
 def _raw(cache: Path, scene: str) -> np.ndarray:
     with np.load(cache / "probs" / f"{scene}.npz") as stored:
         return stored["probs"]
+
+
+def test_under_ddp_only_rank_zero_paints_and_the_others_wait_for_its_marker(tmp_path, monkeypatch):
+    """Every rank used to paint the cache after the Painter's DDP fit while rank 0 removed it under
+    them ('Directory not empty', or a cache written twice at once)."""
+    import threading
+
+    from mtc.engine import pointpainting
+    from mtc.engine.pointpainting import PAINTED_MARKER, paint_on_rank_zero
+
+    cache = tmp_path / "painted"
+    painted = []
+
+    def paint_cache():
+        painted.append(True)
+        cache.mkdir()
+        return 11
+
+    monkeypatch.setattr(pointpainting, "MARKER_POLL_SECONDS", 0.01)
+    monkeypatch.setattr(pointpainting, "global_rank", lambda: 1)
+    # A marker of other Painters (an older painting of the folder) does not end the wait.
+    cache.mkdir()
+    (cache / PAINTED_MARKER).write_text(json.dumps({"painters": ["old"], "channels": 5}))
+    writer = threading.Timer(0.2, lambda: (cache / PAINTED_MARKER).write_text(
+        json.dumps({"painters": ["new"], "channels": 11})))
+    writer.start()
+    assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11 and not painted
+    writer.join()
+    (cache / PAINTED_MARKER).write_text(json.dumps({"painters": ["new"], "failed": "OSError: disk full"}))
+    with pytest.raises(RuntimeError, match="rank 0 failed to paint .*painted: OSError: disk full"):
+        paint_on_rank_zero(cache, ["new"], paint_cache)
+    assert not painted
+
+    shutil.rmtree(cache)
+    monkeypatch.setattr(pointpainting, "global_rank", lambda: 0)
+    assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11 and painted == [True]
+    assert json.loads((cache / PAINTED_MARKER).read_text()) == {"painters": ["new"], "channels": 11}
+
+    def failing():
+        raise OSError("disk full")
+
+    with pytest.raises(OSError):
+        paint_on_rank_zero(cache, ["newer"], failing)
+    assert json.loads((cache / PAINTED_MARKER).read_text())["failed"] == "OSError: disk full"
+
+
+def test_painter_ckpt_of_a_run_without_a_painter_is_a_config_error(tmp_path):
+    from mtc.engine.pointpainting import _load_painter
+
+    class NoPainter:
+        stages = {"proposer": None}
+
+    with pytest.raises(ConfigError, match=r"painter.ckpt=run3d.ckpt: the model has no Painter stage"):
+        _load_painter(Path("run3d.ckpt"), lambda path: (NoPainter(), None), find_painter)

@@ -182,8 +182,10 @@ class EvaluationSampler(DistributedSampler):
     repeated scene counts twice in AP and mIoU; and a scene's 2D prediction depends on its batch
     mates, because the images are padded to the largest of the batch and the padding reaches the
     valid pixels through the convolutions and the ASPP image pooling -- the same batches give the
-    same predictions as one process. Uneven shards are safe for evaluation (no per-step collective;
-    the metrics gather once, at the end). The world is read from the process group at each pass, so
+    same predictions as one process. Uneven shards are safe for evaluation (the metrics gather once,
+    at the end), but not an empty one: the first validation forward after a training step
+    broadcasts DDP's buffers, so every rank needs a batch (mtc-train refuses fewer validation
+    batches than ranks before the fit). The world is read from the process group at each pass, so
     once it is destroyed the same loader yields every scene to a single process. A
     ``DistributedSampler`` subclass, so that Lightning leaves it in place.
     """

@@ -32,13 +32,21 @@ own last checkpoint. A fresh run into the folder retrains them and repaints its 
 scratch (an old Painter's maps never mix with a new one's). A resume from a checkpoint file
 (``ckpt_path=<run>/checkpoints/last.ckpt``, into any folder) trains on the paint that checkpoint
 was trained on, the cache its stored configuration names (:func:`paint_of_resumed_run`).
+
+**DDP.** Every rank trains the Painters (each fit is a DDP fit of all ranks), but only global rank 0
+removes and paints the cache; the others wait for its ``painted.json`` (the Painters' digests and the
+channels), then go on to the cascade's fit. They used to paint too, while rank 0 deleted the folder
+under them.
 """
 
 from __future__ import annotations
 
 import copy
+import json
 import logging
+import os
 import shutil
+import time
 from pathlib import Path
 
 import torch
@@ -51,6 +59,8 @@ PAINTER_RUN = "painter"
 CROSS_FIT_RUNS = "painter_folds"   # <run>/painter_folds/fold<k>/, and the cache painter_folds/painted
 FOLD_RUN_PREFIX = "fold"           # <run>/painter_folds/fold<k>/: the Painter without fold k
 PAINTED_DIR = "painted"
+PAINTED_MARKER = "painted.json"    # in the cache: written by the painting rank once every map is there
+MARKER_POLL_SECONDS = 2.0
 CROSS_FIT_KEY = "cross_fit_folds"  # painter.cross_fit_folds
 
 
@@ -169,29 +179,74 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
         checkpoint, retrained = trained_painter(cfg, output_dir / PAINTER_RUN, train_fn, resuming)
         cache_dir = output_dir / PAINTER_RUN / PAINTED_DIR
     checkpoint = Path(checkpoint)
-    painter = _load_painter(checkpoint, load_model, find_painter)
-    source = checkpoint_source(checkpoint, painter.output_head)
-    datamodule = build_datamodule(cfg)
-    datamodule.prepare_data()
+    painter = _load_painter(checkpoint, load_model, find_painter)  # a bad painter.ckpt is said before any fold trains
+    fold_checkpoints = []
+    for index in range(folds or 0):  # every rank: each is a (DDP) fit of all of them
+        fold_checkpoint, fold_retrained = trained_painter(
+            cfg, output_dir / CROSS_FIT_RUNS / f"{FOLD_RUN_PREFIX}{index}", train_fn, resuming,
+            held_out_fold={"index": index, "folds": folds})
+        fold_checkpoints.append(fold_checkpoint)
+        retrained = retrained or fold_retrained
     if folds:
-        fold_checkpoints = []
-        for index in range(folds):
-            fold_checkpoint, fold_retrained = trained_painter(
-                cfg, output_dir / CROSS_FIT_RUNS / f"{FOLD_RUN_PREFIX}{index}", train_fn, resuming,
-                held_out_fold={"index": index, "folds": folds})
-            fold_checkpoints.append(fold_checkpoint)
-            retrained = retrained or fold_retrained
         cache_dir = output_dir / CROSS_FIT_RUNS / PAINTED_DIR
+    cache_dir = Path(cache_dir or default_output_dir(cfg.data.root, checkpoint))
+    # The Painters' digests: what a waiting rank checks the marker against (a marker of other
+    # Painters is an older painting of the folder).
+    painters = [checkpoint_source(path, "") for path in [checkpoint, *fold_checkpoints]]
+
+    def paint_cache() -> int:
+        source = checkpoint_source(checkpoint, painter.output_head)
+        datamodule = build_datamodule(cfg)
+        datamodule.prepare_data()
         if retrained:
             _fresh_cache(cache_dir)
-        channels = _paint_cross_fitted(painter, source, fold_checkpoints, datamodule, cache_dir,
+        if folds:
+            return _paint_cross_fitted(painter, source, fold_checkpoints, datamodule, cache_dir,
                                        load_model, find_painter)
-    else:
-        if retrained:
-            _fresh_cache(cache_dir)
-        cache_dir = cache_dir or default_output_dir(cfg.data.root, checkpoint)
-        channels = _paint_and_log(painter, datamodule, cache_dir, source=source)
+        return _paint_and_log(painter, datamodule, cache_dir, source=source)
+
+    channels = paint_on_rank_zero(cache_dir, painters, paint_cache)
     return _painted_config(cfg, cache_dir, channels, checkpoint)
+
+
+def global_rank() -> int:
+    """This process's global rank: Lightning's, set by the Painter's fit (and from the environment
+    before any fit, when only one process runs)."""
+    from pytorch_lightning.utilities.rank_zero import rank_zero_only
+
+    return int(getattr(rank_zero_only, "rank", 0) or 0)
+
+
+def paint_on_rank_zero(cache_dir: Path, painters: list[str], paint_cache) -> int:
+    """``paint_cache()`` (returning the channel count) on global rank 0, which then writes the
+    cache's marker; every other rank waits for that marker and returns its channel count. A failure
+    on rank 0 is written to the marker too, so that the others stop instead of waiting forever."""
+    from ..io import atomic_write_text
+
+    marker = cache_dir / PAINTED_MARKER
+    if global_rank() == 0:
+        try:
+            channels = paint_cache()
+        except BaseException as error:
+            cache_dir.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(marker, json.dumps({"painters": painters, "failed": f"{type(error).__name__}: {error}"}))
+            raise
+        atomic_write_text(marker, json.dumps({"painters": painters, "channels": channels}))
+        return channels
+    parent = os.getppid()
+    log.info("rank %d: waiting for rank 0 to paint %s", global_rank(), cache_dir)
+    while True:
+        try:
+            record = json.loads(marker.read_text())
+        except (OSError, ValueError):
+            record = None
+        if isinstance(record, dict) and record.get("painters") == painters:
+            if "failed" in record:
+                raise RuntimeError(f"rank 0 failed to paint {cache_dir}: {record['failed']}")
+            return int(record["channels"])
+        if os.getppid() != parent:  # Lightning's launcher (rank 0's process) is gone
+            raise RuntimeError(f"rank 0 exited before painting {cache_dir}")
+        time.sleep(MARKER_POLL_SECONDS)
 
 
 def _painted_config(cfg: DictConfig, cache_dir, channels: int | None, checkpoint) -> DictConfig:
@@ -206,8 +261,13 @@ def _painted_config(cfg: DictConfig, cache_dir, channels: int | None, checkpoint
 
 
 def _load_painter(checkpoint: Path, load_model, find_painter):
+    from .build import ConfigError
+
     model, _ = load_model(checkpoint)
-    return find_painter(model)
+    try:
+        return find_painter(model)
+    except ValueError as error:  # e.g. painter.ckpt naming a 3d run
+        raise ConfigError(f"painter.ckpt={checkpoint}: {error}") from error
 
 
 def _paint_and_log(painter, datamodule, cache_dir: Path, **kwargs) -> int:

@@ -84,6 +84,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     model = build_model(cfg, load_init_weights=resumed is None)
     check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
+    check_validation_shards(cfg, trainer.world_size)
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
@@ -211,6 +212,33 @@ def check_training_batch_size(cfg: DictConfig, model) -> None:
         raise ConfigError(f"data.batch_size=1: {' and '.join(stages)} trains a DeepLabV3+, whose image-pooling "
                           "BatchNorm needs at least 2 images per training batch; use data.batch_size>=2 "
                           "(a cascade without 2D stages, e.g. cascade=3d3d, trains with 1)")
+
+
+def check_validation_shards(cfg: DictConfig, world_size: int) -> None:
+    """Under DDP every rank needs a validation batch (the validation sampler shards whole batches):
+    a rank without one failed at the first validation, after the training before it, and the switch
+    Lightning's message suggests cannot be passed. Said before the fit, in the config's words."""
+    if world_size <= 1 or cfg.trainer.get("limit_val_batches") == 0:
+        return
+    from ..data.sunrgbd import SUNRGBDReader
+
+    data = cfg.data
+    split_file = Path(data.root) / "val_data_idx.txt"
+    if split_file.is_file():
+        scenes = len(SUNRGBDReader(data.root, data.get("label_version", "v2")).scene_ids("val"))
+    elif data.get("synthesize"):
+        scenes = int(data.synthesize.get("val", 50))
+    else:
+        return  # the DataModule says what is missing
+    batch_size = int(data.get("eval_batch_size") or data.batch_size)
+    batches = -(-scenes // batch_size)
+    if batches < world_size:
+        largest = -(-scenes // (world_size - 1)) - 1   # the largest size that still makes world_size batches
+        remedy = (f"use data.eval_batch_size<={largest}" if largest >= 1 else
+                  f"use at most {scenes} processes, or more validation scenes")
+        raise ConfigError(f"the {scenes} validation scenes make {batches} batch(es) of data.eval_batch_size="
+                          f"{batch_size}, fewer than the {world_size} DDP processes (trainer.devices x "
+                          f"trainer.num_nodes), and every process needs one: {remedy}")
 
 
 def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict[str, list[str]]) -> dict:
