@@ -23,6 +23,7 @@ from mtc.data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB, normalize_i
 from mtc.evaluation.segmentation import evaluate_segmentation
 from mtc.models.segmenter import segmentation_keys
 from mtc.viz import SEG_PALETTE
+from mtc.viz.draw import draw_legend, legend_slot
 from mtc.viz import segmentation as viz
 from mtc.viz.segmentation import (
     ERROR_COLOUR,
@@ -106,8 +107,9 @@ def scene(height=20, width=30, pad=(12, 10)):
 def test_panels_have_the_layout_and_colours_and_crop_the_padding():
     rgb, gt, predictions = scene()
     picture = segmentation_panels(rgb, gt, predictions, valid_hw=(20, 30))
-    # RGB, GT, two predictions at 30 px, the legend, 4 px gaps; one title bar.
-    assert picture.shape == (TITLE_BAR + 20, 4 * 30 + LEGEND + 4 * GAP, 3)
+    # RGB, GT, two predictions at 30 px, the legend, 4 px gaps; one title bar. 20 px hold one legend
+    # row: its 5 entries (labels 0, 1, 4, 7 and ignore) take 5 columns.
+    assert picture.shape == (TITLE_BAR + 20, 4 * 30 + 5 * LEGEND + 4 * GAP, 3)
     np.testing.assert_array_equal(picture[TITLE_BAR:, :30], rgb[:20, :30])
     assert not (picture[TITLE_BAR:, :4 * 30 + 3 * GAP] == (0, 255, 0)).all(-1).any()  # padding cropped away
     for row, col, label in ((1, 1, 0), (4, 5, 1), (12, 15, 4)):
@@ -118,14 +120,28 @@ def test_panels_have_the_layout_and_colours_and_crop_the_padding():
     np.testing.assert_array_equal(pixel(picture, 2, 0, 0, 30), SEG_PALETTE[0])  # predicted background: black
     # No crop: the padded size, padding is GT ignore.
     uncropped = segmentation_panels(rgb, gt, predictions)
-    assert uncropped.shape == (TITLE_BAR + 32, 4 * 40 + LEGEND + 4 * GAP, 3)
+    assert uncropped.shape == (TITLE_BAR + 32, 4 * 40 + 5 * LEGEND + 4 * GAP, 3)
     np.testing.assert_array_equal(pixel(uncropped, 1, 25, 35, 40), WHITE)
 
 
 def legend_swatch(picture: np.ndarray, entry: int, legend_x: int) -> np.ndarray:
-    """Centre of legend row ``entry``'s colour swatch (draw_legend: rows 20 px apart from y = 14)."""
-    y = 14 + entry * 20
-    return picture[TITLE_BAR + y - 4, legend_x + 13]
+    """Centre of legend entry ``entry``'s colour swatch (draw_legend: x + 6..20, y - 10..y + 2)."""
+    x, y = legend_slot(entry, picture.shape[0] - TITLE_BAR, LEGEND)
+    return picture[TITLE_BAR + y - 4, legend_x + x + 13]
+
+
+@pytest.mark.parametrize("height", [64, 96, 120, 240])
+def test_a_short_legend_wraps_into_columns_and_drops_no_label(height):
+    """It stopped at the bottom: at 120 px, the main job's evaluation size, 5 of 11 labels and the
+    ignore row were missing from figures that drew them."""
+    legend = draw_legend(height)
+    rows = (height - 18) // 20 + 1
+    assert legend.shape == (height, 150 * -(-(NUM_SEG_CLASSES + 1) // rows), 3)
+    for entry in range(NUM_SEG_CLASSES):
+        x, y = legend_slot(entry, height, 150)
+        np.testing.assert_array_equal(legend[y - 4, x + 13], SEG_PALETTE[entry])
+    x, y = legend_slot(NUM_SEG_CLASSES, height, 150)
+    assert (legend[y - 10, x + 6:x + 21] == 0).all() and (legend[y - 4, x + 13] == 255).all()  # ignore: outlined
 
 
 def test_legend_lists_the_labels_present_and_the_ignore_colour():
@@ -234,8 +250,10 @@ def test_batch_pictures_one_per_scene_with_each_stage_and_head(single_torch_thre
     pictures = batch_segmentation_pictures(batch, ["painter", "seg3dto2d"])
     assert [scene_id for scene_id, _ in pictures] == ["000001", "000002", "000003"]
     for (scene_id, picture), (h, w) in zip(pictures, batch[keys.IMAGE_SIZE].tolist()):
-        # RGB, GT, 2 stages x 3 heads, legend: 8 panels of width w, 9 gaps.
-        assert picture.shape == (TITLE_BAR + h, 8 * w + LEGEND + 8 * GAP, 3)
+        # RGB, GT, 2 stages x 3 heads, legend: 8 panels of width w, 9 gaps; the legend's columns hold
+        # every label present (all 11, random GT) and ignore.
+        columns = legend_slot(NUM_SEG_CLASSES, h, 1)[0] + 1
+        assert picture.shape == (TITLE_BAR + h, 8 * w + columns * LEGEND + 8 * GAP, 3)
     # Scene 2's "seg3dto2d DL3+Aux" panel (index 7) is the argmax of the mean of the two softmaxes.
     index, (h, w) = 1, batch[keys.IMAGE_SIZE][1].tolist()
     stage_keys = segmentation_keys("seg3dto2d")

@@ -52,12 +52,39 @@ def _clip_to_near_plane(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.nd
     return a, b
 
 
+def _clip_to_rectangle(p: np.ndarray, q: np.ndarray, low: np.ndarray, high: np.ndarray):
+    """The part of the pixel segment p-q inside [low, high] (Liang-Barsky); None when none is. The
+    ends then fit cv2.line's fixed-point integers, however far off the image a box projects."""
+    start, end = 0.0, 1.0
+    delta = q - p
+    for axis in range(2):
+        for step, room in ((-delta[axis], p[axis] - low[axis]), (delta[axis], high[axis] - p[axis])):
+            if step == 0:
+                if room < 0:
+                    return None
+                continue
+            t = room / step
+            if step < 0:
+                start = max(start, t)
+            else:
+                end = min(end, t)
+    return None if start > end else (p + start * delta, p + end * delta)
+
+
 def draw_boxes_3d(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, Rtilt: np.ndarray, K: np.ndarray,
                   thickness: int = 2, scores: np.ndarray | None = None) -> np.ndarray:
     """Project (M, 7) boxes as wireframes onto a copy of ``image``; the heading face is marked with an X."""
     out = np.ascontiguousarray(image.copy())
     if len(boxes) == 0:
         return out
+    boxes, labels = np.asarray(boxes, dtype=np.float64), np.asarray(labels)
+    if boxes.ndim != 2 or boxes.shape[1] != 7 or len(labels) != len(boxes):
+        raise ValueError(f"draw_boxes_3d: boxes must be (M, 7) with M labels, got {boxes.shape} and {len(labels)} labels")
+    if not np.isfinite(boxes).all():
+        raise ValueError(f"draw_boxes_3d: box {int(np.flatnonzero(~np.isfinite(boxes).all(1))[0])} is not finite")
+    height, width = out.shape[:2]
+    margin = 2.0 * max(height, width) + thickness   # lines end well off the image, never overflow
+    low, high = np.array([-margin, -margin]), np.array([width + margin, height + margin])
     corners = box_corners(np.asarray(boxes, dtype=np.float64))  # (M, 8, 3)
     camera = depth_to_camera(corners.reshape(-1, 3), np.asarray(Rtilt, dtype=np.float64)).reshape(-1, 8, 3)
     K = np.asarray(K, dtype=np.float64)
@@ -73,35 +100,47 @@ def draw_boxes_3d(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, Rtil
             for point in segment:
                 h = K @ point
                 ends.append((h[:2] / h[2]) - 1.0)  # K gives MATLAB 1-based pixels
-            p, q = (np.round(e * 16).astype(np.int64) for e in ends)  # 4 bits of sub-pixel precision
+            visible = _clip_to_rectangle(ends[0], ends[1], low, high)
+            if visible is None:
+                continue
+            p, q = (np.round(e * 16).astype(np.int64) for e in visible)  # 4 bits of sub-pixel precision
             cv2.line(out, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), colour, thickness, cv2.LINE_AA, 4)
         if scores is not None:
             top = box_camera[box_camera[:, 2] >= NEAR_PLANE]
             if len(top):
                 h = (K @ top.T).T
                 uv = h[:, :2] / h[:, 2:3] - 1.0
-                anchor = uv[np.argmin(uv[:, 1])]
+                anchor = np.clip(uv[np.argmin(uv[:, 1])], low, high)
                 cv2.putText(out, f"{scores[index]:.2f}", (int(anchor[0]), int(anchor[1]) - 3),
                             cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
     return out
 
 
+LEGEND_FIRST_ROW, LEGEND_ROW_PITCH = 14, 20   # baseline of the first entry, and between entries (px)
+
+
+def legend_slot(entry: int, height: int, column_width: int) -> tuple[int, int]:
+    """(left x, baseline y) of legend entry ``entry`` in a legend ``height`` pixels tall: the entries
+    run down a column and wrap into the next one, so that none is cut off on short images."""
+    rows = max(1, (height - 4 - LEGEND_FIRST_ROW) // LEGEND_ROW_PITCH + 1)
+    column, row = divmod(entry, rows)
+    return column * column_width, LEGEND_FIRST_ROW + row * LEGEND_ROW_PITCH
+
+
 def draw_legend(height: int, labels: list[int] | None = None, width: int = 150) -> np.ndarray:
-    """A white column naming the colours of the segmentation labels (all, or the given ones)."""
-    panel = np.full((height, width, 3), 255, dtype=np.uint8)
-    entries = list(range(NUM_SEG_CLASSES)) if labels is None else labels
-    for row, label in enumerate(entries):
-        y = 14 + row * 20
-        if y > height - 4:
-            break
-        colour = tuple(int(c) for c in SEG_PALETTE[label])
-        cv2.rectangle(panel, (6, y - 10), (20, y + 2), colour, -1)
-        cv2.rectangle(panel, (6, y - 10), (20, y + 2), (0, 0, 0), 1)
-        cv2.putText(panel, SEG_CLASS_NAMES[label], (26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
-    y = 14 + len(entries) * 20
-    if y < height - 4:
-        cv2.rectangle(panel, (6, y - 10), (20, y + 2), (0, 0, 0), 1)
-        cv2.putText(panel, "ignore", (26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
+    """A white panel naming the colours of the segmentation labels (all, or the given ones) and the
+    ignore swatch after them, in columns of ``width`` pixels: as many as the height needs."""
+    entries = list(range(NUM_SEG_CLASSES)) if labels is None else list(labels)
+    columns = legend_slot(len(entries), height, 1)[0] + 1
+    panel = np.full((height, width * columns, 3), 255, dtype=np.uint8)
+    for index, label in enumerate([*entries, None]):
+        x, y = legend_slot(index, height, width)
+        if label is not None:
+            colour = tuple(int(c) for c in SEG_PALETTE[label])
+            cv2.rectangle(panel, (x + 6, y - 10), (x + 20, y + 2), colour, -1)
+        cv2.rectangle(panel, (x + 6, y - 10), (x + 20, y + 2), (0, 0, 0), 1)
+        name = "ignore" if label is None else SEG_CLASS_NAMES[label]
+        cv2.putText(panel, name, (x + 26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)
     return panel
 
 

@@ -26,7 +26,7 @@ from ..data.classes import NUM_SEG_CLASSES, SEG_IGNORE
 from ..data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB
 from ..evaluation.segmentation import confusion_matrix, segmentation_iou
 from ..models.segmenter import PROBABILITY_SOURCES, head_probabilities, segmentation_keys
-from .draw import colorize_segmentation, draw_legend, hstack_panels, save_png
+from .draw import colorize_segmentation, draw_legend, hstack_panels, legend_slot, save_png
 
 __all__ = ["ERROR_COLOUR", "HEAD_TITLES", "denormalize_rgb", "scene_miou", "prediction_title", "check_label_map",
            "labels_present", "argmax_labels",
@@ -138,11 +138,10 @@ def _colour(name: str, value) -> np.ndarray:
 def _legend(height: int, labels: list[int], ignore_colour: np.ndarray) -> np.ndarray:
     legend = draw_legend(height, labels, width=LEGEND_WIDTH)
     if (ignore_colour != 255).any():
-        # draw_legend draws the "ignore" swatch white, in the row after the labels (its layout:
-        # rows 20 px apart from y = 14, swatch x 6..20, y - 10..y + 2); fill it with the colour used.
-        y = 14 + len(labels) * 20
-        if y < height - 4:
-            legend[y - 9:y + 2, 7:20] = ignore_colour
+        # draw_legend draws the "ignore" swatch white, in the entry after the labels (swatch
+        # x + 6..x + 20, y - 10..y + 2 of its slot); fill it with the colour used.
+        x, y = legend_slot(len(labels), height, LEGEND_WIDTH)
+        legend[max(y - 9, 0):y + 2, x + 7:x + 20] = ignore_colour
     return legend
 
 
