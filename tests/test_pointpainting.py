@@ -208,3 +208,20 @@ def test_painter_ckpt_of_a_run_without_a_painter_is_a_config_error(tmp_path):
 
     with pytest.raises(ConfigError, match=r"painter.ckpt=run3d.ckpt: the model has no Painter stage"):
         _load_painter(Path("run3d.ckpt"), lambda path: (NoPainter(), None), find_painter)
+
+
+def test_a_named_cache_without_its_channel_count_gives_it_to_the_config(tmp_path):
+    """data.painter_cache_dir without data.painter_channels built a Proposer for 0 painted channels,
+    and the fit failed at its first batch."""
+    from mtc.data.painter_cache import PainterCacheWriter
+    from mtc.data.errors import DataError
+    from mtc.engine.pointpainting import with_painted_channels
+
+    PainterCacheWriter(tmp_path / "cache", 3, ["background", "a", "b"], downsample=4)
+    cfg = OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "cache"), "painter_channels": None}})
+    assert with_painted_channels(cfg).data.painter_channels == 3 and cfg.data.painter_channels is None
+    given = OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "cache"), "painter_channels": 5}})
+    assert with_painted_channels(given) is given       # a given count is checked by the DataModule
+    with pytest.raises(DataError, match="gone: painter cache folder does not exist"):
+        with_painted_channels(OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "gone"),
+                                                         "painter_channels": None}}))

@@ -68,6 +68,24 @@ def needs_painting(cfg: DictConfig) -> bool:
     return bool(cfg.cascade.get("painter", False)) and not cfg.data.get("painter_cache_dir")
 
 
+def with_painted_channels(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``data.painter_channels`` read from the cache's meta.json when a cache is named
+    without it: the Proposer's input width follows from it, and it was taken as 0 (the fit then
+    failed at its first batch, 'expects points with 4 channels ... got 15'). Stored in the run's
+    configuration, so that mtc-eval builds the same model."""
+    data = cfg.data
+    if not data.get("painter_cache_dir") or data.get("painter_channels") is not None:
+        return cfg
+    from ..data.painter_cache import PainterCache
+
+    channels = PainterCache(data.painter_cache_dir).num_channels
+    log.info("data.painter_channels=%d, from %s", channels, data.painter_cache_dir)
+    cfg = copy.deepcopy(cfg)
+    with open_dict(cfg):
+        cfg.data.painter_channels = channels
+    return cfg
+
+
 def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> DictConfig:
     """``cfg`` resuming ``checkpoint`` (whose stored configuration is ``stored``) with the painter
     cache the checkpoint was trained on, when ``cfg`` would paint afresh: a new Painter's paint is not

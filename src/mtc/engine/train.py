@@ -33,7 +33,7 @@ from .figures import cascade_painter, figure_writer_problem, write_cascade_figur
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
-from .pointpainting import needs_painting, paint_of_resumed_run, prepare_painted_data
+from .pointpainting import needs_painting, paint_of_resumed_run, prepare_painted_data, with_painted_channels
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
@@ -72,6 +72,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         cfg = prepare_painted_data(cfg, train_painter)
+    cfg = with_painted_channels(cfg)
     print_config(cfg)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
