@@ -524,6 +524,30 @@ def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, m
         assert "no Painter stage" in error and message in error and str(fake_checkpoint) in error
 
 
+def test_cli_paints_every_scene_with_a_cross_fitting_painter_and_checks_the_device(
+        mixed_root, fake_checkpoint, tmp_path, monkeypatch, capsys):
+    """A fold Painter's checkpoint stores data.held_out_fold: its paint covered only the scenes it had
+    trained on ('3 written of 3'), none of the fold it never saw."""
+    built = []
+
+    def load_model(path, overrides=None):
+        return FakeCascade(painter=GroundTruthStage()), OmegaConf.create(
+            {"data": {"root": str(mixed_root), "held_out_fold": {"index": 0, "folds": 2}}})
+
+    def build(cfg):
+        built.append(cfg.data.held_out_fold)
+        return datamodule(Path(cfg.data.root))
+
+    monkeypatch.setattr("mtc.engine.checkpoint.load_model", load_model)
+    monkeypatch.setattr("mtc.engine.build.build_datamodule", build)
+    assert cli.main([str(fake_checkpoint), f"paint.out={tmp_path / 'cache'}", "paint.device=cpu"]) == 0
+    assert built == [None]
+    if not torch.cuda.is_available():
+        assert cli.main([str(fake_checkpoint), f"paint.out={tmp_path / 'never'}", "paint.device=cuda"]) == 2
+        assert "paint.device=cuda: CUDA is not available here" in capsys.readouterr().err
+        assert not (tmp_path / "never").exists()
+
+
 def test_cli_reports_unusable_checkpoints(tmp_path, capsys):
     missing = tmp_path / "missing.ckpt"
     assert cli.main([str(missing)]) == 2

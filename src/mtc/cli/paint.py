@@ -168,6 +168,19 @@ def main(argv: list[str] | None = None) -> int:
     head = settings.head or painter.output_head
     device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
     try:
+        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+            raise RuntimeError("CUDA is not available here")
+    except RuntimeError as error:  # before the output folder is made
+        print(f"{PROGRAM}: error: paint.device={device}: {error}", file=sys.stderr)
+        return 2
+    if cfg.get("data", {}).get("held_out_fold") is not None:
+        # A cross-fitting Painter's checkpoint: its run trained without one fold, and painting is of
+        # every scene (the fold it never saw included), not of the scenes it trained on.
+        from omegaconf import open_dict
+
+        with open_dict(cfg):
+            cfg.data.held_out_fold = None
+    try:
         datamodule = build_datamodule(cfg)
         datamodule.prepare_data()
         report = paint(painter, datamodule, out, splits=settings.splits, device=device, head=head,
