@@ -360,7 +360,15 @@ def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_pa
     assert str(cache) in str(error.value)
     with pytest.warns(UserWarning, match="painted by"):
         report = paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
-    assert report.written == 6
+    assert report.written == 6 and meta_source(cache) == "another network"
+    # A partial repaint by another network: the other split's old maps go with the old source. The
+    # folder kept the old source and mixed both; a plain paint of the new network was then refused.
+    with pytest.warns(UserWarning, match="removing its 6 maps"):
+        paint(GroundTruthStage(), module, cache, splits="val", source="a third", overwrite=True, progress=False)
+    assert meta_source(cache) == "a third" and sorted(p.stem for p in (cache / "probs").glob("*.npz")) == \
+        SPLIT_SCENES["val"]
+    report = paint(GroundTruthStage(), module, cache, source="a third", progress=False)
+    assert (report.written, report.skipped) == (4, 2)
 
 
 def test_the_cache_the_configuration_reads_may_be_the_one_being_written(mixed_root, tmp_path):

@@ -53,7 +53,7 @@ from ..data.cache import bytes_sha1
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
-from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
+from ..data.painter_cache import MAPS_DIR, META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, scene_file_name
 from .evaluate import move_batch
 
@@ -195,10 +195,17 @@ def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, ove
         message = (f"the cache was painted by {previous!r}, not by {source!r}: its maps would mix two "
                    f"networks' predictions")
         if not overwrite:
-            raise DataError(f"{message}; paint into another folder, or pass overwrite=True to repaint",
-                            path=cache_dir / META_FILE)
-        warnings.warn(f"{cache_dir}: {message}; repainting the chosen splits (meta.json keeps the old source)",
-                      stacklevel=3)
+            raise DataError(f"{message}; paint into another folder, or repaint it with paint.overwrite=true "
+                            "(mtc-paint) or delete it", path=cache_dir / META_FILE)
+        # Every old map goes, those of splits not repainted now too, and meta.json names the new
+        # source: a folder holds one network's maps (it kept the old source, and mixed both).
+        old_maps = sorted((cache_dir / MAPS_DIR).glob("*.npz"))
+        warnings.warn(f"{cache_dir}: {message}; removing its {len(old_maps)} maps and repainting the "
+                      "chosen splits", stacklevel=3)
+        for path in old_maps:
+            path.unlink()
+        (cache_dir / META_FILE).unlink()
+        writer = PainterCacheWriter(cache_dir, len(class_names), list(class_names), source=source)
     return writer
 
 
