@@ -192,3 +192,19 @@ def test_a_model_whose_weights_a_checkpoint_brings_reads_no_pretrained_file(tmp_
         build_model(cfg)
     model = build_model(cfg, load_init_weights=False)
     assert model.mtc_config["seg3dto2d"]["network"]["backbone"]["pretrained"] == str(tmp_path / "moved.pth")
+
+
+def test_a_runs_paths_are_stored_absolute(tmp_path, monkeypatch):
+    """A relative data.root=mini was stored as typed: mtc-eval run from another folder did not find it."""
+    from omegaconf import OmegaConf
+
+    from mtc.engine.train import with_absolute_paths
+
+    monkeypatch.chdir(tmp_path)
+    cfg = OmegaConf.create({"data": {"root": "mini", "painter_cache_dir": None, "point_cache_dir": "/abs/cache"},
+                            "proposer": {"ckpt": "runs/a/last.ckpt"}, "refiner": {"ckpt": None}})
+    absolute = with_absolute_paths(cfg)
+    assert absolute.data.root == str(tmp_path / "mini") and cfg.data.root == "mini"
+    assert absolute.proposer.ckpt == str(tmp_path / "runs" / "a" / "last.ckpt")
+    assert absolute.data.point_cache_dir == "/abs/cache" and absolute.data.painter_cache_dir is None
+    assert with_absolute_paths(absolute) is absolute

@@ -16,6 +16,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
-from .build import ConfigError, build_datamodule, build_model, build_trainer
+from .build import INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights, read_checkpoint
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
@@ -62,6 +63,7 @@ def train(cfg: DictConfig, summary: bool = True) -> float | None:
 def fit_and_evaluate(cfg: DictConfig) -> dict:
     """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
+    cfg = with_absolute_paths(cfg)
     variants = check_variants(cfg)
     resumed = check_resume_checkpoint(cfg)
     check_evaluation(cfg)
@@ -101,6 +103,24 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         raise
     finish_loggers(trainer.loggers)
     return figures
+
+
+PATH_KEYS = ("data.root", "data.painter_cache_dir", "data.point_cache_dir",
+             *(f"{group}.{INIT_CHECKPOINT_KEY}" for group in STAGE_GROUPS))
+
+
+def with_absolute_paths(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with its data and ``<stage>.ckpt`` paths made absolute, as config.yaml and the
+    checkpoint store them: a relative ``data.root=mini`` stopped mtc-eval run from another folder."""
+    changed = {key: os.path.abspath(value) for key in PATH_KEYS
+               if isinstance(value := OmegaConf.select(cfg, key), str) and not os.path.isabs(value)}
+    if not changed:
+        return cfg
+    cfg = copy.deepcopy(cfg)
+    with open_dict(cfg):
+        for key, value in changed.items():
+            OmegaConf.update(cfg, key, value)
+    return cfg
 
 
 def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
