@@ -360,15 +360,27 @@ def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_pa
     assert str(cache) in str(error.value)
     with pytest.warns(UserWarning, match="painted by"):
         report = paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
-    assert report.written == 6 and meta_source(cache) == "another network"
+    assert report.written == 6 and meta_source(cache) == "another network at native size"
     # A partial repaint by another network: the other split's old maps go with the old source. The
     # folder kept the old source and mixed both; a plain paint of the new network was then refused.
     with pytest.warns(UserWarning, match="removing its 6 maps"):
         paint(GroundTruthStage(), module, cache, splits="val", source="a third", overwrite=True, progress=False)
-    assert meta_source(cache) == "a third" and sorted(p.stem for p in (cache / "probs").glob("*.npz")) == \
+    assert meta_source(cache) == "a third at native size" and sorted(p.stem for p in (cache / "probs").glob("*.npz")) == \
         SPLIT_SCENES["val"]
     report = paint(GroundTruthStage(), module, cache, source="a third", progress=False)
     assert (report.written, report.skipped) == (4, 2)
+
+
+def test_maps_painted_at_another_resolution_are_another_source(mixed_root, tmp_path):
+    """mtc-train painter.ckpt=X paints at the cascade's eval_short_side, mtc-paint X at the
+    checkpoint's: into one folder, maps of two sizes mixed unnoticed."""
+    cache = tmp_path / "cache"
+    paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=48), cache, splits="train",
+          source="X", progress=False)
+    assert meta_source(cache) == "X at short side 48"
+    with pytest.raises(DataError, match="painted by 'X at short side 48', not by 'X at short side 64'"):
+        paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=64), cache, splits="val",
+              source="X", progress=False)
 
 
 def test_the_cache_the_configuration_reads_may_be_the_one_being_written(mixed_root, tmp_path):
@@ -448,7 +460,7 @@ def test_real_painter_maps_do_not_depend_on_the_batch_size(mixed_root, tmp_path,
         assert one[scene].std() > 5  # the maps are not near-constant: the comparison means something
         assert np.abs(one[scene].astype(int) - three[scene].astype(int)).max() <= 1, scene
         np.testing.assert_array_equal(three[scene], again[scene])  # deterministic
-    assert meta_source(tmp_path / "b1") == "Painter head=dl3"
+    assert meta_source(tmp_path / "b1") == "Painter head=dl3 at native size"
 
     # Why scenes are grouped by padded size: padded with a larger scene, a small one's output changes.
     dataset = module._dataset("train", train=False)
@@ -498,7 +510,7 @@ def test_cli_paints_a_cascade_painter_into_the_default_folder(mixed_root, fake_c
     printed = capsys.readouterr().out
     assert f"data.painter_cache_dir={out} data.painter_channels=11" in printed
     assert "train: 4 written, 0 skipped of 4 scenes" in printed and "val: 2 written, 0 skipped of 2" in printed
-    assert meta_source(out).startswith("mtc-paint last.ckpt sha256:") and meta_source(out).endswith("head=dl3")
+    assert meta_source(out).startswith("mtc-paint last.ckpt sha256:") and meta_source(out).endswith("head=dl3 at native size")
     # Rerun: everything is skipped.
     assert cli.main([str(fake_checkpoint), f"paint.out={out}", "paint.device=cpu"]) == 0
     assert "total: 0 written, 6 skipped" in capsys.readouterr().out
@@ -518,7 +530,7 @@ def test_cli_settings_reach_paint(mixed_root, fake_checkpoint, tmp_path, monkeyp
     assert words[1] == "data.painter_channels=11"
     from hydra.core.override_parser.overrides_parser import OverridesParser
     assert OverridesParser.create().parse_override(words[0]).value() == str(out)  # quoted: '=' in the path
-    assert meta_source(out).endswith("head=dl3+aux")
+    assert meta_source(out).endswith("head=dl3+aux at native size")
 
 
 def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, monkeypatch, fake_checkpoint,

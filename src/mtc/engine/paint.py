@@ -314,7 +314,8 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
             do not depend on it (module docstring).
         overwrite: repaint scenes already in the cache.
         progress: show a progress bar (rich, on stderr).
-        source: what meta.json records as the producer (default: the stage's class and head).
+        source: what meta.json records as the producer (default: the stage's class and head),
+            followed by the painting resolution (``at short side 480`` / ``at native size``).
         scene_ids: paint only these scenes of ``splits`` (None: all of them); every one must be in
             one of the splits (a fold of the train split, for cross-fitted painting).
 
@@ -333,6 +334,10 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
     cache_dir = Path(cache_dir)
     if source is None:
         source = f"{type(stage).__name__} head={head or getattr(stage, 'output_head', 'default')}"
+    # The resolution is part of the producer: mtc-train's painting (the cascade's data settings) and
+    # mtc-paint's (the checkpoint's) shared a folder, and maps of two sizes mixed in it unnoticed.
+    short_side = getattr(datamodule, "eval_short_side", None)
+    source = f"{source} {f'at short side {short_side}' if short_side else 'at native size'}"
     datasets = {split: evaluation_dataset(datamodule, split) for split in chosen}  # fail before writing anything
     wanted = _checked_scene_ids(scene_ids, datasets)
     writer = _open_writer(cache_dir, class_names, source, overwrite)
