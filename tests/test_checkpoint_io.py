@@ -165,7 +165,9 @@ def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, 
 
     assert {"mtc.models.proposer.Proposer", "torch.optim.AdamW", "pytorch_lightning.Trainer"} <= configured_targets()
     stored = {"proposer": {"_target_": "mtc.models.proposer.Proposer",
-                           "network": [{"_target_": "numpy.savetxt", "fname": "pwned.txt", "X": [1]}]}}
+                           "network": [{"_target_": "numpy.savetxt", "fname": "pwned.txt", "X": [1]}]},
+              # Never built from a stored configuration: a run's own callbacks are not refused.
+              "callbacks": {"mine": {"_target_": "mylab.callbacks.Mine"}}}
     path = tmp_path / "edited.ckpt"
     torch.save({"state_dict": {}, "mtc_config": stored}, path)
     with pytest.raises(CheckpointError, match=r"edited.ckpt: its stored configuration would instantiate "

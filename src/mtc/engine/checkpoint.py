@@ -3,8 +3,9 @@
 A checkpoint from elsewhere cannot run code on load: only tensors and plain containers are read.
 The model is rebuilt from ``checkpoint["mtc_config"]`` -- the configuration it was trained with --
 never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it. That rebuild
-instantiates the stored ``_target_`` names, so a stored configuration may name only the classes of
-mtc's own configuration files (an edited one could name ``numpy.savetxt`` and write any file);
+instantiates the stored ``_target_`` names, so the stage and data sections of a stored configuration
+may name only the classes of mtc's own configuration files (an edited one could name ``numpy.savetxt``
+and write any file);
 ``MTC_TRUSTED_TARGETS`` (comma-separated names; ``package.`` trusts a whole package) adds those of
 a user's own components.
 """
@@ -22,7 +23,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
-from .build import ConfigError, build_model
+from .build import STAGE_GROUPS, ConfigError, build_model
 
 
 class CheckpointError(ValueError):
@@ -46,6 +47,7 @@ def read_checkpoint(path: str | Path) -> dict:
 
 
 TRUSTED_TARGETS_VARIABLE = "MTC_TRUSTED_TARGETS"
+REBUILT_SECTIONS = ("data", *STAGE_GROUPS)
 
 
 @functools.cache
@@ -72,10 +74,12 @@ def _trusted(target: str) -> bool:
 
 
 def _check_stored_targets(config, path: Path, where: str = "") -> None:
+    """Every ``_target_`` of the sections a rebuild instantiates (the stages and the data); the
+    others (trainer, callbacks, loggers, Hydra's) are never built from a stored configuration."""
     if isinstance(config, dict):
         for key, value in config.items():
-            if not where and key == "hydra":
-                continue  # Hydra's own node (configurations composed outside a run keep it): never built
+            if not where and key not in REBUILT_SECTIONS:
+                continue
             if key == "_target_" and not (isinstance(value, str) and _trusted(value)):
                 raise CheckpointError(
                     f"{path}: its stored configuration would instantiate {value!r} ({where}_target_), which "
