@@ -180,6 +180,10 @@ def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, 
     monkeypatch.setenv("MTC_TRUSTED_TARGETS", "numpy.save")     # a name, not a prefix
     with pytest.raises(CheckpointError, match="numpy.savetxt"):
         read_checkpoint(path)
+    # The recipe is built too: its optimizer is instantiated on a trial parameter.
+    torch.save({"state_dict": {}, "mtc_config": {"recipe": {"optimizer": {"_target_": "os.system"}}}}, path)
+    with pytest.raises(CheckpointError, match=r"'os.system' \(recipe.optimizer._target_\)"):
+        read_checkpoint(path)
 
 
 def test_a_model_whose_weights_a_checkpoint_brings_reads_no_pretrained_file(tmp_path):

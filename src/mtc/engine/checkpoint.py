@@ -3,9 +3,9 @@
 A checkpoint from elsewhere cannot run code on load: only tensors and plain containers are read.
 The model is rebuilt from ``checkpoint["mtc_config"]`` -- the configuration it was trained with --
 never from today's defaults; overrides (``fusion.test=dl3``) apply on top of it. That rebuild
-instantiates the stored ``_target_`` names, so the stage and data sections of a stored configuration
-may name only the classes of mtc's own configuration files (an edited one could name ``numpy.savetxt``
-and write any file);
+instantiates the stored ``_target_`` names, so a stored configuration may name only the classes of
+mtc's own configuration files outside the sections never built from it (trainer, callbacks, loggers;
+an edited one could name ``numpy.savetxt`` and write any file);
 ``MTC_TRUSTED_TARGETS`` (comma-separated names; ``package.`` trusts a whole package) adds those of
 a user's own components.
 """
@@ -23,7 +23,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
-from .build import STAGE_GROUPS, ConfigError, build_model
+from .build import ConfigError, build_model
 
 
 class CheckpointError(ValueError):
@@ -47,7 +47,9 @@ def read_checkpoint(path: str | Path) -> dict:
 
 
 TRUSTED_TARGETS_VARIABLE = "MTC_TRUSTED_TARGETS"
-REBUILT_SECTIONS = ("data", *STAGE_GROUPS)
+# Never instantiated from a stored configuration (a run's own callbacks may name its own classes);
+# every other section is checked, so that one added later is covered without a word here.
+NEVER_REBUILT_SECTIONS = ("trainer", "callbacks", "logger", "hydra")
 
 
 @functools.cache
@@ -74,11 +76,11 @@ def _trusted(target: str) -> bool:
 
 
 def _check_stored_targets(config, path: Path, where: str = "") -> None:
-    """Every ``_target_`` of the sections a rebuild instantiates (the stages and the data); the
-    others (trainer, callbacks, loggers, Hydra's) are never built from a stored configuration."""
+    """Every ``_target_`` outside the sections never built from a stored configuration (the
+    stages, the data and the recipe's optimizer and scheduler are)."""
     if isinstance(config, dict):
         for key, value in config.items():
-            if not where and key not in REBUILT_SECTIONS:
+            if not where and key in NEVER_REBUILT_SECTIONS:
                 continue
             if key == "_target_" and not (isinstance(value, str) and _trusted(value)):
                 raise CheckpointError(
