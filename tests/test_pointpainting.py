@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import shutil
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -162,35 +163,48 @@ def test_under_ddp_only_rank_zero_paints_and_the_others_wait_for_its_marker(tmp_
     import threading
 
     from mtc.engine import pointpainting
-    from mtc.engine.pointpainting import PAINTED_MARKER, paint_on_rank_zero
+    from mtc.engine.pointpainting import PAINTED_MARKER, launch_id, paint_on_rank_zero
 
     cache = tmp_path / "painted"
     painted = []
 
     def paint_cache():
         painted.append(True)
-        cache.mkdir()
+        cache.mkdir(exist_ok=True)
         return 11
 
+    def write_marker(**record):
+        (cache / PAINTED_MARKER).write_text(json.dumps(record))
+
+    monkeypatch.delenv("TORCHELASTIC_RUN_ID", raising=False)
+    monkeypatch.delenv("SLURM_JOB_ID", raising=False)
     monkeypatch.setattr(pointpainting, "MARKER_POLL_SECONDS", 0.01)
     monkeypatch.setattr(pointpainting, "global_rank", lambda: 1)
-    # A marker of other Painters (an older painting of the folder) does not end the wait.
+    ours = launch_id(1)    # under Lightning's launcher: rank 0's pid, the waiting rank's parent
+    assert ours == f"pid {os.getppid()}" and launch_id(0) == f"pid {os.getpid()}"
+    # Neither a marker of other Painters (an older painting of the folder) nor one of the same
+    # Painters from an earlier launch -- a failed one, say -- ends the wait.
     cache.mkdir()
-    (cache / PAINTED_MARKER).write_text(json.dumps({"painters": ["old"], "channels": 5}))
-    writer = threading.Timer(0.2, lambda: (cache / PAINTED_MARKER).write_text(
-        json.dumps({"painters": ["new"], "channels": 11})))
+    write_marker(painters=["old"], launch=ours, channels=5)
+    threading.Timer(0.1, lambda: write_marker(painters=["new"], launch="pid 1", failed="OSError: old")).start()
+    writer = threading.Timer(0.3, lambda: write_marker(painters=["new"], launch=ours, channels=11))
     writer.start()
     assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11 and not painted
     writer.join()
-    (cache / PAINTED_MARKER).write_text(json.dumps({"painters": ["new"], "failed": "OSError: disk full"}))
+    write_marker(painters=["new"], launch=ours, failed="OSError: disk full")
     with pytest.raises(RuntimeError, match="rank 0 failed to paint .*painted: OSError: disk full"):
         paint_on_rank_zero(cache, ["new"], paint_cache)
     assert not painted
+    monkeypatch.setenv("SLURM_JOB_ID", "77")
+    monkeypatch.setenv("SLURM_STEP_ID", "0")
+    assert launch_id(0) == launch_id(3) == "slurm 77.0"
+    monkeypatch.delenv("SLURM_JOB_ID")
 
     shutil.rmtree(cache)
     monkeypatch.setattr(pointpainting, "global_rank", lambda: 0)
     assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11 and painted == [True]
-    assert json.loads((cache / PAINTED_MARKER).read_text()) == {"painters": ["new"], "channels": 11}
+    assert json.loads((cache / PAINTED_MARKER).read_text()) == {"painters": ["new"], "launch": launch_id(0),
+                                                                 "channels": 11}
 
     def failing():
         raise OSError("disk full")

@@ -43,10 +43,15 @@ STATUS_FILE = "status.json"
 FAILURES_FILE = "failures.json"
 
 
-def _is_global_zero() -> bool:
+def global_rank() -> int:
+    """This process's global rank: Lightning's, set by a fit (from the environment before any)."""
     from pytorch_lightning.utilities import rank_zero_only
 
-    return getattr(rank_zero_only, "rank", 0) == 0
+    return int(getattr(rank_zero_only, "rank", 0) or 0)
+
+
+def _is_global_zero() -> bool:
+    return global_rank() == 0
 
 
 def write_status(output_dir: str | Path, status: dict[str, Any]) -> Path | None:

@@ -53,6 +53,8 @@ import torch
 from omegaconf import DictConfig, open_dict
 from omegaconf.errors import ValidationError
 
+from .job_status import global_rank
+
 log = logging.getLogger(__name__)
 
 PAINTER_RUN = "painter"
@@ -210,10 +212,10 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
     cache_dir = Path(cache_dir or default_output_dir(cfg.data.root, checkpoint))
     # The Painters' digests: what a waiting rank checks the marker against (a marker of other
     # Painters is an older painting of the folder).
-    painters = [checkpoint_source(path, "") for path in [checkpoint, *fold_checkpoints]]
+    source = checkpoint_source(checkpoint, painter.output_head)
+    painters = [source, *(checkpoint_source(path, "") for path in fold_checkpoints)]
 
     def paint_cache() -> int:
-        source = checkpoint_source(checkpoint, painter.output_head)
         datamodule = build_datamodule(cfg)
         datamodule.prepare_data()
         if retrained:
@@ -227,38 +229,45 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
     return _painted_config(cfg, cache_dir, channels, checkpoint)
 
 
-def global_rank() -> int:
-    """This process's global rank: Lightning's, set by the Painter's fit (and from the environment
-    before any fit, when only one process runs)."""
-    from pytorch_lightning.utilities.rank_zero import rank_zero_only
-
-    return int(getattr(rank_zero_only, "rank", 0) or 0)
+def launch_id(rank: int) -> str:
+    """What every process of this launch shares, and no earlier launch did: a marker of an earlier
+    painting of the same Painters (one that failed, say) is not this one's. torchrun's run id,
+    SLURM's job and step, or under Lightning's own launcher rank 0's process id (its children's
+    parent)."""
+    if os.environ.get("TORCHELASTIC_RUN_ID"):
+        return f"torchrun {os.environ['TORCHELASTIC_RUN_ID']}"
+    if os.environ.get("SLURM_JOB_ID"):
+        return f"slurm {os.environ['SLURM_JOB_ID']}.{os.environ.get('SLURM_STEP_ID', '')}"
+    return f"pid {os.getpid() if rank == 0 else os.getppid()}"
 
 
 def paint_on_rank_zero(cache_dir: Path, painters: list[str], paint_cache) -> int:
     """``paint_cache()`` (returning the channel count) on global rank 0, which then writes the
-    cache's marker; every other rank waits for that marker and returns its channel count. A failure
-    on rank 0 is written to the marker too, so that the others stop instead of waiting forever."""
+    cache's marker; every other rank waits for that marker -- of these Painters and this launch --
+    and returns its channel count. A failure on rank 0 is written to the marker too, so that the
+    others stop instead of waiting forever."""
     from ..io import atomic_write_text
 
     marker = cache_dir / PAINTED_MARKER
-    if global_rank() == 0:
+    rank = global_rank()
+    key = {"painters": painters, "launch": launch_id(rank)}
+    if rank == 0:
         try:
             channels = paint_cache()
         except BaseException as error:
             cache_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(marker, json.dumps({"painters": painters, "failed": f"{type(error).__name__}: {error}"}))
+            atomic_write_text(marker, json.dumps({**key, "failed": f"{type(error).__name__}: {error}"}))
             raise
-        atomic_write_text(marker, json.dumps({"painters": painters, "channels": channels}))
+        atomic_write_text(marker, json.dumps({**key, "channels": channels}))
         return channels
     parent = os.getppid()
-    log.info("rank %d: waiting for rank 0 to paint %s", global_rank(), cache_dir)
+    log.info("rank %d: waiting for rank 0 to paint %s", rank, cache_dir)
     while True:
         try:
             record = json.loads(marker.read_text())
         except (OSError, ValueError):
             record = None
-        if isinstance(record, dict) and record.get("painters") == painters:
+        if isinstance(record, dict) and all(record.get(name) == value for name, value in key.items()):
             if "failed" in record:
                 raise RuntimeError(f"rank 0 failed to paint {cache_dir}: {record['failed']}")
             return int(record["channels"])

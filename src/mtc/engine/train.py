@@ -128,14 +128,16 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
     it checkpoints (validation ends, every N steps) and at the end of training only when it never
     did before: with validation every 3 epochs, ``trainer.max_epochs=20`` left epoch 18's weights
     there, which mtc-eval and the Painter's painting then used instead of the evaluated ones.
-    Called on every rank (``save_checkpoint`` synchronises them); each reads the same file."""
+    Called on every rank: global rank 0, which writes the checkpoints, reads the file and
+    broadcasts what it found, since ``save_checkpoint`` is a collective that every rank must join."""
     for callback in trainer.checkpoint_callbacks:
         if not getattr(callback, "save_last", False) or not callback.dirpath:
             continue
         path = Path(callback.dirpath) / f"{callback.CHECKPOINT_NAME_LAST}{callback.FILE_EXTENSION}"
         saved_step = None
-        if path.is_file():
+        if trainer.is_global_zero and path.is_file():
             saved_step = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("global_step")
+        saved_step = trainer.strategy.broadcast(saved_step)
         if saved_step != trainer.global_step:
             log.info("saving %s at step %d (it held step %s)", path, trainer.global_step, saved_step)
             trainer.save_checkpoint(path)
