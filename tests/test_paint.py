@@ -363,7 +363,7 @@ def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_pa
     assert report.written == 6 and meta_source(cache) == "another network at native size"
     # A partial repaint by another network: the other split's old maps go with the old source. The
     # folder kept the old source and mixed both; a plain paint of the new network was then refused.
-    with pytest.warns(UserWarning, match="removing its 6 maps"):
+    with pytest.warns(UserWarning, match="removed its 6 maps"):
         paint(GroundTruthStage(), module, cache, splits="val", source="a third", overwrite=True, progress=False)
     assert meta_source(cache) == "a third at native size" and sorted(p.stem for p in (cache / "probs").glob("*.npz")) == \
         SPLIT_SCENES["val"]

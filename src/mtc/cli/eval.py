@@ -162,8 +162,10 @@ def main(argv: list[str] | None = None) -> int:
         result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
                                 iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"),
                                 keep_detections=keep_detections)
-    except DataError as error:  # e.g. a data.root that is gone since the run: the override to use is named
-        print(f"mtc-eval: error: {error} (data.root=PATH evaluates on the data elsewhere)", file=sys.stderr)
+    except DataError as error:
+        gone = not Path(str(cfg.data.root)).is_dir()   # since the run: the override to use is named
+        print(f"mtc-eval: error: {error}{' (data.root=PATH evaluates on the data elsewhere)' if gone else ''}",
+              file=sys.stderr)
         return 2
     title = f"{checkpoint} (cascade {cfg.cascade.name}{'' if split == 'val' else f', {split} split'})"
     report_model_evaluation(model, result, output_dir, title=title)

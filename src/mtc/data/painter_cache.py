@@ -155,6 +155,7 @@ class PainterCacheWriter:
         except DataError as error:
             raise ValueError(f"invalid painter cache settings: {error.reason}") from error
         meta_path = self.root / META_FILE
+        self.existing_source = ""   # the producer an existing cache records ("" for a new one)
         if meta_path.exists():
             existing = read_meta(self.root)
             keys = ("num_channels", "channel_names", "dtype", "downsample")
@@ -163,9 +164,22 @@ class PainterCacheWriter:
                 raise DataError(f"the existing cache was written with other settings "
                                 f"({', '.join(f'{k}: {existing.get(k)!r} vs {meta[k]!r}' for k in different)})",
                                 path=meta_path)
+            self.existing_source = str(existing.get("source", ""))
         else:
-            text = json.dumps(meta, indent=2).encode()
-            _atomic_write(meta_path, lambda stream: stream.write(text))
+            self._write_meta()
+
+    def _write_meta(self) -> None:
+        text = json.dumps(self.meta, indent=2).encode()
+        _atomic_write(self.root / META_FILE, lambda stream: stream.write(text))
+
+    def clear(self) -> int:
+        """Remove every map and record this writer's source in meta.json; returns the maps removed."""
+        maps = sorted((self.root / MAPS_DIR).glob("*.npz"))
+        for path in maps:
+            path.unlink()
+        self._write_meta()
+        self.existing_source = self.meta["source"]
+        return len(maps)
 
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"

@@ -53,7 +53,7 @@ from ..data.cache import bytes_sha1
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
-from ..data.painter_cache import MAPS_DIR, META_FILE, PainterCacheWriter, read_meta
+from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, scene_file_name
 from .evaluate import move_batch
 
@@ -187,10 +187,9 @@ def _checked_scene_ids(scene_ids: Collection[str] | None, datasets: dict) -> set
 def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, overwrite: bool) -> PainterCacheWriter:
     if cache_dir.exists() and not cache_dir.is_dir():
         raise DataError("the painter cache path exists but is not a folder", path=cache_dir)
-    existed = (cache_dir / META_FILE).is_file()
     # The writer refuses a cache of another format (channels, names, dtype, downsampling) first.
     writer = PainterCacheWriter(cache_dir, len(class_names), list(class_names), source=source)
-    previous = read_meta(cache_dir).get("source", "") if existed else ""
+    previous = writer.existing_source
     if previous and source and previous != source:
         message = (f"the cache was painted by {previous!r}, not by {source!r}: its maps would mix two "
                    f"networks' predictions")
@@ -199,13 +198,9 @@ def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, ove
                             "(mtc-paint) or delete it", path=cache_dir / META_FILE)
         # Every old map goes, those of splits not repainted now too, and meta.json names the new
         # source: a folder holds one network's maps (it kept the old source, and mixed both).
-        old_maps = sorted((cache_dir / MAPS_DIR).glob("*.npz"))
-        warnings.warn(f"{cache_dir}: {message}; removing its {len(old_maps)} maps and repainting the "
-                      "chosen splits", stacklevel=3)
-        for path in old_maps:
-            path.unlink()
-        (cache_dir / META_FILE).unlink()
-        writer = PainterCacheWriter(cache_dir, len(class_names), list(class_names), source=source)
+        removed = writer.clear()
+        warnings.warn(f"{cache_dir}: {message}; removed its {removed} maps, repainting the chosen splits",
+                      stacklevel=3)
     return writer
 
 

@@ -85,7 +85,7 @@ def draw_boxes_3d(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, Rtil
     height, width = out.shape[:2]
     margin = 2.0 * max(height, width) + thickness   # lines end well off the image, never overflow
     low, high = np.array([-margin, -margin]), np.array([width + margin, height + margin])
-    corners = box_corners(np.asarray(boxes, dtype=np.float64))  # (M, 8, 3)
+    corners = box_corners(boxes)  # (M, 8, 3)
     camera = depth_to_camera(corners.reshape(-1, 3), np.asarray(Rtilt, dtype=np.float64)).reshape(-1, 8, 3)
     K = np.asarray(K, dtype=np.float64)
     # The front face (+x of the box frame) is corners 1, 2, 6, 5: its diagonals show the heading.
@@ -119,25 +119,29 @@ def draw_boxes_3d(image: np.ndarray, boxes: np.ndarray, labels: np.ndarray, Rtil
 LEGEND_FIRST_ROW, LEGEND_ROW_PITCH = 14, 20   # baseline of the first entry, and between entries (px)
 
 
+def _legend_rows(height: int) -> int:
+    return max(1, (height - 4 - LEGEND_FIRST_ROW) // LEGEND_ROW_PITCH + 1)
+
+
 def legend_slot(entry: int, height: int, column_width: int) -> tuple[int, int]:
     """(left x, baseline y) of legend entry ``entry`` in a legend ``height`` pixels tall: the entries
     run down a column and wrap into the next one, so that none is cut off on short images."""
-    rows = max(1, (height - 4 - LEGEND_FIRST_ROW) // LEGEND_ROW_PITCH + 1)
-    column, row = divmod(entry, rows)
+    column, row = divmod(entry, _legend_rows(height))
     return column * column_width, LEGEND_FIRST_ROW + row * LEGEND_ROW_PITCH
 
 
-def draw_legend(height: int, labels: list[int] | None = None, width: int = 150) -> np.ndarray:
+def draw_legend(height: int, labels: list[int] | None = None, width: int = 150,
+                ignore_colour=IGNORE_COLOUR) -> np.ndarray:
     """A white panel naming the colours of the segmentation labels (all, or the given ones) and the
-    ignore swatch after them, in columns of ``width`` pixels: as many as the height needs."""
+    ignore swatch (``ignore_colour``) after them, in columns of ``width`` pixels: as many as the
+    height needs."""
     entries = list(range(NUM_SEG_CLASSES)) if labels is None else list(labels)
-    columns = legend_slot(len(entries), height, 1)[0] + 1
+    columns = -(-(len(entries) + 1) // _legend_rows(height))
     panel = np.full((height, width * columns, 3), 255, dtype=np.uint8)
     for index, label in enumerate([*entries, None]):
         x, y = legend_slot(index, height, width)
-        if label is not None:
-            colour = tuple(int(c) for c in SEG_PALETTE[label])
-            cv2.rectangle(panel, (x + 6, y - 10), (x + 20, y + 2), colour, -1)
+        colour = tuple(int(c) for c in (ignore_colour if label is None else SEG_PALETTE[label]))
+        cv2.rectangle(panel, (x + 6, y - 10), (x + 20, y + 2), colour, -1)
         cv2.rectangle(panel, (x + 6, y - 10), (x + 20, y + 2), (0, 0, 0), 1)
         name = "ignore" if label is None else SEG_CLASS_NAMES[label]
         cv2.putText(panel, name, (x + 26, y), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (0, 0, 0), 1, cv2.LINE_AA)

@@ -26,7 +26,7 @@ from ..data.classes import NUM_SEG_CLASSES, SEG_IGNORE
 from ..data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB
 from ..evaluation.segmentation import confusion_matrix, segmentation_iou
 from ..models.segmenter import PROBABILITY_SOURCES, head_probabilities, segmentation_keys
-from .draw import colorize_segmentation, draw_legend, hstack_panels, legend_slot, save_png
+from .draw import colorize_segmentation, draw_legend, hstack_panels, save_png
 
 __all__ = ["ERROR_COLOUR", "HEAD_TITLES", "denormalize_rgb", "scene_miou", "prediction_title", "check_label_map",
            "labels_present", "argmax_labels",
@@ -135,16 +135,6 @@ def _colour(name: str, value) -> np.ndarray:
     return colour.astype(np.uint8)
 
 
-def _legend(height: int, labels: list[int], ignore_colour: np.ndarray) -> np.ndarray:
-    legend = draw_legend(height, labels, width=LEGEND_WIDTH)
-    if (ignore_colour != 255).any():
-        # draw_legend draws the "ignore" swatch white, in the entry after the labels (swatch
-        # x + 6..x + 20, y - 10..y + 2 of its slot); fill it with the colour used.
-        x, y = legend_slot(len(labels), height, LEGEND_WIDTH)
-        legend[max(y - 9, 0):y + 2, x + 7:x + 20] = ignore_colour
-    return legend
-
-
 def segmentation_panels(rgb: np.ndarray, gt: np.ndarray, predictions: Mapping[str, np.ndarray],
                         valid_hw: tuple[int, int] | None = None, ignore_colour: tuple[int, int, int] = WHITE,
                         show_errors: bool = False, show_miou: bool = True, scene_id: str | None = None) -> np.ndarray:
@@ -189,7 +179,7 @@ def segmentation_panels(rgb: np.ndarray, gt: np.ndarray, predictions: Mapping[st
         panels.append(panel)
         titles.append(prediction_title(name, scene_miou(labels, gt) if show_miou else None))
         present |= _labels_present(labels)
-    panels.append(_legend(height, sorted(present), ignore_colour))
+    panels.append(draw_legend(height, sorted(present), width=LEGEND_WIDTH, ignore_colour=ignore_colour))
     titles.append("legend")
     return hstack_panels(panels, titles)
 
