@@ -214,3 +214,15 @@ def test_a_runs_paths_are_stored_absolute(tmp_path, monkeypatch):
     assert absolute.proposer.ckpt == str(tmp_path / "runs" / "a" / "last.ckpt")
     assert absolute.data.point_cache_dir == "/abs/cache" and absolute.data.painter_cache_dir is None
     assert with_absolute_paths(absolute) is absolute
+
+
+def test_checked_device_says_why_a_device_cannot_run_here():
+    from mtc.engine.machine import checked_device
+
+    assert checked_device(None).type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert checked_device("cpu") == torch.device("cpu")
+    with pytest.raises(ValueError, match="^not a torch device"):
+        checked_device("gpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="^CUDA is not available here$"):
+            checked_device("cuda:0")

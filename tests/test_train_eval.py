@@ -140,7 +140,7 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert main([checkpoint, "eval.iou_thresholds=[0.25,1.5]"]) == 2  # the stages refuse it as they are built
     assert "iou_thresholds must be a non-empty list of values in [0, 1), got (0.25, 1.5)" in capsys.readouterr().err
     assert main([checkpoint, "eval.device=gpu"]) == 2
-    assert "mtc-eval: error:" in capsys.readouterr().err
+    assert "mtc-eval: error: eval.device=gpu: not a torch device" in capsys.readouterr().err
     assert main([checkpoint, "proposer.postprocess.nms_mode=bev"]) == 2  # a value the stage refuses: its words
     error = capsys.readouterr().err
     assert ("cannot build its model with these settings: proposer: nms_mode must be 'axis_aligned' or 'rotated', "

@@ -96,8 +96,6 @@ def _setting(settings: dict, key: str, check, default):
 
 
 def main(argv: list[str] | None = None) -> int:
-    import torch
-
     from ..data.datamodule import EVALUATION_SPLITS
     from ..data.errors import DataError
     from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
@@ -105,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
+    from ..engine.machine import checked_device
     from ..engine.report import report_model_evaluation
     quiet_library_notices()
 
@@ -122,9 +121,13 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:  # before the model is loaded, as the split
         requested_seeds = _setting(settings, "eval.seeds", check_seeds, None)
-        device = torch.device(settings.get("eval.device") or ("cuda" if torch.cuda.is_available() else "cpu"))
-    except (ValueError, RuntimeError) as error:  # torch.device("gpu") raises RuntimeError
+    except ValueError as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
+        return 2
+    try:
+        device = checked_device(settings.get("eval.device"))
+    except ValueError as error:  # only a given one can fail
+        print(f"mtc-eval: error: eval.device={settings['eval.device']}: {error}", file=sys.stderr)
         return 2
     try:
         model, cfg = load_model(checkpoint, overrides)

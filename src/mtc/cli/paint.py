@@ -140,12 +140,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROGRAM}: error: {error}", file=sys.stderr)
         return 2
 
-    import torch
-
     from ..data.errors import DataError
     from ..engine.build import ConfigError, build_datamodule
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.logging import quiet_library_notices
+    from ..engine.machine import checked_device
     from ..engine.paint import checkpoint_source, default_output_dir, find_painter, paint
 
     quiet_library_notices()
@@ -166,12 +165,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = settings.out if settings.out is not None else default_output_dir(data_root, checkpoint)
     head = settings.head or painter.output_head
-    device = settings.device or ("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        if torch.device(device).type == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("CUDA is not available here")
-    except RuntimeError as error:  # before the output folder is made
-        print(f"{PROGRAM}: error: paint.device={device}: {error}", file=sys.stderr)
+    try:  # before the output folder is made
+        device = checked_device(settings.device)
+    except ValueError as error:
+        print(f"{PROGRAM}: error: paint.device={settings.device}: {error}", file=sys.stderr)
         return 2
     if cfg.get("data", {}).get("held_out_fold") is not None:
         # A cross-fitting Painter's checkpoint: its run trained without one fold, and painting is of

@@ -56,3 +56,22 @@ def machine_summary(info: dict[str, Any]) -> str:
     if info.get("gpu"):
         line += f", GPU {info['gpu']}"
     return line
+
+
+def checked_device(name: str | None):
+    """``name`` as a torch device that can run here (None: cuda when available, else cpu); a
+    ValueError saying why not (its caller names the key), before anything is loaded or written."""
+    import torch
+
+    if not name:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError) as error:   # torch.device("gpu") raises RuntimeError
+        raise ValueError(f"not a torch device ({str(error).splitlines()[0]})") from error
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("CUDA is not available here")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
+    return device
+
