@@ -8,7 +8,8 @@ from pathlib import Path
 from .datamodule import SUNRGBDDataModule
 from .errors import DataError
 
-SYNTHESIS_KEYS = {"train", "val", "seed", "height", "width", "workers"}
+# data.synthesize's keys and the values a key left out takes (conf/data/synthetic.yaml gives them all).
+SYNTHESIS_DEFAULTS = {"train": 200, "val": 50, "seed": 0, "height": 240, "width": 320, "workers": 1}
 
 
 class SyntheticDataModule(SUNRGBDDataModule):
@@ -26,9 +27,10 @@ class SyntheticDataModule(SUNRGBDDataModule):
     def __init__(self, root: str | Path, synthesize: Mapping | None = None, **kwargs):
         super().__init__(root, **kwargs)
         settings = dict(synthesize or {})
-        unknown = set(settings) - SYNTHESIS_KEYS
+        unknown = set(settings) - set(SYNTHESIS_DEFAULTS)
         if unknown:
-            raise ValueError(f"data.synthesize has unknown keys {sorted(unknown)} (known: {sorted(SYNTHESIS_KEYS)})")
+            raise ValueError(f"data.synthesize has unknown keys {sorted(unknown)} "
+                             f"(known: {sorted(SYNTHESIS_DEFAULTS)})")
         self.synthesize = settings
 
     def dataset_exists(self) -> bool:
@@ -38,12 +40,11 @@ class SyntheticDataModule(SUNRGBDDataModule):
         if self.synthesize:
             from .synth.writer import ensure_dataset
 
-            s = self.synthesize
+            s = {**SYNTHESIS_DEFAULTS, **self.synthesize}
             if not self.dataset_exists():
-                print(f"synthesising {s.get('train', 200)} + {s.get('val', 50)} scenes into {self.root} (first use)")
-            outcome = ensure_dataset(self.root, s.get("train", 200), s.get("val", 50), s.get("seed", 0),
-                                     height=s.get("height", 240), width=s.get("width", 320),
-                                     num_workers=s.get("workers", 1))
+                print(f"synthesising {s['train']} + {s['val']} scenes into {self.root} (first use)")
+            outcome = ensure_dataset(self.root, s["train"], s["val"], s["seed"], height=s["height"],
+                                     width=s["width"], num_workers=s["workers"])
             if outcome == "replaced":
                 print(f"re-synthesised {self.root}: its scenes came from an older generator")
         if self.dataset_exists():

@@ -93,12 +93,13 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     cache the checkpoint was trained on, when ``cfg`` would paint afresh: a new Painter's paint is not
     the paint the resumed Proposer learnt to read, and training it would cost a Painter's whole run.
     ConfigError when that cache is gone."""
+    from ..data.painter_cache import META_FILE
     from .build import ConfigError
 
     cache = stored.get("data", {}).get("painter_cache_dir")
     if not needs_painting(cfg) or not cache:
         return cfg
-    if not (Path(cache) / "meta.json").is_file():
+    if not (Path(cache) / META_FILE).is_file():
         raise ConfigError(f"ckpt_path={checkpoint}: its cascade was trained on the points painted in {cache}, "
                           "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
                           "cache (data.painter_cache_dir=PATH)")

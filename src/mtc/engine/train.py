@@ -250,7 +250,9 @@ def check_validation_shards(cfg: DictConfig, world_size: int) -> None:
     if split_file.is_file():
         scenes = len(SUNRGBDReader(data.root, data.get("label_version", "v2")).scene_ids("val"))
     elif data.get("synthesize"):
-        scenes = int(data.synthesize.get("val", 50))
+        from ..data.synthetic_datamodule import SYNTHESIS_DEFAULTS
+
+        scenes = int(data.synthesize.get("val", SYNTHESIS_DEFAULTS["val"]))
     else:
         return  # the DataModule says what is missing
     batch_size = int(data.get("eval_batch_size") or data.batch_size)
