@@ -17,6 +17,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import scipy.io
 import pytest
 import torch
 from hypothesis import given, settings
@@ -302,6 +303,32 @@ def test_a_map_of_another_image_is_refused_and_repainted(mixed_root, tmp_path):
         dataset[1]
     assert "scene 000002" in str(info.value) and "probs/000002.npz" in str(info.value)
     assert dataset[0]["points"].shape == (500, 4 + NUM_SEG_CLASSES)  # the untouched scene still reads
+    stage = GroundTruthStage()
+    report = paint(stage, datamodule(root), cache, progress=False)
+    assert sorted(stage.seen) == ["000002"] and (report.written, report.skipped) == (1, 5)
+    assert dataset[1]["points"].shape == (500, 4 + NUM_SEG_CLASSES)
+
+
+@pytest.mark.parametrize("changed, subject", [("depth", "depth file"), ("calib", "calibration")])
+def test_a_map_of_other_depth_or_calibration_is_refused_and_repainted(mixed_root, tmp_path, changed, subject):
+    """The Painter sees the depth too (the points projected with the calibration): a depth file or
+    calibration edited in place, the image unchanged, used to keep its stale map."""
+    from mtc.data.dataset import SUNRGBDDataset
+
+    root = tmp_path / "sunrgbd_trainval"
+    shutil.copytree(mixed_root, root)
+    cache = tmp_path / "cache"
+    paint(GroundTruthStage(), datamodule(root), cache, progress=False)
+    dataset = SUNRGBDDataset(root, scene_ids=["000001", "000002"], num_points=500, painter_cache_dir=cache)
+    if changed == "depth":
+        points = scipy.io.loadmat(root / "depth" / "000002.mat")["instance"]
+        scipy.io.savemat(root / "depth" / "000002.mat", {"instance": points[::2]})  # every other point
+    else:
+        calib = root / "calib" / "000002.txt"
+        calib.write_text(calib.read_text() + "\n")  # the same matrices, another file
+    with pytest.raises(DataError, match=f"predicted from another {subject}") as info:
+        dataset[1]
+    assert "scene 000002" in str(info.value) and "probs/000002.npz" in str(info.value)
     stage = GroundTruthStage()
     report = paint(stage, datamodule(root), cache, progress=False)
     assert sorted(stage.seen) == ["000002"] and (report.written, report.skipped) == (1, 5)

@@ -3,6 +3,8 @@ documented pixel convention, and every bad input gets a DataError / ValueError n
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 from pathlib import Path
@@ -21,6 +23,7 @@ from mtc.data.painter_cache import (
     read_meta,
     stored_shape,
 )
+from mtc.data.sunrgbd import PainterInputs
 
 HEIGHT, WIDTH = 53, 73
 
@@ -253,19 +256,41 @@ def test_compressed_and_plain_files_read_the_same(tmp_path: Path):
     assert os.path.getsize(packed) < os.path.getsize(plain)
 
 
-def test_a_map_records_its_image_and_refuses_another(tmp_path: Path):
+def test_a_map_records_its_files_and_refuses_others(tmp_path: Path):
     writer = PainterCacheWriter(tmp_path, 3)
     probs = affine_probabilities(24, 32)
-    writer.write("1", probs, image_sha1="a" * 40)
+    recorded = PainterInputs("a" * 40, "d" * 40, "c" * 40)
+    writer.write("1", probs, recorded)
     writer.write("2", probs)  # as caches before 2026-12-22: no record, checked by size only
+    writer.write("4", probs, PainterInputs("a" * 40, None, "c" * 40))  # a depth digest unknown when painted
     cache = PainterCache(tmp_path)
     pixels = np.array([[3.0, 4.0]])
-    np.testing.assert_array_equal(cache.sample("1", pixels, (24, 32), "a" * 40), cache.sample("1", pixels, (24, 32)))
-    with pytest.raises(DataError, match="predicted from another image") as info:
-        cache.sample("1", pixels, (24, 32), "b" * 40)
-    assert "scene 000001" in str(info.value) and "probs/000001.npz" in str(info.value)
-    assert cache.sample("2", pixels, (24, 32), "b" * 40).shape == (1, 3)
-    assert writer.holds("1", "a" * 40) and writer.holds("1") and not writer.holds("1", "b" * 40)
-    assert writer.holds("2", "b" * 40) and not writer.holds("3")
+    np.testing.assert_array_equal(cache.sample("1", pixels, (24, 32), recorded), cache.sample("1", pixels, (24, 32)))
+    for changed, subject in (("image_sha1", "image"), ("depth_sha1", "depth file"), ("calib_sha1", "calibration")):
+        other = dataclasses.replace(recorded, **{changed: "b" * 40})
+        with pytest.raises(DataError, match=f"predicted from another {subject} ") as info:
+            cache.sample("1", pixels, (24, 32), other)
+        assert "scene 000001" in str(info.value) and "probs/000001.npz" in str(info.value)
+        assert not writer.holds("1", other)
+    # What is unknown on either side is not compared.
+    assert cache.sample("1", pixels, (24, 32), dataclasses.replace(recorded, depth_sha1=None)).shape == (1, 3)
+    assert cache.sample("4", pixels, (24, 32), dataclasses.replace(recorded, depth_sha1="b" * 40)).shape == (1, 3)
+    with pytest.raises(DataError, match="predicted from another calibration"):
+        cache.sample("4", pixels, (24, 32), dataclasses.replace(recorded, calib_sha1="b" * 40))
+    other = PainterInputs("b" * 40, "b" * 40, "b" * 40)
+    assert cache.sample("2", pixels, (24, 32), other).shape == (1, 3)
+    assert writer.holds("1", recorded) and writer.holds("1") and writer.holds("2", other) and not writer.holds("3")
     writer.path("2").write_bytes(b"PK broken")
-    assert not writer.holds("2", "b" * 40)  # unreadable: painted again
+    assert not writer.holds("2", other)  # unreadable: painted again
+
+
+def test_a_map_of_before_2026_12_24_is_checked_by_its_image_only(tmp_path: Path):
+    writer = PainterCacheWriter(tmp_path, 3)
+    path = writer.write("1", affine_probabilities(24, 32))
+    with np.load(path) as content:
+        arrays = dict(content)
+    np.savez(path, **arrays, image_sha1=np.array("a" * 40))
+    cache = PainterCache(tmp_path)
+    assert cache.sample("1", np.array([[3.0, 4.0]]), (24, 32), PainterInputs("a" * 40, "b" * 40, "c" * 40)).shape == (1, 3)
+    with pytest.raises(DataError, match="predicted from another image"):
+        cache.sample("1", np.array([[3.0, 4.0]]), (24, 32), PainterInputs("b" * 40, "b" * 40, "c" * 40))

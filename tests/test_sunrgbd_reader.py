@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -234,14 +235,15 @@ def test_check_painted_reads_every_map_as_a_painted_dataset_would(writable_mini,
     reader = SUNRGBDReader(writable_mini)
     for scene_id in ("1", "2", "3", "4"):
         scene = reader.read_scene(scene_id)
-        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32), scene.image_sha1)
+        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32), scene.painter_inputs)
     console = Console(width=300)
     assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 0
     out = capsys.readouterr().out
     assert "painter maps" in out and "(2 channels, from test painter): 4 of 4 scenes read" in out
     writer.path("2").unlink()
     scene = reader.read_scene("3")
-    writer.write("3", np.full((2, scene.height, scene.width), 0.5, np.float32), "0" * 40)  # another image's map
+    another_image = dataclasses.replace(scene.painter_inputs, image_sha1="0" * 40)
+    writer.write("3", np.full((2, scene.height, scene.width), 0.5, np.float32), another_image)
     assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 1
     out = " ".join(capsys.readouterr().out.split())
     assert "2 good, 2 bad" in out and "2 of 4 scenes read" in out
@@ -252,7 +254,8 @@ def test_check_painted_reads_every_map_as_a_painted_dataset_would(writable_mini,
     # A cache of other images: every scene is bad for one reason, said in full once.
     for scene_id in ("1", "2", "3", "4"):
         scene = reader.read_scene(scene_id)
-        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32), "0" * 40)
+        writer.write(scene_id, np.full((2, scene.height, scene.width), 0.5, np.float32),
+                     dataclasses.replace(scene.painter_inputs, image_sha1="0" * 40))
     assert check_dataset(writable_mini, workers=1, console=console, painter_cache_dir=paint) == 1
     lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("bad")]
     assert len(lines) == 2 and lines[0].startswith("bad scene 000001:") and "mtc-paint" in lines[0]

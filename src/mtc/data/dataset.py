@@ -349,7 +349,7 @@ class SUNRGBDDataset(Dataset):
             xyz = np.take(scene.points, indices, axis=0)[:, :3].astype(np.float64)
             native_pixels, _ = depth_to_pixel(xyz, scene.calib.Rtilt, scene.calib.K)
         with watch("painting"):
-            painted = (self.painter.sample(scene_id, native_pixels, (height, width), scene.image_sha1)
+            painted = (self.painter.sample(scene_id, native_pixels, (height, width), scene.painter_inputs)
                        if self.painter is not None
                        else np.zeros((len(xyz), 0), dtype=np.float32))
 

@@ -21,12 +21,14 @@ Layout::
                                "channel_names": [...], "dtype": "uint8" | "float16",
                                "downsample": 4, "compressed": false, "source": "..."}
     CACHE/probs/000001.npz    "probs": (C, h, w) of the stored dtype, h = ceil(H / downsample),
-                              likewise w; "image_hw": (2,) int64 native (H, W); "image_sha1": ()
-                              the SHA-1 of the image file the map was predicted from (absent in
-                              caches written before 2026-12-22: those are checked by size only)
+                              likewise w; "image_hw": (2,) int64 native (H, W); "image_sha1",
+                              "depth_sha1", "calib_sha1": () the SHA-1s of the files the map was
+                              predicted from (maps written before 2026-12-22 have none and are
+                              checked by size only; before 2026-12-24 the image's only)
 
-A map is the Painter's view of one image: a reader given the image's SHA-1 refuses a map of another
-image (a cache reused over a regenerated or re-converted dataset whose images kept their sizes).
+A map is the Painter's view of one scene's image and depth: a reader given the scene's
+:class:`~mtc.data.sunrgbd.PainterInputs` refuses a map of other files (a cache reused over a
+regenerated or re-converted dataset whose images kept their sizes), and names the file that changed.
 
 Scene ids are unique across SUN RGB-D's splits, so one folder holds both. A map cell ``(i, j)``
 covers the native pixels around ``((j + 0.5) W / w - 0.5, (i + 0.5) H / h - 0.5)``, the same
@@ -47,7 +49,7 @@ import torch
 
 from ..io import atomic_write
 from .errors import DataError
-from .sunrgbd import scene_file_name
+from .sunrgbd import PainterInputs, scene_file_name
 
 FORMAT_NAME = "mtc-painter-cache"
 FORMAT_VERSION = 1
@@ -62,6 +64,23 @@ PROBABILITY_TOLERANCE = 1e-2
 PIXEL_TOLERANCE = 1.0
 # cv2.resize handles at most 4 channels at a time.
 _CV2_MAX_CHANNELS = 4
+# The digests a map records (PainterInputs' fields) and the file each is of, for messages.
+INPUT_DIGESTS = {"image_sha1": "image", "depth_sha1": "depth file", "calib_sha1": "calibration"}
+
+
+def _changed_input(stored: dict[str, str], inputs: PainterInputs | None) -> tuple[str, str, str] | None:
+    """(the file, its digest in the map, its digest now) of the first input recorded in the map
+    that differs from the scene's; None when every input known on both sides agrees."""
+    if inputs is None:
+        return None
+    for name, now in inputs.digests().items():
+        if name in stored and stored[name] != now:
+            return INPUT_DIGESTS[name], stored[name], now
+    return None
+
+
+def _stored_digests(content) -> dict[str, str]:
+    return {name: str(content[name]) for name in INPUT_DIGESTS if name in content.files}
 
 
 def _atomic_write(path: Path, write) -> None:
@@ -184,23 +203,23 @@ class PainterCacheWriter:
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
 
-    def holds(self, scene_id: str, image_sha1: str | None = None) -> bool:
-        """Whether the cache has a complete map of the scene, predicted from the image of SHA-1
-        ``image_sha1`` where both are known (a map of another image is to be repainted)."""
+    def holds(self, scene_id: str, inputs: PainterInputs | None = None) -> bool:
+        """Whether the cache has a complete map of the scene, predicted from its ``inputs`` as far
+        as both the map and ``inputs`` know them (a map of other files is to be repainted)."""
         path = self.path(scene_id)
         if not path.is_file():
             return False
-        if not image_sha1:
+        if inputs is None:
             return True
         try:
             with np.load(path, allow_pickle=False) as content:
-                return "image_sha1" not in content.files or str(content["image_sha1"]) == image_sha1
+                return _changed_input(_stored_digests(content), inputs) is None
         except (ValueError, OSError, EOFError, zipfile.BadZipFile):
             return False  # unreadable: paint it again
 
-    def write(self, scene_id: str, probs: np.ndarray, image_sha1: str | None = None) -> Path:
+    def write(self, scene_id: str, probs: np.ndarray, inputs: PainterInputs | None = None) -> Path:
         """Store a (C, H, W) float probability map at native image resolution, predicted from the
-        image file of SHA-1 ``image_sha1`` (recorded so that readers can tell); returns the file."""
+        files of ``inputs`` (their digests are recorded so that readers can tell); returns the file."""
         scene_id = scene_file_name(scene_id)
         probs = np.asarray(probs)
         channels = self.meta["num_channels"]
@@ -225,8 +244,8 @@ class PainterCacheWriter:
         else:
             stored = small.astype(np.float16)
         arrays = {"probs": stored, "image_hw": np.asarray(image_hw, dtype=np.int64)}
-        if image_sha1:
-            arrays["image_sha1"] = np.array(str(image_sha1))
+        if inputs is not None:
+            arrays.update({name: np.array(value) for name, value in inputs.digests().items()})
         save = np.savez_compressed if self.meta["compressed"] else np.savez
         path = self.path(scene_id)
         _atomic_write(path, lambda stream: save(stream, **arrays))
@@ -262,9 +281,9 @@ class PainterCache:
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
 
-    def read_map(self, scene_id: str, image_hw: tuple[int, int], image_sha1: str | None = None) -> np.ndarray:
+    def read_map(self, scene_id: str, image_hw: tuple[int, int], inputs: PainterInputs | None = None) -> np.ndarray:
         """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size
-        and, where both the map and the caller know it, the image file's SHA-1."""
+        and, where both the map and the caller know them, the digests of the scene's files."""
         scene_id = scene_file_name(scene_id)
         path = self.path(scene_id)
         if not path.is_file():
@@ -284,7 +303,7 @@ class PainterCache:
                 raise DataError(f"painter cache file lacks the array(s) {missing}; {advice}", scene_id, path)
             try:
                 probs, stored_hw = content["probs"], content["image_hw"]
-                stored_sha1 = str(content["image_sha1"]) if "image_sha1" in content.files else None
+                stored_digests = _stored_digests(content)
             except corrupt as error:
                 raise DataError(f"painter cache file is corrupt ({type(error).__name__}: {error}); {advice}",
                                 scene_id, path) from error
@@ -298,12 +317,14 @@ class PainterCache:
             raise DataError(f"map was written for a {tuple(stored_hw.tolist())} (H, W) image but the scene's "
                             f"image is {tuple(image_hw)}", scene_id, path,
                             kind="map was written for an image of another size")
-        if image_sha1 and stored_sha1 and stored_sha1 != image_sha1:
+        changed = _changed_input(stored_digests, inputs)
+        if changed is not None:
+            subject, stored_sha1, now_sha1 = changed
             advice = ("the cache belongs to another version of the dataset; `mtc-paint <Painter checkpoint> "
-                      "paint.out=<this cache>` repaints such scenes, or name the cache painted from these images")
-            raise DataError(f"map was predicted from another image (SHA-1 {stored_sha1[:12]}..., the scene's image "
-                            f"is {image_sha1[:12]}...): {advice}", scene_id, path,
-                            kind="map was predicted from another image")
+                      "paint.out=<this cache>` repaints such scenes, or name the cache painted from these files")
+            raise DataError(f"map was predicted from another {subject} (SHA-1 {stored_sha1[:12]}..., the scene's "
+                            f"{subject} is {now_sha1[:12]}...): {advice}", scene_id, path,
+                            kind=f"map was predicted from another {subject}")
         if probs.shape[1:] != stored_shape(image_hw, self.meta["downsample"]):
             raise DataError(f"map is {probs.shape[1:]} but a {tuple(image_hw)} image at downsample "
                             f"{self.meta['downsample']} gives {stored_shape(image_hw, self.meta['downsample'])}",
@@ -311,11 +332,11 @@ class PainterCache:
         return probs
 
     def sample(self, scene_id: str, pixels: np.ndarray, image_hw: tuple[int, int],
-               image_sha1: str | None = None) -> np.ndarray:
+               inputs: PainterInputs | None = None) -> np.ndarray:
         """(N, 2) 0-based native pixels (u, v) of a scene with a native (H, W) image -> (N, C) float32.
 
-        Bilinear in the stored map, dequantised to probabilities. ``image_sha1``: the image file's,
-        checked against the map's record (:meth:`read_map`).
+        Bilinear in the stored map, dequantised to probabilities. ``inputs``: the digests of the
+        scene's files, checked against the map's record (:meth:`read_map`).
         """
         scene_id = scene_file_name(scene_id)
         pixels = np.asarray(pixels, dtype=np.float64)
@@ -330,7 +351,7 @@ class PainterCache:
                             or u.max() > width - 1 + PIXEL_TOLERANCE or v.max() > height - 1 + PIXEL_TOLERANCE):
             raise ValueError(f"scene {scene_id}: pixels lie outside the {width}x{height} (WxH) image "
                              f"(u in [{u.min():.1f}, {u.max():.1f}], v in [{v.min():.1f}, {v.max():.1f}])")
-        probs = self.read_map(scene_id, (height, width), image_sha1)
+        probs = self.read_map(scene_id, (height, width), inputs)
         values = bilinear_sample(probs, pixels, (height, width))
         if self.meta["dtype"] == "uint8":
             values *= np.float32(1.0 / UINT8_SCALE)

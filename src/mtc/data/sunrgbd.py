@@ -57,6 +57,25 @@ def check_label_version(label_version: str) -> str:
     return label_version
 
 
+@dataclass(frozen=True)
+class PainterInputs:
+    """The SHA-1s of the files a Painter's input is made of: the RGB of the image, the depth channel
+    of the points projected with the calibration. A painter map records them, and a reader refuses
+    a map whose files have changed since (a dataset re-converted in place keeps its image sizes, and
+    often its images). ``depth_sha1`` is None where unknown (a point cache written before mtc
+    recorded its .mat's digest)."""
+
+    image_sha1: str
+    depth_sha1: str | None
+    calib_sha1: str
+
+    def digests(self) -> dict[str, str]:
+        """The known digests by name (``image_sha1``, ``depth_sha1``, ``calib_sha1``)."""
+        return {name: value for name, value in
+                (("image_sha1", self.image_sha1), ("depth_sha1", self.depth_sha1), ("calib_sha1", self.calib_sha1))
+                if value}
+
+
 @dataclass
 class Scene:
     """One scene as read from disk, before sampling or augmentation.
@@ -80,7 +99,7 @@ class Scene:
     skipped_names: dict[str, int] = field(default_factory=dict)
     seg_gt: np.ndarray | None = None       # (H, W) uint8
     depth_image: np.ndarray | None = None  # (H, W) float32 metres, 0 where no depth
-    image_sha1: str = ""                   # of the image file: the identity painter maps are checked against
+    painter_inputs: PainterInputs | None = None  # what painter maps of the scene are checked against
 
     @property
     def height(self) -> int:
@@ -316,18 +335,37 @@ class SUNRGBDReader:
         labels.digest = bytes_sha1(raw)
         return labels
 
-    def maps_key(self, scene_id: str, labels: Labels | None = None, depth_sha1: str | None = None) -> str | None:
-        """The :func:`~mtc.data.cache.maps_source_key` of the scene's files as they are now (None: its
-        depth points exist nowhere); ``depth_sha1``, when the caller read it with the points, saves
-        looking it up (a stat and a small read where the point cache is current, else a hash)."""
-        labels = labels if labels is not None else self.read_labels(scene_id)
+    def calib_sha1(self, scene_id: str) -> str:
         path = self.calib_path(scene_id)
         try:
-            calib_sha1 = bytes_sha1(path.read_bytes())
+            return bytes_sha1(path.read_bytes())
+        except FileNotFoundError as error:
+            raise DataError("calibration file is missing", scene_id, path) from error
         except OSError as error:
             raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
+
+    def maps_key(self, scene_id: str, labels: Labels | None = None, depth_sha1: str | None = None,
+                 calib_sha1: str | None = None) -> str | None:
+        """The :func:`~mtc.data.cache.maps_source_key` of the scene's files as they are now (None: its
+        depth points exist nowhere); ``depth_sha1`` and ``calib_sha1``, when the caller has them, save
+        looking them up (for the depth a stat and a small read where the point cache is current, else
+        a hash)."""
+        labels = labels if labels is not None else self.read_labels(scene_id)
+        calib_sha1 = calib_sha1 or self.calib_sha1(scene_id)
         depth_sha1 = depth_sha1 or self.cache.source_sha1(scene_id, self.depth_path(scene_id))
         return None if depth_sha1 is None else maps_source_key(labels.digest, calib_sha1, depth_sha1)
+
+    def painter_inputs(self, scene_id: str) -> PainterInputs:
+        """The scene's :class:`PainterInputs` from its files as they are now, without decoding any
+        (the depth's from the point cache's record where it is current, else a hash of the .mat)."""
+        scene_id = scene_file_name(scene_id)
+        path = self.image_path(scene_id)
+        try:
+            image_sha1 = bytes_sha1(path.read_bytes())
+        except OSError as error:
+            raise DataError(f"cannot read image file ({error.strerror or error})", scene_id, path) from error
+        return PainterInputs(image_sha1, self.cache.source_sha1(scene_id, self.depth_path(scene_id)),
+                             self.calib_sha1(scene_id))
 
     def read_scene(self, scene_id: str, *, with_maps: bool = False) -> Scene:
         """The scene; with ``with_maps`` also its 2D GT mask and depth image (cached ones when valid)."""
@@ -335,10 +373,12 @@ class SUNRGBDReader:
         image, image_sha1 = self.read_image_and_digest(scene_id)
         points, depth_sha1 = self._read_points(scene_id)
         calib = self.read_calib(scene_id)
+        calib_sha1 = self.calib_sha1(scene_id)
         labels = self.read_labels(scene_id)
         height, width = image.shape[:2]
         image_path = self.image_path(scene_id)
-        cached = (self.cache.load_maps(scene_id, self.label_version, self.maps_key(scene_id, labels, depth_sha1))
+        cached = (self.cache.load_maps(scene_id, self.label_version,
+                                       self.maps_key(scene_id, labels, depth_sha1, calib_sha1))
                   if with_maps and self.use_cache else None)
         seg_gt = depth_image = pixels = depth = None
         if cached is not None:
@@ -358,7 +398,8 @@ class SUNRGBDReader:
         return Scene(scene_id=scene_id, image=image, points=points, calib=calib, boxes=labels.boxes,
                      labels=labels.labels, boxes_2d=labels.boxes_2d, pixels=pixels, depth=depth,
                      dropped_zero_size=labels.dropped_zero_size, skipped_names=labels.skipped_names,
-                     seg_gt=seg_gt, depth_image=depth_image, image_sha1=image_sha1)
+                     seg_gt=seg_gt, depth_image=depth_image,
+                     painter_inputs=PainterInputs(image_sha1, depth_sha1, calib_sha1))
 
 
 def project_to_image(points: np.ndarray, calib: Calibration, height: int, width: int,

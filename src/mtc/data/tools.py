@@ -189,7 +189,7 @@ class _CheckJob:
             mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
                                      scene.height, scene.width)
             if self.painter is not None:  # what a painted dataset checks: a good scene has its map
-                self.painter.read_map(scene_id, (scene.height, scene.width), scene.image_sha1)
+                self.painter.read_map(scene_id, (scene.height, scene.width), scene.painter_inputs)
         except DataError as error:
             return SceneReport(scene_id, error=error)
         labelled = mask != SEG_IGNORE

@@ -49,12 +49,11 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 from ..data import batch as keys
-from ..data.cache import bytes_sha1
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
-from ..data.sunrgbd import SPLITS, scene_file_name
+from ..data.sunrgbd import SPLITS, PainterInputs, scene_file_name
 from .evaluate import move_batch
 
 PAINTER_STAGE = "painter"
@@ -109,10 +108,10 @@ class PaintReport:
 
 # -- loading: unaugmented samples, grouped by padded size ---------------------------------------------
 class _NativeSizeSamples(Dataset):
-    """``(sample, native (H, W), image SHA-1)`` of the chosen scenes of a dataset: the sample may be
-    resized (``eval_short_side``) and the map must go back to the native size and record its image,
-    which only the dataset's :class:`~mtc.data.dataset.PreparedSample` knows without reading the
-    image again."""
+    """``(sample, native (H, W), PainterInputs)`` of the chosen scenes of a dataset: the sample may be
+    resized (``eval_short_side``) and the map must go back to the native size and record its files,
+    which only the dataset's :class:`~mtc.data.dataset.PreparedSample` knows without reading them
+    again."""
 
     def __init__(self, dataset, indices: Sequence[int]):
         self.dataset = dataset
@@ -121,13 +120,13 @@ class _NativeSizeSamples(Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, position: int) -> tuple[dict, tuple[int, int], str]:
+    def __getitem__(self, position: int) -> tuple[dict, tuple[int, int], PainterInputs]:
         prepared = self.dataset.prepare(self.indices[position])
-        return prepared.sample, tuple(int(v) for v in prepared.resize.source_hw), prepared.scene.image_sha1
+        return prepared.sample, tuple(int(v) for v in prepared.resize.source_hw), prepared.scene.painter_inputs
 
 
 class _PaddedSizeGroups:
-    """DataLoader ``collate_fn``: a list of ``(batch, native sizes, image SHA-1s)``, one per distinct
+    """DataLoader ``collate_fn``: a list of ``(batch, native sizes, PainterInputs)``, one per distinct
     padded image size among the samples (first-appearance order), each collated by the datamodule's
     collator so every scene gets exactly the padding it would get alone (see the module docstring)."""
 
@@ -135,15 +134,15 @@ class _PaddedSizeGroups:
         self.collate = collate
         self.pad_multiple = int(getattr(collate, "pad_multiple", 1))
 
-    def __call__(self, items: Sequence[tuple[dict, tuple[int, int], str]]
-                 ) -> list[tuple[dict, list[tuple[int, int]], list[str]]]:
-        groups: dict[tuple[int, int], list[tuple[dict, tuple[int, int], str]]] = {}
+    def __call__(self, items: Sequence[tuple[dict, tuple[int, int], PainterInputs]]
+                 ) -> list[tuple[dict, list[tuple[int, int]], list[PainterInputs]]]:
+        groups: dict[tuple[int, int], list[tuple[dict, tuple[int, int], PainterInputs]]] = {}
         for item in items:
             height, width = item[0][SAMPLE_IMAGE_RGB].shape[:2]
             size = (padded_size(height, self.pad_multiple), padded_size(width, self.pad_multiple))
             groups.setdefault(size, []).append(item)
         return [(self.collate([sample for sample, _, _ in group]), [hw for _, hw, _ in group],
-                 [sha1 for _, _, sha1 in group]) for group in groups.values()]
+                 [inputs for _, _, inputs in group]) for group in groups.values()]
 
 
 def evaluation_dataset(datamodule, split: str):
@@ -245,15 +244,15 @@ class GroundTruthPainter(torch.nn.Module):
 
 # -- painting -----------------------------------------------------------------------------------------
 def _already_painted(writer: PainterCacheWriter, dataset, scene_id: str) -> bool:
-    """The cache holds the scene's map, of the scene's image as it is now (the image is read only
+    """The cache holds the scene's map, of the scene's files as they are now (they are read only
     where a map exists: a fresh painting reads none twice)."""
     if not writer.path(scene_id).is_file():
         return False
     try:
-        image_sha1 = bytes_sha1(dataset.reader.image_path(scene_id).read_bytes())
-    except OSError:
+        inputs = dataset.reader.painter_inputs(scene_id)
+    except (DataError, OSError):
         return False  # unreadable: the painting itself names the file
-    return writer.holds(scene_id, image_sha1)
+    return writer.holds(scene_id, inputs)
 
 
 def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device: torch.device, head: str | None,
@@ -272,14 +271,14 @@ def _paint_split(stage, dataset, writer: PainterCacheWriter, datamodule, device:
                             num_workers=workers, collate_fn=_PaddedSizeGroups(datamodule.collate),
                             pin_memory=device.type == "cuda")
         for groups in loader:
-            for batch, native_sizes, image_sha1s in groups:
+            for batch, native_sizes, painter_inputs in groups:
                 batch = move_batch(batch, device)
                 probs = stage.probabilities({**batch, **stage(batch)}, head)
                 _check_probabilities(probs, batch, writer.meta["num_channels"])
                 image_sizes = batch[keys.IMAGE_SIZE].tolist()
                 for i, scene_id in enumerate(batch[keys.SCENE_ID]):
                     writer.write(scene_id, _scene_probabilities(probs[i], image_sizes[i], native_sizes[i]),
-                                 image_sha1s[i])
+                                 painter_inputs[i])
                     done.add(scene_id)
                     report.written += 1
                 if task is not None:
