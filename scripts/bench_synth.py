@@ -89,7 +89,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for compress in (False, True):
             out = Path(folder) / f"synth_{int(compress)}"
-            seconds = best_seconds(lambda: generate_dataset(out, n, 0, seed=0, height=height, width=width,
+            seconds = best_seconds(lambda: generate_dataset(out, n - 1, 1, seed=0, height=height, width=width,
                                                             compress=compress, overwrite=True), args.repeat)
             megabytes = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 2**20
             label = "compressed" if compress else "uncompressed"

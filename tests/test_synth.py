@@ -372,7 +372,8 @@ def test_dataset_reads_back_through_the_project_reader(dataset):
     reader = SUNRGBDReader(out, use_cache=False)
     distractors = 0
     for i in range(1, 7):
-        scene = generate_scene(scene_rng(5, i), H, W)
+        # Scenes 1-4 are the training split, 5-6 the validation split's first and second.
+        scene = generate_scene(scene_rng(5, i) if i <= 4 else scene_rng(5, i - 4, "val"), H, W)
         read = reader.read_scene(i)
         np.testing.assert_array_equal(read.image, scene.image)
         np.testing.assert_array_equal(read.points, scene.points)
@@ -428,20 +429,20 @@ def test_interrupted_run_leaves_nothing_and_existing_data_is_protected(tmp_path,
     failing.calls = 0
     monkeypatch.setattr(writer_module, "generate_scene", failing)
     with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, 4, 0, seed=0, height=H, width=W)
+        generate_dataset(out, 3, 1, seed=0, height=H, width=W)
     assert list(tmp_path.iterdir()) == []
 
     monkeypatch.setattr(writer_module, "generate_scene", real)
     out.mkdir()
     (out / "keep.txt").write_text("old")
     with pytest.raises(FileExistsError, match="overwrite"):
-        generate_dataset(out, 1, 0, seed=0, height=H, width=W)
+        generate_dataset(out, 1, 1, seed=0, height=H, width=W)
     assert (out / "keep.txt").read_text() == "old"
 
     failing.calls = 0
     monkeypatch.setattr(writer_module, "generate_scene", failing)
     with pytest.raises(KeyboardInterrupt):
-        generate_dataset(out, 4, 0, seed=0, height=H, width=W, overwrite=True)
+        generate_dataset(out, 3, 1, seed=0, height=H, width=W, overwrite=True)
     assert (out / "keep.txt").read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["data"]
 
     monkeypatch.setattr(writer_module, "generate_scene", real)
@@ -451,13 +452,28 @@ def test_interrupted_run_leaves_nothing_and_existing_data_is_protected(tmp_path,
 
     empty = tmp_path / "empty"
     empty.mkdir()
-    generate_dataset(empty, 1, 0, seed=0, height=H, width=W)
+    generate_dataset(empty, 1, 1, seed=0, height=H, width=W)
     assert (empty / "label" / "000001.txt").is_file()
+
+
+def test_the_validation_split_does_not_depend_on_the_training_splits_size(dataset, tmp_path):
+    """Validation scenes come from their own stream: growing the training split keeps them (a
+    learning-curve sweep compares like with like), and no dataset of the same seed trains on them."""
+    out, _ = dataset
+    larger = tmp_path / "larger"
+    generate_dataset(larger, 7, 1, seed=5, height=H, width=W)
+    assert (larger / "image" / "000008.jpg").read_bytes() == (out / "image" / "000005.jpg").read_bytes()
+    assert (larger / "depth" / "000008.mat").read_bytes() == (out / "depth" / "000005.mat").read_bytes()
+    training = {(larger / "image" / f"{i:06d}.jpg").read_bytes() for i in range(1, 8)}
+    assert not training & {(out / "image" / f"{i:06d}.jpg").read_bytes() for i in (5, 6)}
+    with pytest.raises(ValueError, match="split must be one of"):
+        scene_rng(5, 1, "test")
 
 
 @pytest.mark.parametrize("kwargs, field", [
     ({"num_train": -1}, "num_train"), ({"num_val": 1.5}, "num_val"), ({"seed": -2}, "seed"),
-    ({"num_workers": 0}, "num_workers"), ({"height": 8}, "height"), ({"num_train": 0, "num_val": 0}, "at least 1"),
+    ({"num_workers": 0}, "num_workers"), ({"height": 8}, "height"), ({"num_train": 0}, "num_train must be an integer >= 1"),
+    ({"num_val": 0}, "num_val must be an integer >= 1"),
 ])
 def test_generate_dataset_rejects_bad_arguments(tmp_path, kwargs, field):
     arguments = {"num_train": 1, "num_val": 1, "seed": 0, "height": H, "width": W} | kwargs
@@ -560,7 +576,7 @@ def test_generate_dataset_refuses_a_file_as_output(tmp_path):
     target = tmp_path / "file"
     target.write_text("x")
     with pytest.raises(FileExistsError, match="not a folder"):
-        generate_dataset(target, 1, 0, seed=0, height=H, width=W, overwrite=True)
+        generate_dataset(target, 1, 1, seed=0, height=H, width=W, overwrite=True)
 
 
 def test_rays_parallel_to_room_faces_hit_the_room():
@@ -575,3 +591,16 @@ def test_rays_parallel_to_room_faces_hit_the_room():
         scene = generate_scene(scene_rng(0, 220), 240, 320)
     assert np.isfinite(scene.points).all()
     assert np.isfinite(scene.depth).all() and (scene.depth >= 0).all()
+
+
+@pytest.mark.parametrize("synthesize, message", [
+    ({"val": 0}, r"data\.synthesize\.val must be a whole number of scenes >= 1, got 0"),
+    ({"train": 2.5}, r"data\.synthesize\.train must be a whole number"),
+    ({"scenes": 10}, r"data\.synthesize has unknown keys \['scenes'\]"),
+])
+def test_the_synthetic_datamodule_names_a_bad_synthesize_key(tmp_path, synthesize, message):
+    from mtc.data.synthetic_datamodule import SyntheticDataModule
+
+    with pytest.raises(ValueError, match=message):
+        SyntheticDataModule(tmp_path / "data", synthesize=synthesize)
+    assert not (tmp_path / "data").exists()

@@ -31,6 +31,10 @@ class SyntheticDataModule(SUNRGBDDataModule):
         if unknown:
             raise ValueError(f"data.synthesize has unknown keys {sorted(unknown)} "
                              f"(known: {sorted(SYNTHESIS_DEFAULTS)})")
+        for split in ("train", "val"):  # the writer would say num_train / num_val, not the key to change
+            count = settings.get(split, SYNTHESIS_DEFAULTS[split])
+            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+                raise ValueError(f"data.synthesize.{split} must be a whole number of scenes >= 1, got {count!r}")
         self.synthesize = settings
 
     def dataset_exists(self) -> bool:

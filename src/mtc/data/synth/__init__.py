@@ -29,8 +29,9 @@ builder and placement prior and differ only in appearance (table: wood; desk: la
 legs; dresser: painted; night stand: dark wood), so geometry alone cannot tell them apart and
 the image measurably helps -- as the MTC-RCNN paper finds on real data.
 
-Deterministic: scene ``i`` of seed ``s`` comes from ``SeedSequence(s, spawn_key=(i,))`` and its
-files are byte-identical whatever ``num_workers`` is.
+Deterministic: training scene ``i`` of seed ``s`` comes from ``SeedSequence(s, spawn_key=(i,))``,
+validation scene ``j`` from a stream of its own (``scene.SPLIT_STREAMS``), and the files are
+byte-identical whatever ``num_workers`` is.
 """
 
 from .objects import DISTRACTOR_NAMES, SHAPE_TWINS

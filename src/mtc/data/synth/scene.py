@@ -65,10 +65,19 @@ class SynthScene:
     layout: Layout
 
 
-def scene_rng(seed: int, index: int) -> np.random.Generator:
-    """The generator of scene ``index`` of dataset ``seed``: independent of every other scene, so
-    a dataset is the same whatever order or process makes its scenes."""
-    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(index,)))
+# Validation scenes draw from their own stream: a dataset's validation scenes are then the same
+# whatever its training split's size (a learning-curve sweep compares like with like), and never any
+# dataset's training scene of the same seed. A two-word key cannot equal a training scene's one word.
+SPLIT_STREAMS = {"train": (), "val": (int.from_bytes(b"val", "big"),)}
+
+
+def scene_rng(seed: int, index: int, split: str = "train") -> np.random.Generator:
+    """The generator of scene ``index`` (counted from 1 within ``split``) of dataset ``seed``:
+    independent of every other scene, so a dataset is the same whatever order or process makes
+    its scenes."""
+    if split not in SPLIT_STREAMS:
+        raise ValueError(f"split must be one of {sorted(SPLIT_STREAMS)}, got {split!r}")
+    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(*SPLIT_STREAMS[split], index)))
 
 
 def _as_rng(rng_or_seed) -> np.random.Generator:

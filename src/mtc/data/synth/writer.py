@@ -42,8 +42,9 @@ from .scene import SynthObject, SynthScene, _check_size, generate_scene, scene_r
 
 SUBDIRS = ("image", "depth", "calib", "label", "label_v1")
 META_FILE = "synth_meta.json"
-# 2: labelled boxes carry LABEL_SLACK (scene.py). 1: everything before (no "version" in the meta file).
-GENERATOR_VERSION = 2
+# 3: validation scenes from their own stream (scene.SPLIT_STREAMS); 2: labelled boxes carry
+# LABEL_SLACK (scene.py); 1: everything before (no "version" in the meta file).
+GENERATOR_VERSION = 3
 # savemat stamps the creation time into the MAT header; a fixed text keeps files byte-identical
 # for a given seed. The header's description field is 116 bytes of text (MAT-file v5 format).
 _MAT_DESCRIPTION = b"MATLAB 5.0 MAT-file, written by mtc.data.synth"
@@ -86,9 +87,9 @@ def _scene_stats(scene: SynthScene) -> dict:
     return {"points": len(scene.points), "names": [obj.classname for obj in scene.objects]}
 
 
-def _make_and_write(job: tuple[str, int, int, int, int, bool]) -> dict:
-    root, seed, scene_id, height, width, compress = job
-    scene = generate_scene(scene_rng(seed, scene_id), height, width)
+def _make_and_write(job: tuple[str, int, str, int, int, int, int, bool]) -> dict:
+    root, seed, split, index, scene_id, height, width, compress = job
+    scene = generate_scene(scene_rng(seed, index, split), height, width)
     write_scene(Path(root), scene_id, scene, compress)
     return _scene_stats(scene)
 
@@ -153,16 +154,16 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
                      compress: bool = False) -> dict:
     """Write ``num_train + num_val`` synthetic scenes to ``out_dir`` in the ``sunrgbd_trainval`` layout.
 
-    Scene ids are 1..num_train (train) then num_train+1..num_train+num_val (val); scene ``i`` is
-    ``generate_scene(scene_rng(seed, i))``, so the files depend on (seed, id, size) only, not on
-    ``num_workers``. ``compress`` zlib-compresses the depth files (MATLAB -v7 style: about half
+    Scene ids are 1..num_train (train) then num_train+1..num_train+num_val (val). Training scene
+    ``i`` is ``generate_scene(scene_rng(seed, i))`` and validation scene ``num_train + j`` is
+    ``generate_scene(scene_rng(seed, j, "val"))``, so the validation split does not depend on
+    ``num_train``, and no file depends on ``num_workers``. ``compress`` zlib-compresses the depth files (MATLAB -v7 style: about half
     the size, slower to write). Refuses a non-empty existing ``out_dir`` unless ``overwrite``.
     Also writes ``synth_meta.json`` (the parameters and object counts). Returns a summary dict.
     """
-    num_train = _check_count("num_train", num_train, 0)
-    num_val = _check_count("num_val", num_val, 0)
-    if num_train + num_val == 0:
-        raise ValueError("num_train + num_val must be at least 1")
+    # An empty split file is refused by the reader, and training validates on the val split.
+    num_train = _check_count("num_train", num_train, 1)
+    num_val = _check_count("num_val", num_val, 1)
     seed = _check_count("seed", seed, 0)
     num_workers = _check_count("num_workers", num_workers, 1)
     _check_size(height, width)
@@ -182,7 +183,9 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
         for sub in SUBDIRS:
             (temporary / sub).mkdir()
         ids = list(range(1, num_train + num_val + 1))
-        jobs = [(str(temporary), seed, i, height, width, compress) for i in ids]
+        streams = [("train", i) for i in range(1, num_train + 1)] + [("val", j) for j in range(1, num_val + 1)]
+        jobs = [(str(temporary), seed, split, index, scene_id, height, width, compress)
+                for (split, index), scene_id in zip(streams, ids)]
         if num_workers == 1:
             stats = [_make_and_write(job) for job in jobs]
         else:
