@@ -566,6 +566,9 @@ def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):
     assert "num_train 1 (asked: 2)" in capsys.readouterr().err
     assert main(["synth", str(out), "--train", "1", "--val", "1", "--reuse", "--overwrite", *size]) == 2
     assert "exclude each other" in capsys.readouterr().err
+    assert main(["synth", str(tmp_path / "other"), "--train", "2", "--val", "0", *size]) == 2
+    assert "mtc-data synth: error: --val must be at least 1 (scenes in the split), got 0" in capsys.readouterr().err
+    assert not (tmp_path / "other").exists()
     # An OSError (here: a file where a parent folder should be) is one line, not a traceback.
     (tmp_path / "afile").write_text("x")
     assert main(["synth", str(tmp_path / "afile" / "data"), "--train", "1", "--val", "1", *size]) == 2
@@ -580,8 +583,9 @@ def test_generate_dataset_refuses_a_file_as_output(tmp_path):
 
 
 def test_rays_parallel_to_room_faces_hit_the_room():
-    """Scene 220 of seed 0 has pixel rays with an exactly zero direction component; they used to get
-    depth -inf from the parallel faces (inf * 0 = NaN downstream)."""
+    """scene_rng(0, 220) (scene 220 of generator version 2's seed 0) has pixel rays with an exactly
+    zero direction component; they used to get depth -inf from the parallel faces (inf * 0 = NaN
+    downstream)."""
     import warnings
 
     from mtc.data.synth import generate_scene, scene_rng

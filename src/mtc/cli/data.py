@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.reuse and args.overwrite:
                 raise ValueError("--reuse and --overwrite exclude each other")
+            for option, count in (("--train", args.train), ("--val", args.val)):
+                if count < 1:  # the writer's words would be its argument's, num_train / num_val
+                    raise ValueError(f"{option} must be at least 1 (scenes in the split), got {count}")
             if args.reuse:
                 outcome = ensure_dataset(args.out, args.train, args.val, args.seed, height=args.height,
                                          width=args.width, num_workers=args.workers)
