@@ -146,6 +146,12 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert ("cannot build its model with these settings: proposer: nms_mode must be 'axis_aligned' or 'rotated', "
             "got 'bev'") in error
     assert "Traceback" not in error
+    for unused, reason in (("trainer.devices=4", "evaluates in one process on eval.device"),
+                           ("+trainer.strategy=ddp", "without a Lightning Trainer"), ("seed=3", "eval.seeds"),
+                           ("recipe.optimizer.lr=0.1", "trains nothing"), ("~logger", "nothing to a logger")):
+        assert main([checkpoint, unused]) == 2  # the table would be the one-process table, taken for another
+        assert f"mtc-eval: error: {unused}: mtc-eval " in (error := capsys.readouterr().err), unused
+        assert reason in error and "so this changes nothing" in error
     assert main([checkpoint, "refiner.fusion_test=dl3"]) == 2  # cascade 3d: no Refiner, the table would not move
     assert ("mtc-eval: error: refiner.fusion_test=dl3: cascade 3d has no such stage (its stages: proposer), "
             "so this changes nothing" in capsys.readouterr().err)

@@ -29,6 +29,10 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
                                validation split (figures/operating_points.json). Default: the run's
                                (null unless its configuration says)
 
+An override of a setting mtc-eval does not use (``trainer.*``, ``callbacks``, ``logger``, ``hydra``,
+``recipe``, ``painter_run``, ``seed``) is refused: it would change nothing. mtc-eval evaluates in one
+process on ``eval.device``.
+
 The seeds, counts, threshold and flags are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`: ``null``, ``[0,1]``, ``true``) and refused with the same words; the split,
 the device and the folder are taken as written.
@@ -46,6 +50,17 @@ from .values import check_flag, parse_value
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
 VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
+# Settings of a run that mtc-eval has no use for, and why: an override of one would change nothing
+# while the user took the table for its measure (trainer.devices=4 evaluated in one process).
+UNUSED_SETTINGS = {
+    "trainer": "evaluates in one process on eval.device, without a Lightning Trainer",
+    "callbacks": "runs no Lightning Trainer",
+    "logger": "writes its report to eval.output_dir and sends nothing to a logger",
+    "hydra": "is not a Hydra application",
+    "recipe": "trains nothing",
+    "painter_run": "trains nothing",
+    "seed": "trains nothing (the evaluation's point-sampling seeds are eval.seeds)",
+}
 
 
 def unwritable_folder_problem(folder: Path) -> str | None:
@@ -82,6 +97,9 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
                 raise SystemExit(f"mtc-eval: error: unknown key {key!r}: the viz keys are "
                                  f"{', '.join('viz.' + k for k in sorted(VIZ_KEYS))}")
             settings[key] = argument.split("=", 1)[1]
+        elif key.lstrip("+~").split(".")[0] in UNUSED_SETTINGS:
+            reason = UNUSED_SETTINGS[key.lstrip("+~").split(".")[0]]
+            raise SystemExit(f"mtc-eval: error: {argument}: mtc-eval {reason}, so this changes nothing")
         else:
             overrides.append(argument)
     if checkpoint is None:
