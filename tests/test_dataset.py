@@ -477,3 +477,11 @@ def test_a_data_error_keeps_its_scene_and_file_across_processes():
     error = pickle.loads(pickle.dumps(DataError("image file is missing", scene_id="000099", path="a/b.jpg")))
     assert (error.scene_id, error.path, error.reason) == ("000099", Path("a/b.jpg"), "image file is missing")
     assert str(error) == "scene 000099: a/b.jpg: image file is missing"
+
+
+def test_a_message_names_the_first_five_of_many():
+    from mtc.data.errors import first_few
+
+    assert first_few(range(3)) == "0, 1, 2" and first_few(range(5)) == "0, 1, 2, 3, 4"
+    assert first_few(range(7)) == "0, 1, 2, 3, 4 and 2 more"
+    assert first_few(["a: x", "b: y"] * 4, separator="; ", noun="scenes") == "a: x; b: y; a: x; b: y; a: x and 3 more scenes"

@@ -37,6 +37,11 @@ EVALUATION_SPLITS = ("val", "test", "train")
 _TRAIN_EVALUATION = "train_evaluation"   # the datasets key of the unaugmented train split
 
 
+def evaluation_batch_size(batch_size: int, eval_batch_size: int | None) -> int:
+    """The validation and test batches' size: ``eval_batch_size``, the training's where it is unset."""
+    return int(eval_batch_size or batch_size)
+
+
 def drops_a_single_scene(num_samples: int, batch_size: int) -> bool:
     """Whether an epoch of ``num_samples`` (this rank's) in batches of ``batch_size`` would end with a
     batch of one scene, which the training loader drops (``drop_last`` of :class:`SUNRGBDDataModule`)."""
@@ -93,7 +98,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         self.label_version = check_label_version(label_version)  # the same: the reader is made in setup
         self.num_points = num_points
         self.batch_size = batch_size
-        self.eval_batch_size = eval_batch_size or batch_size
+        self.eval_batch_size = evaluation_batch_size(batch_size, eval_batch_size)
         self.num_workers = num_workers
         self.augmentation = AugmentationConfig.from_value(augmentation)
         self.eval_short_side = eval_short_side

@@ -55,7 +55,7 @@ from torch.utils.data import Dataset, DistributedSampler
 from ..geometry import depth_to_pixel
 from . import batch as keys
 from .collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB
-from .errors import DataError
+from .errors import DataError, first_few
 from .painter_cache import PainterCache
 from .sunrgbd import Scene, SUNRGBDReader, scene_file_name
 from .transforms import (
@@ -286,20 +286,18 @@ class SUNRGBDDataset(Dataset):
         maybe hours into training."""
         missing = {scene_id: paths for scene_id in self.scene_ids if (paths := self.reader.missing_files(scene_id))}
         if missing:
-            shown = "; ".join(f"{scene_id}: {', '.join(str(path.relative_to(self.reader.root)) for path in paths)}"
-                              for scene_id, paths in list(missing.items())[:5])
-            more = f"; and {len(missing) - 5} more scenes" if len(missing) > 5 else ""
+            shown = first_few((f"{scene_id}: {', '.join(str(path.relative_to(self.reader.root)) for path in paths)}"
+                               for scene_id, paths in missing.items()), separator="; ", noun="scenes")
             raise DataError(f"{len(missing)} of the {len(self.scene_ids)} {self.split} scenes have missing files "
-                            f"({shown}{more}); `mtc-data check` lists every bad file", path=self.reader.root)
+                            f"({shown}); `mtc-data check` lists every bad file", path=self.reader.root)
 
     def _check_painted(self) -> None:
         """Every scene has its map, checked here (a stat each) rather than when a loader worker first
         meets the gap, maybe hours into training."""
         unpainted = [scene_id for scene_id in self.scene_ids if not self.painter.path(scene_id).is_file()]
         if unpainted:
-            shown = ", ".join(unpainted[:5]) + (f" and {len(unpainted) - 5} more" if len(unpainted) > 5 else "")
             raise DataError(f"the painter cache has no map for {len(unpainted)} of the {len(self.scene_ids)} "
-                            f"{self.split} scenes ({shown}): paint them "
+                            f"{self.split} scenes ({first_few(unpainted)}): paint them "
                             "(`mtc-paint <Painter checkpoint> paint.out=<this cache>`) or name the cache painted "
                             "for this dataset", path=self.painter.root)
 

@@ -32,6 +32,14 @@ class DataError(ValueError):
         return (type(self), (self.reason, self.scene_id, self.path, self.kind))
 
 
+def first_few(items, limit: int = 5, separator: str = ", ", noun: str = "") -> str:
+    """``a, b, c, d, e and 7 more`` (``noun``: ``and 7 more scenes``): a message names a few of many."""
+    items = [str(item) for item in items]
+    shown = separator.join(items[:limit])
+    more = f" and {len(items) - limit} more{f' {noun}' if noun else ''}" if len(items) > limit else ""
+    return shown + more
+
+
 def depth_file_error(error: OSError, scene_id: str, path: Path) -> DataError:
     """A depth .mat that cannot be opened or stat-ed, in the same words wherever that happens (the
     reader's read, the point cache's stat before it)."""

@@ -51,7 +51,7 @@ from torch.utils.data import DataLoader, Dataset
 from ..data import batch as keys
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
-from ..data.errors import DataError
+from ..data.errors import DataError, first_few
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, PainterInputs, scene_file_name
 from .evaluate import move_batch
@@ -178,8 +178,8 @@ def _checked_scene_ids(scene_ids: Collection[str] | None, datasets: dict) -> set
         raise ValueError(f"scene_ids: scene ids are integers (SUN RGB-D's numbering): {error}") from error
     missing = sorted(wanted.difference(*(dataset.scene_ids for dataset in datasets.values())))
     if missing:
-        shown = ", ".join(missing[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
-        raise ValueError(f"scene_ids: {len(missing)} scene(s) in none of the splits {list(datasets)}: {shown}")
+        raise ValueError(f"scene_ids: {len(missing)} scene(s) in none of the splits {list(datasets)}: "
+                         f"{first_few(missing)}")
     return wanted
 
 

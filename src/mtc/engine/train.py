@@ -243,6 +243,7 @@ def check_validation_shards(cfg: DictConfig, world_size: int) -> None:
     Lightning's message suggests cannot be passed. Said before the fit, in the config's words."""
     if world_size <= 1 or cfg.trainer.get("limit_val_batches") == 0:
         return
+    from ..data.datamodule import evaluation_batch_size
     from ..data.sunrgbd import SUNRGBDReader
 
     data = cfg.data
@@ -255,7 +256,7 @@ def check_validation_shards(cfg: DictConfig, world_size: int) -> None:
         scenes = int(data.synthesize.get("val", SYNTHESIS_DEFAULTS["val"]))
     else:
         return  # the DataModule says what is missing
-    batch_size = int(data.get("eval_batch_size") or data.batch_size)
+    batch_size = evaluation_batch_size(data.batch_size, data.get("eval_batch_size"))
     batches = -(-scenes // batch_size)
     if batches < world_size:
         largest = -(-scenes // (world_size - 1)) - 1   # the largest size that still makes world_size batches
