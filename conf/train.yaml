@@ -78,8 +78,11 @@ table:
   row: null
   base: null             # label of the base evaluation; null: the row itself
 # Every job writes <output_dir>/status.json (running / completed / failed); a multirun logs each
-# failed job and lists them in <sweep dir>/failures.json, and the other jobs still run.
+# failed job and lists them in <sweep dir>/failures.json, and the other jobs still run. A multirun
+# that the SLURM launcher cannot submit as asked (a sweep over trainer.devices) is refused first.
 hydra:
   callbacks:
     sweep_failures:
       _target_: mtc.engine.job_status.SweepFailures
+    resource_sweeps:
+      _target_: mtc.engine.sweep_checks.ResourceSweeps

@@ -402,3 +402,43 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     failures = json.loads((sweep / "failures.json").read_text())
     assert [(f["job"], f["overrides"][-1]) for f in failures] == [(1, "proposer.ckpt=missing.ckpt")]
     assert "job #1" in result.stdout + result.stderr
+
+
+def test_a_sweep_runs_through_the_submitit_launcher(tmp_path):
+    """hydra-submitit-launcher's local launcher, the SLURM one's machinery without SLURM. Its
+    ``submitit_folder`` lies under the run root, which used to resolve Hydra's runtime before Hydra
+    had set it: no submitit sweep could start."""
+    overrides = [o for o in TINY if not o.startswith(("eval.seeds", "trainer.max_epochs"))] + [
+        "hydra/launcher=submitit_local", "trainer.max_steps=1", "evaluate=false", "seed=0,1"]
+    env = dict(os.environ, HYDRA_FULL_ERROR="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", MTC_ROOT=str(tmp_path))
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", *overrides], cwd=tmp_path, env=env,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    [sweep] = (tmp_path / "outputs" / "train" / "multiruns").iterdir()
+    assert [read_status(sweep / job)["status"] for job in ("0", "1")] == ["completed", "completed"]
+    assert (sweep / "0" / "checkpoints" / "last.ckpt").is_file()
+    assert any((sweep / ".submitit").rglob("*_result.pkl"))  # the jobs ran as submitit jobs
+
+
+@pytest.mark.parametrize("sweep", ["trainer.devices=1,2", "trainer.num_nodes=range(1,3)", "trainer=default,ddp"])
+def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path, sweep):
+    """Hydra resolves the launcher once, without the sweep: every job would ask SLURM for the same GPUs."""
+    env = dict(os.environ, MTC_ROOT=str(tmp_path))
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", "hydra/launcher=slurm", sweep],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr[-3000:]
+    key = sweep.split("=")[0]
+    assert f"mtc-train: error: a sweep over {key} with hydra/launcher=slurm" in result.stderr
+    assert "run one sweep per device count" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "outputs").exists()  # nothing submitted, no sweep folder
+
+
+def test_swept_keys_come_from_the_command_line_and_the_sweeper_params():
+    from mtc.engine.sweep_checks import SLURM_LAUNCHER, resource_sweep_problem, swept_keys
+
+    swept = swept_keys(["trainer.devices=4", "seed=0,1", "+trainer.num_nodes=choice(1,2)"],
+                       {"experiment": "a,b", "trainer.max_epochs": "12"})
+    assert swept == ["seed", "trainer.num_nodes", "experiment"]
+    assert "trainer.num_nodes" in resource_sweep_problem(SLURM_LAUNCHER, swept)
+    assert resource_sweep_problem("hydra._internal.core_plugins.basic_launcher.BasicLauncher", swept) is None
+    assert resource_sweep_problem(SLURM_LAUNCHER, ["seed", "experiment"]) is None
