@@ -148,7 +148,7 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "Traceback" not in error
     for unused, reason in (("trainer.devices=4", "evaluates in one process on eval.device"),
                            ("+trainer.strategy=ddp", "without a Lightning Trainer"), ("seed=3", "eval.seeds"),
-                           ("recipe.optimizer.lr=0.1", "trains nothing"), ("~logger", "nothing to a logger")):
+                           ("recipe.optimizer.lr=0.1", "trains nothing"), ("logger=wandb", "nothing to a logger")):
         assert main([checkpoint, unused]) == 2  # the table would be the one-process table, taken for another
         assert f"mtc-eval: error: {unused}: mtc-eval " in (error := capsys.readouterr().err), unused
         assert reason in error and "so this changes nothing" in error

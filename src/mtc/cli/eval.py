@@ -97,9 +97,6 @@ def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:
                 raise SystemExit(f"mtc-eval: error: unknown key {key!r}: the viz keys are "
                                  f"{', '.join('viz.' + k for k in sorted(VIZ_KEYS))}")
             settings[key] = argument.split("=", 1)[1]
-        elif key.lstrip("+~").split(".")[0] in UNUSED_SETTINGS:
-            reason = UNUSED_SETTINGS[key.lstrip("+~").split(".")[0]]
-            raise SystemExit(f"mtc-eval: error: {argument}: mtc-eval {reason}, so this changes nothing")
         else:
             overrides.append(argument)
     if checkpoint is None:
@@ -126,6 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     quiet_library_notices()
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
+    for override in overrides:
+        section = override.split("=", 1)[0].lstrip("+~").split(".")[0]
+        if section in UNUSED_SETTINGS:
+            print(f"mtc-eval: error: {override}: mtc-eval {UNUSED_SETTINGS[section]}, so this changes nothing",
+                  file=sys.stderr)
+            return 2
     try:
         num_pictures = _setting(settings, "eval.pictures", check_count, 4)
         keep_detections = _setting(settings, "eval.detections", check_flag, True)
