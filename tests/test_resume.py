@@ -3,6 +3,7 @@ run; the same seed gives the same metrics (and another seed other ones) on CPU."
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -121,13 +122,18 @@ def test_the_kill_left_a_mid_epoch_checkpoint_with_rng_and_data_position(uninter
     assert not any(p.name.endswith(".tmp") for p in (uninterrupted[0] / "mid_epoch" / "checkpoints").iterdir())
 
 
+def same_figures(first: dict, second: dict) -> bool:
+    """Equal to the last digit, NaN (the AP of a class the validation scenes lack) equal to NaN."""
+    return json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+
+
 def assert_same_run(first, second) -> None:
     (model_a, figures_a), (model_b, figures_b) = first, second
     weights_a, weights_b = model_a.state_dict(), model_b.state_dict()
     assert weights_a.keys() == weights_b.keys()
     for key in weights_a:
         assert torch.equal(weights_a[key], weights_b[key]), key
-    assert figures_a == figures_b
+    assert same_figures(figures_a, figures_b)
 
 
 def test_resumed_run_ends_with_the_weights_and_metrics_of_the_uninterrupted_one(uninterrupted, mid_epoch):
@@ -176,15 +182,15 @@ def test_without_the_rng_state_or_the_data_position_a_resume_would_differ(uninte
         assert any(not torch.equal(value, model.state_dict()[key]) for key, value in model_a.state_dict().items()), name
 
 
-def test_same_seed_same_metrics_other_seed_other_metrics(uninterrupted):
+def test_same_seed_same_metrics_other_seed_other_weights(uninterrupted):
     root, _ = uninterrupted
     model_a, figures_a = fit(root, root / "seed0_a", ["trainer.max_epochs=1"])
     model_b, figures_b = fit(root, root / "seed0_b", ["trainer.max_epochs=1"])
-    model_c, figures_c = fit(root, root / "seed1", ["trainer.max_epochs=1", "seed=1"])
-    assert figures_a == figures_b
+    model_c, _ = fit(root, root / "seed1", ["trainer.max_epochs=1", "seed=1"])
+    assert same_figures(figures_a, figures_b)
     for key, value in model_a.state_dict().items():
         assert torch.equal(value, model_b.state_dict()[key]), key
-    assert figures_c != figures_a
+    # Not the figures: after one epoch of this size both seeds may find nothing (every AP and AR 0).
     assert any(not torch.equal(value, model_c.state_dict()[key]) for key, value in model_a.state_dict().items())
 
 
