@@ -46,14 +46,19 @@ TINY_DDP = [
 
 
 class RecordScenes(Callback):
-    """Writes the scenes each rank trained and validated on to ``<folder>/scenes_rank<r>.json``."""
+    """Writes the scenes each rank trained and validated on, and its training batches' total losses
+    and sizes, to ``<folder>/scenes_rank<r>.json``."""
 
     def __init__(self, folder: str):
         self.folder = Path(folder)
-        self.seen = {"train": [], "val": []}
+        self.seen = {"train": [], "val": [], "losses": []}
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
         self.seen["train"] += list(batch["scene_id"])
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        loss = outputs["loss"] if isinstance(outputs, dict) else outputs
+        self.seen["losses"].append([float(loss), len(batch["scene_id"])])
 
     def on_validation_batch_start(self, trainer, pl_module, batch, batch_idx, dataloader_idx=0):
         self.seen["val"] += list(batch["scene_id"])
@@ -115,8 +120,8 @@ def test_evaluation_sampler_shards_whole_batches_so_each_scene_keeps_its_batch_m
 
 
 # -- a 2-process run ---------------------------------------------------------------------------------
-# The evaluation figures the stages log every validation epoch (mtc.models.detector / segmenter); not
-# the losses, whose DDP value is a mean of the ranks' means.
+# The evaluation figures the stages log every validation epoch (mtc.models.detector / segmenter); the
+# training losses' gathering has a test of its own.
 METRICS = ("mAP", "AP@0.25", "AP@0.50", "AP@0.75", "mIoU", "mIoU_objects", "pixel_accuracy")
 
 
@@ -161,6 +166,19 @@ def test_ddp_ranks_train_on_disjoint_shards_and_validate_every_scene_once(ddp_ru
     validated = Counter(scene for rank in ranks for scene in rank["val"])
     assert len(validated) == 3 and set(validated.values()) == {1}
     assert sorted(len(rank["val"]) for rank in ranks) == [1, 2]
+
+
+def test_ddp_epoch_training_losses_are_the_mean_over_every_ranks_batches(ddp_run):
+    """They were rank 0's shard's alone; a step's value stays the rank's own (no collective per step)."""
+    ranks = [json.loads((ddp_run / "scenes" / f"scenes_rank{r}.json").read_text()) for r in (0, 1)]
+    losses = [(loss, size) for rank in ranks for loss, size in rank["losses"]]
+    everyone = sum(loss * size for loss, size in losses) / sum(size for _, size in losses)
+    rank0 = sum(loss * size for loss, size in ranks[0]["losses"]) / sum(size for _, size in ranks[0]["losses"])
+    assert abs(everyone - rank0) > 1e-4  # the shards' losses differ, so the test tells the two apart
+    rows = list(csv.DictReader(next((ddp_run / "csv").rglob("metrics.csv")).open()))
+    [logged] = [float(row["train/loss_epoch"]) for row in rows if row.get("train/loss_epoch")]
+    assert logged == pytest.approx(everyone, rel=1e-5)
+    assert any(row.get("train/seg3dto2d/loss_epoch") for row in rows)  # every stage's too, under its name
 
 
 def test_ddp_validation_equals_a_single_process_validation_of_the_same_weights(ddp_run, single_torch_thread):

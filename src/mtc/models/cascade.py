@@ -11,7 +11,8 @@ the config group of the same name). Every step:
    fusion map's class distributions and boxes).
 
 Logged per stage under its cascade name: ``<split>/<name>/<loss>`` every step (``train/loss`` is
-the total), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of the
+the total; in training as ``..._step``, the rank's own, and ``..._epoch``, the mean over every
+rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of the
 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
 
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
@@ -141,8 +142,18 @@ class CascadeModule(pl.LightningModule):
         flat = {f"{split}/{name}/{key}": value.detach() for name, stage_losses in losses.items()
                 for key, value in stage_losses.items()}
         flat[f"{split}/loss"] = total.detach()
-        self.log_dict(flat, batch_size=batch_size(batch), on_step=split == "train", on_epoch=True,
-                      sync_dist=split != "train")
+        size = batch_size(batch)
+        if split == "train":
+            # Each step's value as this rank has it (a collective every step would cost more than the
+            # figure is worth), and the epoch's mean over every rank's batches, gathered once an epoch
+            # (Lightning syncs an epoch-only value when it computes it). The names are those Lightning
+            # gives a value logged on both (<key>_step, <key>_epoch), which the curves read.
+            self.log_dict({f"{key}_step": value for key, value in flat.items()}, batch_size=size,
+                          on_step=True, on_epoch=False)
+            self.log_dict({f"{key}_epoch": value for key, value in flat.items()}, batch_size=size,
+                          on_step=False, on_epoch=True, sync_dist=True)
+        else:
+            self.log_dict(flat, batch_size=size, on_step=False, on_epoch=True, sync_dist=True)
         for stage in self.stages.values():
             stage.update_metrics(outputs, split)
         return outputs, total
