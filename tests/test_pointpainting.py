@@ -4,9 +4,10 @@ cross-fitted painting (painter.cross_fit_folds), on the real configs with tiny t
 from __future__ import annotations
 
 import hashlib
-import shutil
 import json
 import os
+import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -212,6 +213,60 @@ def test_under_ddp_only_rank_zero_paints_and_the_others_wait_for_its_marker(tmp_
     with pytest.raises(OSError):
         paint_on_rank_zero(cache, ["newer"], failing)
     assert json.loads((cache / PAINTED_MARKER).read_text())["failed"] == "OSError: disk full"
+
+
+def test_a_waiting_rank_gives_up_when_rank_zeros_heartbeat_stops(tmp_path, monkeypatch):
+    """Under srun the ranks are siblings: a SIGKILLed rank 0 left the others polling for its marker
+    until the job's time limit."""
+    import threading
+
+    from mtc.engine import pointpainting
+    from mtc.engine.pointpainting import PAINTED_MARKER, heartbeat_path, launch_id, paint_on_rank_zero
+
+    cache = tmp_path / "painted"
+    monkeypatch.delenv("TORCHELASTIC_RUN_ID", raising=False)
+    monkeypatch.delenv("SLURM_JOB_ID", raising=False)
+    monkeypatch.setattr(pointpainting, "MARKER_POLL_SECONDS", 0.01)
+    monkeypatch.setattr(pointpainting, "HEARTBEAT_TIMEOUT_SECONDS", 0.3)
+    monkeypatch.setattr(pointpainting, "global_rank", lambda: 1)
+    ours = launch_id(1)
+    with pytest.raises(RuntimeError, match=r"rank 0 gave no sign of painting .*painted for 0 s .*stopped changing"):
+        paint_on_rank_zero(cache, ["new"], None)  # no heartbeat at all
+
+    def beating(launch: str, beats: int):
+        for count in range(beats):
+            heartbeat_path(cache).write_text(json.dumps({"launch": launch, "beat": count}))
+            time.sleep(0.05)
+
+    # An earlier launch's heartbeat is not rank 0's.
+    other = threading.Thread(target=beating, args=("pid 1", 20))
+    other.start()
+    with pytest.raises(RuntimeError, match="gave no sign"):
+        paint_on_rank_zero(cache, ["new"], None)
+    other.join()
+    # A rank 0 that keeps beating is waited for past the timeout, until its marker.
+    alive = threading.Thread(target=beating, args=(ours, 16))  # 0.8 s of beats
+    alive.start()
+    cache.mkdir()
+    threading.Timer(0.7, lambda: (cache / PAINTED_MARKER).write_text(
+        json.dumps({"painters": ["new"], "launch": ours, "channels": 11}))).start()
+    started = time.monotonic()
+    assert paint_on_rank_zero(cache, ["new"], None) == 11 and time.monotonic() - started > 0.6
+    alive.join()
+
+    # Rank 0 beats while it paints, beside the cache it removes and refills, and clears up after.
+    monkeypatch.setattr(pointpainting, "global_rank", lambda: 0)
+    seen = []
+
+    def paint_cache():
+        shutil.rmtree(cache)
+        cache.mkdir()
+        seen.append(json.loads(heartbeat_path(cache).read_text()))
+        return 11
+
+    assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11
+    assert seen[0]["launch"] == launch_id(0) and seen[0]["beat"] >= 1 and heartbeat_path(cache).parent == tmp_path
+    assert not heartbeat_path(cache).exists()
 
 
 def test_painter_ckpt_of_a_run_without_a_painter_is_a_config_error(tmp_path):

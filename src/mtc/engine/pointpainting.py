@@ -36,16 +36,19 @@ was trained on, the cache its stored configuration names (:func:`paint_of_resume
 **DDP.** Every rank trains the Painters (each fit is a DDP fit of all ranks), but only global rank 0
 removes and paints the cache; the others wait for its ``painted.json`` (the Painters' digests and the
 channels), then go on to the cascade's fit. They used to paint too, while rank 0 deleted the folder
-under them.
+under them. While it paints, rank 0 rewrites a heartbeat beside the cache, and a waiting rank that
+sees it stop for ``HEARTBEAT_TIMEOUT_SECONDS`` gives up (a rank 0 killed outright writes no marker).
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import logging
 import os
 import shutil
+import threading
 import time
 from pathlib import Path
 
@@ -63,6 +66,12 @@ FOLD_RUN_PREFIX = "fold"           # <run>/painter_folds/fold<k>/: the Painter w
 PAINTED_DIR = "painted"
 PAINTED_MARKER = "painted.json"    # in the cache: written by the painting rank once every map is there
 MARKER_POLL_SECONDS = 2.0
+# While rank 0 paints it rewrites a heartbeat beside the cache every HEARTBEAT_SECONDS; a waiting rank
+# that sees no new beat for HEARTBEAT_TIMEOUT_SECONDS (by its own clock: nodes' clocks may differ)
+# takes rank 0 for dead. Under srun the ranks are siblings, so a SIGKILLed rank 0 left them polling
+# until the job's time limit.
+HEARTBEAT_SECONDS = 30.0
+HEARTBEAT_TIMEOUT_SECONDS = 600.0
 CROSS_FIT_KEY = "cross_fit_folds"  # painter.cross_fit_folds
 
 
@@ -242,39 +251,86 @@ def launch_id(rank: int) -> str:
     return f"pid {os.getpid() if rank == 0 else os.getppid()}"
 
 
+def heartbeat_path(cache_dir: Path) -> Path:
+    """Beside the cache, not in it: the painting removes and refills the cache folder."""
+    return cache_dir.parent / f".{cache_dir.name}.painting.json"
+
+
+@contextlib.contextmanager
+def _heartbeat(cache_dir: Path, launch: str):
+    """Rewrites :func:`heartbeat_path` every ``HEARTBEAT_SECONDS`` from a thread while the body runs."""
+    from ..io import atomic_write_text
+
+    path, stop = heartbeat_path(cache_dir), threading.Event()
+
+    def beat(count: int) -> None:
+        try:
+            atomic_write_text(path, json.dumps({"launch": launch, "beat": count, "pid": os.getpid()}))
+        except OSError as error:  # the painting itself will say what is wrong with the folder
+            log.warning("cannot write the painting heartbeat %s: %s", path, error)
+
+    def keep_beating() -> None:
+        count = 1
+        while not stop.wait(HEARTBEAT_SECONDS):
+            count += 1
+            beat(count)
+
+    beat(1)  # before the painting starts, so that no waiting rank misses the first
+    thread = threading.Thread(target=keep_beating, name="painting heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        path.unlink(missing_ok=True)
+
+
 def paint_on_rank_zero(cache_dir: Path, painters: list[str], paint_cache) -> int:
     """``paint_cache()`` (returning the channel count) on global rank 0, which then writes the
     cache's marker; every other rank waits for that marker -- of these Painters and this launch --
     and returns its channel count. A failure on rank 0 is written to the marker too, so that the
-    others stop instead of waiting forever."""
+    others stop instead of waiting forever; a rank 0 killed outright is found by its heartbeat."""
     from ..io import atomic_write_text
 
     marker = cache_dir / PAINTED_MARKER
     rank = global_rank()
     key = {"painters": painters, "launch": launch_id(rank)}
     if rank == 0:
-        try:
-            channels = paint_cache()
-        except BaseException as error:
-            cache_dir.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(marker, json.dumps({**key, "failed": f"{type(error).__name__}: {error}"}))
-            raise
-        atomic_write_text(marker, json.dumps({**key, "channels": channels}))
+        with _heartbeat(cache_dir, key["launch"]):
+            try:
+                channels = paint_cache()
+            except BaseException as error:
+                cache_dir.mkdir(parents=True, exist_ok=True)
+                atomic_write_text(marker, json.dumps({**key, "failed": f"{type(error).__name__}: {error}"}))
+                raise
+            atomic_write_text(marker, json.dumps({**key, "channels": channels}))
         return channels
     parent = os.getppid()
+    heartbeat, last_beat, beat_seen_at = heartbeat_path(cache_dir), None, time.monotonic()
     log.info("rank %d: waiting for rank 0 to paint %s", rank, cache_dir)
     while True:
-        try:
-            record = json.loads(marker.read_text())
-        except (OSError, ValueError):
-            record = None
+        record = _read_json(marker)
         if isinstance(record, dict) and all(record.get(name) == value for name, value in key.items()):
             if "failed" in record:
                 raise RuntimeError(f"rank 0 failed to paint {cache_dir}: {record['failed']}")
             return int(record["channels"])
         if os.getppid() != parent:  # Lightning's launcher (rank 0's process) is gone
             raise RuntimeError(f"rank 0 exited before painting {cache_dir}")
+        beat = _read_json(heartbeat)
+        if isinstance(beat, dict) and beat.get("launch") == key["launch"] and beat.get("beat") != last_beat:
+            last_beat, beat_seen_at = beat.get("beat"), time.monotonic()
+        elif time.monotonic() - beat_seen_at > HEARTBEAT_TIMEOUT_SECONDS:
+            raise RuntimeError(f"rank 0 gave no sign of painting {cache_dir} for {HEARTBEAT_TIMEOUT_SECONDS:.0f} s "
+                               f"(its heartbeat {heartbeat} stopped changing): it was killed or hangs")
         time.sleep(MARKER_POLL_SECONDS)
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
 
 
 def _painted_config(cfg: DictConfig, cache_dir, channels: int | None, checkpoint) -> DictConfig:
