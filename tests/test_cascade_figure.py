@@ -319,3 +319,10 @@ def test_cascade_painter_loads_the_painter_of_a_painted_cascade(tiny_cascade, ca
         with caplog.at_level("WARNING"):
             assert cascade_painter({**painted, "painter": {"ckpt": str(missing)}}) is None
         assert missing.name in caplog.text
+
+
+def test_a_threshold_is_never_printed_above_itself():
+    from mtc.viz.cascade_figure import threshold_text
+
+    assert [threshold_text(t) for t in (0.5, 0.25, 0.1622755, 0.2478254, 0.996, 0.9999996, 0.0, 1.0)] == [
+        "0.5", "0.25", "0.16", "0.2478", "0.996", "0.9999996", "0", "1"]

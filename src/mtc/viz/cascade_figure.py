@@ -100,6 +100,16 @@ def confident_detections(prediction: DetectionPrediction, score_threshold: float
     return prediction.boxes[keep], prediction.labels[keep], prediction.scores[keep]
 
 
+def threshold_text(threshold: float) -> str:
+    """Two significant digits where they do not round up past the threshold (0.996 is not "1",
+    which would claim that the boxes drawn all score at least 1), else as many as it takes."""
+    for digits in range(2, 7):
+        text = f"{threshold:.{digits}g}"
+        if float(text) <= threshold:
+            return text
+    return repr(float(threshold))
+
+
 def prediction_titles(predictions: Sequence[Prediction], score_threshold: ScoreThreshold) -> list[str]:
     """The paper's panel names, counted per modality, with the stage (and head, or box count) in brackets:
     ``1st 2D pred. (painter, DL3+Aux)``, ``1st 3D pred. (proposer, 3 boxes >= 0.5)``."""
@@ -114,7 +124,7 @@ def prediction_titles(predictions: Sequence[Prediction], score_threshold: ScoreT
             counts["3D"] += 1
             threshold = threshold_of(prediction, score_threshold)
             shown = int((prediction.scores >= threshold).sum())
-            titles.append(f"{ordinal(counts['3D'])} 3D pred. ({prediction.stage}, {shown} boxes >= {threshold:.2g})")
+            titles.append(f"{ordinal(counts['3D'])} 3D pred. ({prediction.stage}, {shown} boxes >= {threshold_text(threshold)})")
         else:
             raise TypeError(f"a prediction must be a SegmentationPrediction or DetectionPrediction, got "
                             f"{type(prediction).__name__}")
