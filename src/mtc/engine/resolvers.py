@@ -25,7 +25,7 @@ def source_checkout() -> str:
 
 
 def run_root() -> str:
-    """``$MTC_ROOT``, else the folder mtc-train was started in (Hydra's ``runtime.cwd``).
+    """``$MTC_ROOT`` made absolute, else the folder mtc-train was started in (Hydra's ``runtime.cwd``).
 
     ``${oc.env:MTC_ROOT,${hydra:runtime.cwd}}`` said the same, but it resolves its default even
     where the variable is set, and Hydra's runtime is not yet set when a multirun instantiates its
@@ -34,8 +34,8 @@ def run_root() -> str:
     Hydra run -- the launcher's instantiation -- the working directory is that folder too, since
     mtc-train never changes it (``hydra.job.chdir: false``)."""
     root = os.environ.get("MTC_ROOT")
-    if root:
-        return root
+    if root:  # absolute, so that a checkpoint's stored configuration finds its data from elsewhere
+        return os.path.abspath(root)
     from hydra.core.hydra_config import HydraConfig
 
     return HydraConfig.get().runtime.cwd if HydraConfig.initialized() else os.getcwd()
