@@ -148,7 +148,9 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "Traceback" not in error
     for unused, reason in (("trainer.devices=4", "evaluates in one process on eval.device"),
                            ("+trainer.strategy=ddp", "without a Lightning Trainer"), ("seed=3", "eval.seeds"),
-                           ("recipe.optimizer.lr=0.1", "trains nothing"), ("logger=wandb", "nothing to a logger")):
+                           ("recipe.optimizer.lr=0.1", "trains nothing"), ("logger=wandb", "nothing to a logger"),
+                           ("paths.root_dir=/elsewhere", "data.root=PATH"), ("eval.train_split=true", "eval.split=train"),
+                           ("+eval.variants.x=[proposer.postprocess.nms_iou=0.3]", "evaluates one configuration")):
         assert main([checkpoint, unused]) == 2  # the table would be the one-process table, taken for another
         assert f"mtc-eval: error: {unused}: mtc-eval " in (error := capsys.readouterr().err), unused
         assert reason in error and "so this changes nothing" in error

@@ -30,8 +30,8 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
                                (null unless its configuration says)
 
 An override of a setting mtc-eval does not use (``trainer.*``, ``callbacks``, ``logger``, ``hydra``,
-``recipe``, ``painter_run``, ``seed``) is refused: it would change nothing. mtc-eval evaluates in one
-process on ``eval.device``.
+``recipe``, ``painter_run``, ``seed``, ``paths``, ``eval.variants``, ``eval.train_split``, ...) is
+refused: it would change nothing. mtc-eval evaluates in one process on ``eval.device``.
 
 The seeds, counts, threshold and flags are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`: ``null``, ``[0,1]``, ``true``) and refused with the same words; the split,
@@ -60,6 +60,13 @@ UNUSED_SETTINGS = {
     "recipe": "trains nothing",
     "painter_run": "trains nothing",
     "seed": "trains nothing (the evaluation's point-sampling seeds are eval.seeds)",
+    "evaluate": "always evaluates",
+    "fill_uninitialized_memory": "trains nothing",
+    "table": "labels no sweep table (mtc-report does)",
+    "task_name": "names no run folder (eval.output_dir is where the report goes)",
+    "paths": "reads the checkpoint's resolved paths (data.root=PATH evaluates on the data elsewhere)",
+    "eval.variants": "evaluates one configuration (a variant is its overrides: give them on the command line)",
+    "eval.train_split": "evaluates one split (eval.split=train evaluates the training scenes)",
 }
 
 
@@ -124,9 +131,11 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     for override in overrides:
-        section = override.split("=", 1)[0].lstrip("+~").split(".")[0]
-        if section in UNUSED_SETTINGS:
-            print(f"mtc-eval: error: {override}: mtc-eval {UNUSED_SETTINGS[section]}, so this changes nothing",
+        key = override.split("=", 1)[0].lstrip("+~")
+        unused = next((name for name in (key.split(".")[0], ".".join(key.split(".")[:2]))
+                       if name in UNUSED_SETTINGS), None)
+        if unused is not None:
+            print(f"mtc-eval: error: {override}: mtc-eval {UNUSED_SETTINGS[unused]}, so this changes nothing",
                   file=sys.stderr)
             return 2
     try:
