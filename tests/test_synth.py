@@ -608,3 +608,20 @@ def test_the_synthetic_datamodule_names_a_bad_synthesize_key(tmp_path, synthesiz
     with pytest.raises(ValueError, match=message):
         SyntheticDataModule(tmp_path / "data", synthesize=synthesize)
     assert not (tmp_path / "data").exists()
+
+
+def test_re_synthesising_an_older_generators_data_is_said_loudly(tmp_path, caplog):
+    """mtc-eval of a checkpoint from before re-synthesises the data in place: its table will differ."""
+    from mtc.data.synth.writer import GENERATOR_VERSION, META_FILE
+    from mtc.data.synthetic_datamodule import SyntheticDataModule
+
+    root = tmp_path / "data"
+    module = SyntheticDataModule(root, synthesize={"train": 1, "val": 1, "height": H, "width": W})
+    module.prepare_data()
+    meta = json.loads((root / META_FILE).read_text())
+    (root / META_FILE).write_text(json.dumps({**meta, "version": GENERATOR_VERSION - 1}))
+    with caplog.at_level("WARNING", logger="mtc.data.synthetic_datamodule"):
+        module.prepare_data()
+    assert f"its scenes came from an older generator (now version {GENERATOR_VERSION})" in caplog.text
+    assert "an earlier run's table is not reproduced on them" in caplog.text
+    assert json.loads((root / META_FILE).read_text())["version"] == GENERATOR_VERSION

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from pathlib import Path
 
 from .datamodule import SUNRGBDDataModule
 from .errors import DataError
+
+log = logging.getLogger(__name__)
 
 # data.synthesize's keys and the values a key left out takes (conf/data/synthetic.yaml gives them all).
 SYNTHESIS_DEFAULTS = {"train": 200, "val": 50, "seed": 0, "height": 240, "width": 320, "workers": 1}
@@ -42,7 +45,7 @@ class SyntheticDataModule(SUNRGBDDataModule):
 
     def prepare_data(self) -> None:
         if self.synthesize:
-            from .synth.writer import ensure_dataset
+            from .synth.writer import GENERATOR_VERSION, ensure_dataset
 
             s = {**SYNTHESIS_DEFAULTS, **self.synthesize}
             if not self.dataset_exists():
@@ -50,7 +53,10 @@ class SyntheticDataModule(SUNRGBDDataModule):
             outcome = ensure_dataset(self.root, s["train"], s["val"], s["seed"], height=s["height"],
                                      width=s["width"], num_workers=s["workers"])
             if outcome == "replaced":
-                print(f"re-synthesised {self.root}: its scenes came from an older generator")
+                # Loud: a checkpoint trained or evaluated on the old scenes gives other figures on these.
+                log.warning("re-synthesised %s: its scenes came from an older generator (now version %d); a "
+                            "model trained or evaluated on the old scenes scores differently on these, so an "
+                            "earlier run's table is not reproduced on them", self.root, GENERATOR_VERSION)
         if self.dataset_exists():
             from .tools import cache_dataset
 
