@@ -76,6 +76,8 @@ def main() -> None:
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--width", type=int, default=320)
     args = parser.parse_args()
+    if args.scenes < 2:  # a dataset has a training and a validation split of at least one scene each
+        parser.error(f"--scenes must be at least 2, got {args.scenes}")
     n, height, width = args.scenes, args.height, args.width
     print(f"synthetic SUN RGB-D benchmark, {height}x{width}, {n} scenes, best of {args.repeat}, 1 core "
           f"(affinity {sorted(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else '?'}, "

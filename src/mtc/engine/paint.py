@@ -26,7 +26,8 @@ mixes the scenes of a batch, so the maps match a batch-size-1 painting within fl
 
 Resuming. A scene whose map is already in the cache is skipped unless ``overwrite`` (the writer's
 atomic renames guarantee a present file is complete), so an interrupted painting resumes; a map
-predicted from another image than the scene's (its recorded SHA-1 differs) is painted again. A cache
+predicted from another image, depth or calibration file than the scene's (a recorded SHA-1 differs)
+is painted again. A cache
 written with other channels, names, dtype or downsampling is refused (DataError naming its
 meta.json); so is one written by another ``source`` (another checkpoint or head), unless
 ``overwrite`` -- a folder never silently mixes two networks' maps.
