@@ -303,10 +303,15 @@ def test_a_map_of_another_image_is_refused_and_repainted(mixed_root, tmp_path):
         dataset[1]
     assert "scene 000002" in str(info.value) and "probs/000002.npz" in str(info.value)
     assert dataset[0]["points"].shape == (500, 4 + NUM_SEG_CLASSES)  # the untouched scene still reads
+    # A dataset built now spot-checks its first and last scenes' maps: refused before any loading.
+    with pytest.raises(DataError, match="scene 000002: .*probs/000002.npz: the painter cache's map of this "
+                                        "train scene was predicted from another image: .*mtc-paint"):
+        SUNRGBDDataset(root, scene_ids=["000001", "000002"], num_points=500, painter_cache_dir=cache)
     stage = GroundTruthStage()
     report = paint(stage, datamodule(root), cache, progress=False)
     assert sorted(stage.seen) == ["000002"] and (report.written, report.skipped) == (1, 5)
     assert dataset[1]["points"].shape == (500, 4 + NUM_SEG_CLASSES)
+    SUNRGBDDataset(root, scene_ids=["000001", "000002"], num_points=500, painter_cache_dir=cache)
 
 
 @pytest.mark.parametrize("changed, subject", [("depth", "depth file"), ("calib", "calibration")])

@@ -73,6 +73,9 @@ from .transforms import (
 
 # Random streams, one generator each.
 STREAM_SAMPLING, STREAM_POINT_AUG, STREAM_IMAGE_AUG = 0, 1, 2
+# Scenes (first, last and evenly between) whose painter maps are checked against their files when a
+# painted dataset is built: a few milliseconds each.
+PAINT_SPOT_CHECKS = 4
 _MODE_TRAIN, _MODE_EVAL = 0, 1
 
 
@@ -292,14 +295,26 @@ class SUNRGBDDataset(Dataset):
                             f"({shown}); `mtc-data check` lists every bad file", path=self.reader.root)
 
     def _check_painted(self) -> None:
-        """Every scene has its map, checked here (a stat each) rather than when a loader worker first
-        meets the gap, maybe hours into training."""
+        """Every scene has its map (a stat each), and a few scenes' maps were predicted from the files
+        they have now (a hash of their image and calibration each): checked here rather than when a
+        loader worker first meets the problem, maybe an epoch into training. The few catch a cache
+        of another version of the dataset; one scene edited since is found when it is read."""
         unpainted = [scene_id for scene_id in self.scene_ids if not self.painter.path(scene_id).is_file()]
         if unpainted:
             raise DataError(f"the painter cache has no map for {len(unpainted)} of the {len(self.scene_ids)} "
                             f"{self.split} scenes ({first_few(unpainted)}): paint them "
                             "(`mtc-paint <Painter checkpoint> paint.out=<this cache>`) or name the cache painted "
                             "for this dataset", path=self.painter.root)
+        checks = min(PAINT_SPOT_CHECKS, len(self.scene_ids))
+        for scene_id in dict.fromkeys(self.scene_ids[round(i * (len(self.scene_ids) - 1) / max(checks - 1, 1))]
+                                      for i in range(checks)):
+            changed = self.painter.changed_input(scene_id, self.reader.painter_inputs(scene_id))
+            if changed is not None:
+                subject, _, _ = changed
+                raise DataError(f"the painter cache's map of this {self.split} scene was predicted from another "
+                                f"{subject}: the cache belongs to another version of the dataset; repaint it "
+                                "(`mtc-paint <Painter checkpoint> paint.out=<this cache>`) or name the cache painted "
+                                "for these files", scene_id, self.painter.path(scene_id))
 
     def __len__(self) -> int:
         return len(self.scene_ids)

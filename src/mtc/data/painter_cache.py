@@ -281,6 +281,16 @@ class PainterCache:
     def path(self, scene_id: str) -> Path:
         return self.root / MAPS_DIR / f"{scene_file_name(scene_id)}.npz"
 
+    def changed_input(self, scene_id: str, inputs: PainterInputs) -> tuple[str, str, str] | None:
+        """(the file, its digest in the map, its digest now) where the scene's map was predicted from
+        another file than ``inputs`` says; None where they agree or the map cannot tell (absent,
+        unreadable, or recording nothing): :meth:`read_map` says what is wrong with such a map."""
+        try:
+            with np.load(self.path(scene_id), allow_pickle=False) as content:  # the digests alone, not the map
+                return _changed_input(_stored_digests(content), inputs)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, AttributeError):
+            return None
+
     def read_map(self, scene_id: str, image_hw: tuple[int, int], inputs: PainterInputs | None = None) -> np.ndarray:
         """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size
         and, where both the map and the caller know them, the digests of the scene's files."""
