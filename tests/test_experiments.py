@@ -379,16 +379,18 @@ def test_a_variant_changes_what_the_refiner_sees(variant_run):
 
 
 def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
-    """Three jobs; the middle one names a missing Proposer checkpoint, which fails inside train()."""
+    """Three jobs; the middle one names a missing Proposer checkpoint, which fails inside train().
+    The sweep folder is the default one under the run root, which a multirun could not resolve
+    until 2026-12-24 (paths.root_dir needed Hydra's runtime before Hydra had set it)."""
     overrides = [o for o in TINY if not o.startswith(("eval.seeds", "trainer.max_epochs"))] + [
-        "eval.seeds=[0]", "eval.pictures=0", "trainer.max_epochs=1", "proposer.ckpt=null,missing.ckpt,null",
-        f"hydra.sweep.dir={tmp_path / 'sweep'}"]
+        "eval.seeds=[0]", "eval.pictures=0", "trainer.max_epochs=1", "proposer.ckpt=null,missing.ckpt,null"]
     env = dict(os.environ, HYDRA_FULL_ERROR="0", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    env.pop("MTC_ROOT", None)  # the root is the folder mtc-train starts in
     result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", *overrides], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode != 0
     assert "Error executing job with overrides" in result.stderr and "missing.ckpt" in result.stderr
-    sweep = tmp_path / "sweep"
+    [sweep] = (tmp_path / "outputs" / "train" / "multiruns").iterdir()
     for job in ("0", "2"):
         assert json.loads((sweep / job / "evaluation" / "metrics.json").read_text())["seeds"] == [0]
         assert read_status(sweep / job)["status"] == "completed"
