@@ -296,9 +296,10 @@ class SUNRGBDDataset(Dataset):
 
     def _check_painted(self) -> None:
         """Every scene has its map (a stat each), and a few scenes' maps were predicted from the files
-        they have now (a hash of their image and calibration each): checked here rather than when a
-        loader worker first meets the problem, maybe an epoch into training. The few catch a cache
-        of another version of the dataset; one scene edited since is found when it is read."""
+        they have now (a hash of their image and calibration each, the depth's digest from the point
+        cache where it is current): checked here rather than when a loader worker first meets the
+        problem, maybe an epoch into training. The few catch a cache of another version of the
+        dataset; one scene edited since is found when it is read."""
         unpainted = [scene_id for scene_id in self.scene_ids if not self.painter.path(scene_id).is_file()]
         if unpainted:
             raise DataError(f"the painter cache has no map for {len(unpainted)} of the {len(self.scene_ids)} "

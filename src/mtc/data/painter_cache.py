@@ -83,6 +83,16 @@ def _stored_digests(content) -> dict[str, str]:
     return {name: str(content[name]) for name in INPUT_DIGESTS if name in content.files}
 
 
+def _recorded_digests(path: Path) -> dict[str, str] | None:
+    """The input digests the map file at ``path`` records, read without its map; None where it cannot
+    be read (:meth:`PainterCache.read_map` says why)."""
+    try:
+        with np.load(path, allow_pickle=False) as content:
+            return _stored_digests(content)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, AttributeError):  # AttributeError: not an .npz
+        return None
+
+
 def _atomic_write(path: Path, write) -> None:
     with atomic_write(path, "wb") as stream:
         write(stream)
@@ -211,11 +221,8 @@ class PainterCacheWriter:
             return False
         if inputs is None:
             return True
-        try:
-            with np.load(path, allow_pickle=False) as content:
-                return _changed_input(_stored_digests(content), inputs) is None
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile):
-            return False  # unreadable: paint it again
+        recorded = _recorded_digests(path)
+        return recorded is not None and _changed_input(recorded, inputs) is None  # unreadable: paint it again
 
     def write(self, scene_id: str, probs: np.ndarray, inputs: PainterInputs | None = None) -> Path:
         """Store a (C, H, W) float probability map at native image resolution, predicted from the
@@ -285,11 +292,8 @@ class PainterCache:
         """(the file, its digest in the map, its digest now) where the scene's map was predicted from
         another file than ``inputs`` says; None where they agree or the map cannot tell (absent,
         unreadable, or recording nothing): :meth:`read_map` says what is wrong with such a map."""
-        try:
-            with np.load(self.path(scene_id), allow_pickle=False) as content:  # the digests alone, not the map
-                return _changed_input(_stored_digests(content), inputs)
-        except (ValueError, OSError, EOFError, zipfile.BadZipFile, AttributeError):
-            return None
+        recorded = _recorded_digests(self.path(scene_id))
+        return None if recorded is None else _changed_input(recorded, inputs)
 
     def read_map(self, scene_id: str, image_hw: tuple[int, int], inputs: PainterInputs | None = None) -> np.ndarray:
         """The stored (C, h, w) map of a scene (stored dtype), checked against the native image size
