@@ -472,8 +472,8 @@ def test_the_validation_split_does_not_depend_on_the_training_splits_size(datase
 
 @pytest.mark.parametrize("kwargs, field", [
     ({"num_train": -1}, "num_train"), ({"num_val": 1.5}, "num_val"), ({"seed": -2}, "seed"),
-    ({"num_workers": 0}, "num_workers"), ({"height": 8}, "height"), ({"num_train": 0}, "num_train must be an integer >= 1"),
-    ({"num_val": 0}, "num_val must be an integer >= 1"),
+    ({"num_workers": 0}, "num_workers"), ({"height": 8}, "height"),
+    ({"num_train": 0}, "num_train must be an integer >= 1"), ({"num_val": 0}, "num_val must be an integer >= 1"),
 ])
 def test_generate_dataset_rejects_bad_arguments(tmp_path, kwargs, field):
     arguments = {"num_train": 1, "num_val": 1, "seed": 0, "height": H, "width": W} | kwargs

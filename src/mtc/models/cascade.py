@@ -12,8 +12,8 @@ the config group of the same name). Every step:
 
 Logged per stage under its cascade name: ``<split>/<name>/<loss>`` every step (``train/loss`` is
 the total; in training as ``..._step``, the rank's own, and ``..._epoch``, the mean over every
-rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of the
-3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
+rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of
+the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
 
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
 ``repaint_from`` (Seg3Dto2D) repaints the points with its class probabilities (head

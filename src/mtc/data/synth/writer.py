@@ -157,8 +157,9 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
     Scene ids are 1..num_train (train) then num_train+1..num_train+num_val (val). Training scene
     ``i`` is ``generate_scene(scene_rng(seed, i))`` and validation scene ``num_train + j`` is
     ``generate_scene(scene_rng(seed, j, "val"))``, so the validation split does not depend on
-    ``num_train``, and no file depends on ``num_workers``. ``compress`` zlib-compresses the depth files (MATLAB -v7 style: about half
-    the size, slower to write). Refuses a non-empty existing ``out_dir`` unless ``overwrite``.
+    ``num_train``, and no file depends on ``num_workers``. ``compress`` zlib-compresses the depth
+    files (MATLAB -v7 style: about half the size, slower to write). Refuses a non-empty existing
+    ``out_dir`` unless ``overwrite``.
     Also writes ``synth_meta.json`` (the parameters and object counts). Returns a summary dict.
     """
     # An empty split file is refused by the reader, and training validates on the val split.
