@@ -120,7 +120,13 @@ def _setting(settings: dict, key: str, check, default):
 def main(argv: list[str] | None = None) -> int:
     from ..data.datamodule import EVALUATION_SPLITS
     from ..data.errors import DataError
-    from ..engine.build import ConfigError, absent_stages_message, build_datamodule, overrides_of_absent_stages
+    from ..engine.build import (
+        ConfigError,
+        absent_stages_message,
+        build_datamodule,
+        override_key,
+        overrides_of_absent_stages,
+    )
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
@@ -131,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     for override in overrides:
-        key = override.split("=", 1)[0].lstrip("+~")
+        key = override_key(override)
         unused = next((name for name in (key.split(".")[0], ".".join(key.split(".")[:2]))
                        if name in UNUSED_SETTINGS), None)
         if unused is not None:

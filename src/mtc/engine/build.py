@@ -44,6 +44,11 @@ def _instantiate(group: str, node, **kwargs):
         raise ConfigError(f"{group}: {instantiation_reason(error)}") from error
 
 
+def override_key(override: str) -> str:
+    """The key (or group) a command-line override sets: ``+refiner.x=1`` -> ``refiner.x``."""
+    return override.partition("=")[0].lstrip("+~")
+
+
 def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[str]:
     """The ``<stage>.key=value`` overrides whose stage the cascade does not build, so that they change
     nothing (``refiner.fusion_test=dl3`` on a 3d cascade). The painter group is left out: a painted
@@ -51,7 +56,7 @@ def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[st
     stages = set(cfg.cascade.stages)
     absent = []
     for override in overrides:
-        group, dot, _ = override.lstrip("+~").partition("=")[0].partition(".")
+        group, dot, _ = override_key(override).partition(".")
         if dot and group in STAGE_GROUPS and group != "painter" and group not in stages:
             absent.append(override)
     return absent
