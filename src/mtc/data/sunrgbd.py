@@ -312,13 +312,26 @@ class SUNRGBDReader:
         return self.cache.save(scene_id, self.depth_path(scene_id), lambda path: read_mat_points(path, scene_id))
 
     def read_calib(self, scene_id: str) -> Calibration:
+        return self.read_calib_and_digest(scene_id)[0]
+
+    def read_calib_and_digest(self, scene_id: str) -> tuple[Calibration, str]:
+        """The calibration and the SHA-1 of its file, from one read (the 2D maps and painter maps are
+        tied to the digest)."""
         path = self.calib_path(scene_id)
-        if not path.is_file():
-            raise DataError("calibration file is missing", scene_id, path)
+        data = self._calib_bytes(scene_id)
         try:
-            return Calibration.from_file(path)
+            return Calibration.from_bytes(data, path), bytes_sha1(data)
         except CalibrationError as error:
             raise DataError(str(error).removeprefix(f"{path}: "), scene_id, path) from error
+
+    def _calib_bytes(self, scene_id: str) -> bytes:
+        path = self.calib_path(scene_id)
+        try:
+            return path.read_bytes()
+        except FileNotFoundError as error:
+            raise DataError("calibration file is missing", scene_id, path) from error
+        except OSError as error:
+            raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
 
     def read_labels(self, scene_id: str) -> Labels:
         path = self.label_path(scene_id)
@@ -336,13 +349,7 @@ class SUNRGBDReader:
         return labels
 
     def calib_sha1(self, scene_id: str) -> str:
-        path = self.calib_path(scene_id)
-        try:
-            return bytes_sha1(path.read_bytes())
-        except FileNotFoundError as error:
-            raise DataError("calibration file is missing", scene_id, path) from error
-        except OSError as error:
-            raise DataError(f"cannot read calibration ({error.strerror or error})", scene_id, path) from error
+        return bytes_sha1(self._calib_bytes(scene_id))
 
     def maps_key(self, scene_id: str, labels: Labels | None = None, depth_sha1: str | None = None,
                  calib_sha1: str | None = None) -> str | None:
@@ -372,8 +379,7 @@ class SUNRGBDReader:
         scene_id = scene_file_name(scene_id)
         image, image_sha1 = self.read_image_and_digest(scene_id)
         points, depth_sha1 = self._read_points(scene_id)
-        calib = self.read_calib(scene_id)
-        calib_sha1 = self.calib_sha1(scene_id)
+        calib, calib_sha1 = self.read_calib_and_digest(scene_id)
         labels = self.read_labels(scene_id)
         height, width = image.shape[:2]
         image_path = self.image_path(scene_id)

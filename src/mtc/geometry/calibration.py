@@ -116,9 +116,17 @@ class Calibration:
     def from_file(cls, path: str | Path) -> "Calibration":
         path = Path(path)
         try:
-            lines = [line.split() for line in path.read_text(encoding="utf-8-sig").splitlines() if line.strip()]
+            data = path.read_bytes()
         except OSError as error:
             raise CalibrationError(f"{path}: cannot read calibration ({error.strerror or error})") from error
+        return cls.from_bytes(data, path)
+
+    @classmethod
+    def from_bytes(cls, data: bytes, path: str | Path) -> "Calibration":
+        """A calib file's contents, read elsewhere (the reader hashes the same bytes); ``path`` names
+        it in errors."""
+        try:
+            lines = [line.split() for line in data.decode("utf-8-sig").splitlines() if line.strip()]
         except UnicodeDecodeError as error:
             raise CalibrationError(f"{path}: calibration is not a text file") from error
         if len(lines) < 2:
