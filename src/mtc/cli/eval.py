@@ -45,7 +45,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from .values import check_flag, parse_value
+from .values import check_flag, override_key, parse_value
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
@@ -124,7 +124,6 @@ def main(argv: list[str] | None = None) -> int:
         ConfigError,
         absent_stages_message,
         build_datamodule,
-        override_key,
         overrides_of_absent_stages,
     )
     from ..engine.checkpoint import CheckpointError, load_model

@@ -8,6 +8,17 @@ applies too (:mod:`mtc.engine.evaluate`).
 from __future__ import annotations
 
 
+def split_override(override: str) -> tuple[str, str]:
+    """(the key or group, the value) of a command-line override: ``+refiner.x=1`` -> ``("refiner.x", "1")``."""
+    key, _, value = override.partition("=")
+    return key.lstrip("+~"), value
+
+
+def override_key(override: str) -> str:
+    """The key (or group) a command-line override sets: ``+refiner.x=1`` -> ``refiner.x``."""
+    return split_override(override)[0]
+
+
 class UsageError(ValueError):
     """A setting that cannot be used; the CLI prints the message and exits with 2."""
 

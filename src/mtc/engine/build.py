@@ -8,6 +8,7 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ..cli.values import override_key
 from ..models.cascade import CascadeModule
 
 # The stage kinds a cascade is made of; each is built from the config group of the same name.
@@ -42,11 +43,6 @@ def _instantiate(group: str, node, **kwargs):
         return instantiate(node, **kwargs)
     except InstantiationException as error:
         raise ConfigError(f"{group}: {instantiation_reason(error)}") from error
-
-
-def override_key(override: str) -> str:
-    """The key (or group) a command-line override sets: ``+refiner.x=1`` -> ``refiner.x``."""
-    return override.partition("=")[0].lstrip("+~")
 
 
 def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[str]:

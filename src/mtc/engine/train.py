@@ -24,6 +24,7 @@ import pytorch_lightning as pl
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
+from ..cli.values import override_key
 from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
@@ -347,7 +348,7 @@ def rebuild_with_overrides(model, overrides: list[str]):
 def evaluate_variant(model, datamodule, name: str, overrides: list[str], folder: Path, device) -> dict:
     """Evaluate one of ``eval.variants`` on ``model``'s weights; write its report and overrides.json."""
     variant, cfg = rebuild_with_overrides(model, overrides)
-    if any(o.lstrip("+~").startswith("data.") for o in overrides):  # the variant reads other data
+    if any(override_key(o).startswith("data.") for o in overrides):  # the variant reads other data
         datamodule = build_datamodule(cfg)
         datamodule.prepare_data()
     result = evaluate_model(variant, datamodule, seeds=list(cfg.eval.seeds), device=device,

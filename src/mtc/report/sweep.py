@@ -33,6 +33,7 @@ from typing import Any
 
 import yaml
 
+from ..cli.values import split_override
 from ..engine.pointpainting import PAINTER_RUN
 from ..evaluation.repeated import RepeatedResult, summarize_runs
 
@@ -159,11 +160,7 @@ def _read_overrides(path: Path) -> dict[str, str]:
         items = []
     if not isinstance(items, list) or not all(isinstance(item, str) for item in items):
         raise _Unreadable(f"{path}: overrides must be a list of 'key=value' strings")
-    overrides = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        overrides[key.lstrip("+~")] = value
-    return overrides
+    return dict(split_override(item) for item in items)
 
 
 def _read_sweep_params(path: Path) -> dict[str, tuple[str, ...]]:
@@ -250,8 +247,7 @@ def _merge_failures(path: Path, jobs: list[Job]) -> list[Job]:
         job = by_name.get(name)
         if job is None:
             overrides = entry.get("overrides") if isinstance(entry.get("overrides"), list) else []
-            job = by_name[name] = Job(path=path / name, overrides=dict(
-                (str(o).partition("=")[0].lstrip("+~"), str(o).partition("=")[2]) for o in overrides))
+            job = by_name[name] = Job(path=path / name, overrides=dict(split_override(str(o)) for o in overrides))
             jobs.append(job)
         if job.status == "incomplete":
             job.status, job.error = "failed", str(entry.get("error") or "failed (listed in failures.json)")

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from typing import Mapping, Sequence
 
+from ..cli.values import override_key
 from ..evaluation.tables import Cell, ResultTable
 from .paper import DETECTION, MIOU, PaperTable, config_value
 from .stats import Row
@@ -30,7 +31,7 @@ def varied_keys(rows: Sequence[Row]) -> list[str]:
     including the keys variants override."""
     keys = sorted({key for row in rows for key in row.setting})
     varied = [key for key in keys if len({row.setting.get(key) for row in rows}) > 1]
-    variant_keys = {item.split("=", 1)[0].lstrip("+~") for row in rows for item in row.variant_overrides}
+    variant_keys = {override_key(item) for row in rows for item in row.variant_overrides}
     return varied + sorted(variant_keys - set(varied))
 
 
