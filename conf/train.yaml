@@ -79,7 +79,7 @@ table:
   base: null             # label of the base evaluation; null: the row itself
 # Every job writes <output_dir>/status.json (running / completed / failed); a multirun logs each
 # failed job and lists them in <sweep dir>/failures.json, and the other jobs still run. A multirun
-# that the SLURM launcher cannot submit as asked (a sweep over trainer.devices) is refused first.
+# that the SLURM launcher cannot submit as asked (jobs of other GPU or node counts) is refused first.
 hydra:
   callbacks:
     sweep_failures:

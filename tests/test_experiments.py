@@ -422,17 +422,38 @@ def test_a_sweep_runs_through_the_submitit_launcher(tmp_path):
     assert any((sweep / ".submitit").rglob("*_result.pkl"))  # the jobs ran as submitit jobs
 
 
-@pytest.mark.parametrize("sweep", ["trainer.devices=1,2", "trainer.num_nodes=range(1,3)", "trainer=default,ddp"])
-def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path, sweep):
+@pytest.mark.parametrize("sweep, job, runs_on", [
+    (["trainer.devices=1,2"], "job 1 of the sweep (trainer.devices=2)", "trainer.num_nodes=1 trainer.devices=2"),
+    (["trainer.num_nodes=range(1,3)"], "job 1 of the sweep (trainer.num_nodes=2)", "trainer.num_nodes=2 trainer.devices=1"),
+    (["trainer=default,ddp"], "job 1 of the sweep (trainer=ddp)", "trainer.num_nodes=1 trainer.devices=2"),
+    # a preset of the user's own that sets the device count, found through hydra.searchpath
+    (["experiment=one_gpu,four_gpus", "seed=0,1"], "job 2 of the sweep (experiment=four_gpus seed=0)",
+     "trainer.num_nodes=1 trainer.devices=4"),
+])
+def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path, sweep, job, runs_on):
     """Hydra resolves the launcher once, without the sweep: every job would ask SLURM for the same GPUs."""
+    presets = tmp_path / "my_conf" / "experiment"
+    presets.mkdir(parents=True)
+    for name, devices in (("one_gpu", 1), ("four_gpus", 4)):
+        (presets / f"{name}.yaml").write_text(f"# @package _global_\ntrainer:\n  devices: {devices}\n")
     env = dict(os.environ, MTC_ROOT=str(tmp_path))
-    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", "hydra/launcher=slurm", sweep],
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", "hydra/launcher=slurm",
+                             f"hydra.searchpath=[file://{tmp_path / 'my_conf'}]", *sweep],
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 2, result.stderr[-3000:]
-    key = sweep.split("=")[0]
-    assert f"mtc-train: error: a sweep over {key} with hydra/launcher=slurm" in result.stderr
+    assert f"mtc-train: error: {job} runs on {runs_on}, but with hydra/launcher=slurm every job asks for " \
+           "trainer.num_nodes=1 trainer.devices=1" in result.stderr, result.stderr[-3000:]
     assert "run one sweep per device count" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "outputs").exists()  # nothing submitted, no sweep folder
+
+
+def test_sweep_jobs_are_expanded_as_the_basic_sweeper_does():
+    from mtc.engine.sweep_checks import sweep_jobs
+
+    assert sweep_jobs(["seed=0,1", "trainer.max_epochs=3"], {"experiment": "a,b"}) == [
+        ["experiment=a", "seed=0", "trainer.max_epochs=3"], ["experiment=a", "seed=1", "trainer.max_epochs=3"],
+        ["experiment=b", "seed=0", "trainer.max_epochs=3"], ["experiment=b", "seed=1", "trainer.max_epochs=3"]]
+    assert sweep_jobs(["recipe.optimizer.lr=interval(0,1)"], None) is None  # judged by its keys instead
 
 
 def test_swept_keys_come_from_the_command_line_and_the_sweeper_params():

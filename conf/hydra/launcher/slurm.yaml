@@ -9,8 +9,8 @@
 # and refuses a job whose tasks per node differ from trainer.devices, but only once it has queued and
 # started). Each task sees every GPU of its node: Lightning picks cuda:<local rank>, so GPUs are not
 # bound per task. Hydra resolves these keys once, without the sweep's overrides, for the whole sbatch
-# array: a sweep over trainer.devices / trainer.num_nodes / trainer is refused when submitted
-# (mtc.engine.sweep_checks); run one sweep per device count.
+# array: a sweep whose jobs set other trainer.devices / trainer.num_nodes (the keys, the trainer group,
+# a preset) is refused when submitted (mtc.engine.sweep_checks); run one sweep per device count.
 defaults:
   - submitit_slurm
   - _self_
