@@ -5,6 +5,7 @@ single process gets from the same weights on the same data."""
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -46,8 +47,9 @@ TINY_DDP = [
 
 
 class RecordScenes(Callback):
-    """Writes the scenes each rank trained and validated on, and its training batches' total losses
-    and sizes, to ``<folder>/scenes_rank<r>.json``."""
+    """Writes the scenes each rank trained and validated on, its training batches' total losses and
+    sizes, and a digest of its random state at its first training batch, to
+    ``<folder>/scenes_rank<r>.json``."""
 
     def __init__(self, folder: str):
         self.folder = Path(folder)
@@ -55,6 +57,7 @@ class RecordScenes(Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
         self.seen["train"] += list(batch["scene_id"])
+        self.seen.setdefault("rng", hashlib.sha1(torch.get_rng_state().numpy().tobytes()).hexdigest())
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         loss = outputs["loss"] if isinstance(outputs, dict) else outputs
@@ -166,6 +169,85 @@ def test_ddp_ranks_train_on_disjoint_shards_and_validate_every_scene_once(ddp_ru
     validated = Counter(scene for rank in ranks for scene in rank["val"])
     assert len(validated) == 3 and set(validated.values()) == {1}
     assert sorted(len(rank["val"]) for rank in ranks) == [1, 2]
+
+
+def test_ddp_ranks_draw_random_streams_of_their_own_and_the_checkpoint_keeps_each(ddp_run):
+    """Every rank was seeded alike, so they drew the same dropout masks, fusion dropout and point
+    samplings for their different scenes; the checkpoint kept rank 0's stream alone."""
+    ranks = [json.loads((ddp_run / "scenes" / f"scenes_rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["rng"] != ranks[1]["rng"]
+    checkpoint = torch.load(ddp_run / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    states = checkpoint["callbacks"]["RNGState"]["ranks"]
+    assert len(states) == 2 and not torch.equal(states[0]["torch"], states[1]["torch"])
+
+
+def _rank_streams_round_trip(rank: int, world: int, init_file: str, results: str) -> None:
+    """One process of the test below: its stream, saved by RNGState and restored by a fresh one."""
+    from types import SimpleNamespace
+
+    import pytorch_lightning as pl
+
+    from mtc.engine.resume import RNGState
+
+    torch.distributed.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        trainer = SimpleNamespace(world_size=world, global_rank=rank, global_step=0)
+        pl.seed_everything(7, verbose=False)
+        saving = RNGState()
+        saving.setup(trainer, None, "fit")
+        saving.on_train_start(trainer, None)
+        torch.rand(5)                      # some training
+        stored = saving.state_dict()       # a collective, as in every rank's save_checkpoint
+        continued = torch.rand(3)
+        pl.seed_everything(8, verbose=False)  # a new process of the resume
+        loading = RNGState()
+        loading.setup(trainer, None, "fit")
+        loading.on_train_start(trainer, None)
+        loading.load_state_dict(stored)
+        loading.on_train_batch_start(trainer, None, None, 0)
+        resumed = torch.rand(3)
+        torch.save({"continued": continued, "resumed": resumed, "stored": len(stored["ranks"])},
+                   f"{results}/rank{rank}.pt")
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_rng_state_saves_every_ranks_stream_and_a_resume_restores_each_its_own(tmp_path):
+    import torch.multiprocessing as multiprocessing
+
+    multiprocessing.spawn(_rank_streams_round_trip, args=(2, str(tmp_path / "init"), str(tmp_path)), nprocs=2)
+    results = [torch.load(tmp_path / f"rank{rank}.pt", weights_only=True) for rank in (0, 1)]
+    for result in results:
+        assert result["stored"] == 2
+        assert torch.equal(result["resumed"], result["continued"])  # each rank continues its own stream
+    assert not torch.equal(results[0]["continued"], results[1]["continued"])
+
+
+def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
+    from types import SimpleNamespace
+
+    from mtc.engine.resume import RNGState
+
+    torch.manual_seed(3)
+    [state] = RNGState().state_dict()["ranks"]
+    expected = torch.rand(4)
+    for stored in ({"ranks": [state]}, state):  # a checkpoint of one process; one of before the per-rank streams
+        callback = RNGState()
+        callback.load_state_dict(stored)
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr("mtc.engine.resume._world", lambda trainer: (2, 0))
+            callback.setup(None, None, "fit")
+            with pytest.warns(UserWarning, match="holds the random streams of 1 process"):
+                callback.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)
+        assert torch.equal(torch.rand(4), expected)
+    other = RNGState()
+    other.load_state_dict({"ranks": [state]})
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr("mtc.engine.resume._world", lambda trainer: (2, 1))
+        other.setup(None, None, "fit")
+        with pytest.warns(UserWarning):
+            other.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)
+    assert not torch.equal(torch.rand(4), expected)  # rank 1 has no state: a new stream, not rank 0's
 
 
 def test_ddp_epoch_training_losses_are_the_mean_over_every_ranks_batches(ddp_run):

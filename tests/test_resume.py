@@ -116,7 +116,7 @@ def test_the_kill_left_a_mid_epoch_checkpoint_with_rng_and_data_position(uninter
     assert checkpoint["global_step"] == 4 and checkpoint["epoch"] == 1  # 1 of epoch 1's 3 batches done
     states = checkpoint["callbacks"]
     assert states["DataPosition"] == {"epoch": 1, "batches_done": 1}
-    rng = states["RNGState"]
+    [rng] = states["RNGState"]["ranks"]  # one process, one stream
     assert rng["torch"].dtype == torch.uint8 and len(rng["python"]["state"]) == 625
     assert rng["numpy"]["keys"].shape == (624,)
     assert not any(p.name.endswith(".tmp") for p in (uninterrupted[0] / "mid_epoch" / "checkpoints").iterdir())

@@ -16,8 +16,11 @@ samples, same dropout masks, same final weights on CPU with a fixed seed -- when
 Both states are plain tensors, ints and lists, so checkpoints still load with
 ``torch.load(path, weights_only=True)``. ``build_trainer`` adds both callbacks to every trainer.
 
-Under DDP each rank's checkpoint state is rank 0's (only rank 0 writes): every rank is seeded
-alike by ``pl.seed_everything`` and runs the same operations, so their streams agree.
+**DDP.** ``pl.seed_everything`` seeds every rank alike, which the model's initialisation needs;
+for training, :class:`RNGState` then gives each rank a stream of its own (rank 0 keeps the seed's,
+rank ``r`` is reseeded from ``(seed, r)``), or every rank would draw the same dropout masks, fusion
+dropout and point samplings for its different scenes. A checkpoint stores every rank's state
+(gathered; only rank 0 writes the file), and each rank of a resume restores its own.
 """
 
 from __future__ import annotations
@@ -60,25 +63,84 @@ def restore_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["torch_cuda"])
 
 
+def rank_stream_seed(seed: int, rank: int, *salt: int) -> int:
+    """The 63-bit seed of rank ``rank``'s training stream in a run seeded with ``seed``."""
+    entropy = [int(seed) & 0xFFFFFFFFFFFFFFFF, int(rank), *(int(value) for value in salt)]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
+
+
+def seed_rank_stream(seed: int, rank: int, *salt: int) -> None:
+    """Reseeds torch (every device), numpy and Python's global generators for ``rank``'s stream."""
+    stream_seed = rank_stream_seed(seed, rank, *salt)
+    torch.manual_seed(stream_seed)
+    np.random.seed(stream_seed & 0xFFFFFFFF)
+    random.seed(stream_seed)
+
+
+def _world(trainer: pl.Trainer) -> tuple[int, int]:
+    """(number of processes, this one's global rank) of a fit; (1, 0) outside DDP."""
+    if trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
+        return trainer.world_size, trainer.global_rank
+    return 1, 0
+
+
 class RNGState(Callback):
-    """Saves the global random states in every checkpoint; a resumed run sets them back just before
-    its first training batch, the point of the stream where the interrupted run saved them (data
-    loading between the two draws from per-sample generators, not from these)."""
+    """The global random streams of training: one per rank, saved in every checkpoint and set back
+    by a resume just before its first training batch, the point of the stream where the interrupted
+    run saved them (data loading between the two draws from per-sample generators, not from these).
+
+    A single process keeps the stream ``pl.seed_everything`` started, and so does rank 0 of DDP;
+    rank ``r > 0`` is reseeded from ``(torch.initial_seed(), r)`` when training starts (after the
+    model is built, so the ranks' initial weights still agree). The checkpoint holds ``{"ranks":
+    [state of rank 0, state of rank 1, ...]}`` (a checkpoint written before the streams were per rank
+    holds one state, rank 0's). A resume with as many processes restores each rank's own; with
+    another number, the ranks the checkpoint has no state for start new streams, with a warning
+    that the resume is not exact.
+    """
 
     def __init__(self) -> None:
         self._pending: dict[str, Any] | None = None
+        self._world = (1, 0)
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self._world = _world(trainer)
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._world = _world(trainer)
+        world, rank = self._world
+        if world > 1 and rank > 0:
+            seed_rank_stream(torch.initial_seed(), rank)
 
     def state_dict(self) -> dict[str, Any]:
-        return collect_rng_state()
+        state = collect_rng_state()
+        world, _ = self._world
+        if world == 1:
+            return {"ranks": [state]}
+        # A collective: Lightning builds a checkpoint's contents on every rank (save_checkpoint is
+        # called by all of them) and writes it on rank 0 only.
+        gathered: list[Any] = [None] * world
+        torch.distributed.all_gather_object(gathered, state)
+        return {"ranks": gathered}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         self._pending = state_dict
 
     def on_train_batch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule, batch: Any,
                              batch_idx: int) -> None:
-        if self._pending is not None:
-            restore_rng_state(self._pending)
-            self._pending = None
+        if self._pending is None:
+            return
+        stored, self._pending = self._pending, None
+        states = stored["ranks"] if "ranks" in stored else [stored]
+        world, rank = self._world
+        if len(states) != world:
+            rank_zero_warn(f"RNGState: the checkpoint holds the random streams of {len(states)} process(es) and "
+                           f"this run has {world}: the ranks beyond them start new streams, so the resume is not "
+                           "exact.")
+        if rank < len(states):
+            restore_rng_state(states[rank])
+        else:
+            # Salted with the step, so that the stream is not the one this rank began the run with.
+            seed_rank_stream(torch.initial_seed(), rank, trainer.global_step)
 
 
 class DataPosition(Callback):
