@@ -447,6 +447,16 @@ def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path,
     assert not (tmp_path / "outputs").exists()  # nothing submitted, no sweep folder
 
 
+def test_a_slurm_sweep_job_that_does_not_compose_is_refused_once_by_hydra(tmp_path):
+    env = dict(os.environ, MTC_ROOT=str(tmp_path))
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", "hydra/launcher=slurm",
+                             "experiment=synthetic_table1,no_such_preset"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 1
+    assert result.stderr.count("Could not find 'experiment/no_such_preset'") == 1, result.stderr[-3000:]
+    assert "ResourceSweeps" not in result.stderr  # the check stands aside instead of adding a warning
+
+
 def test_sweep_jobs_are_expanded_as_the_basic_sweeper_does():
     from mtc.engine.sweep_checks import sweep_jobs
 

@@ -79,7 +79,10 @@ def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str]) -> s
     loader = GlobalHydra.instance().config_loader()
     requested = resources(config)
     for number, overrides in enumerate(jobs):
-        job = resources(loader.load_sweep_config(config, list(overrides)))
+        try:
+            job = resources(loader.load_sweep_config(config, list(overrides)))
+        except Exception:  # noqa: BLE001 -- the sweeper refuses a job that does not compose, in its own words
+            return None
         if job != requested:
             varied = [override for override in overrides if override_key(override) in swept]
 
