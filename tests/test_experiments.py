@@ -422,29 +422,49 @@ def test_a_sweep_runs_through_the_submitit_launcher(tmp_path):
     assert any((sweep / ".submitit").rglob("*_result.pkl"))  # the jobs ran as submitit jobs
 
 
-@pytest.mark.parametrize("sweep, job, runs_on", [
-    (["trainer.devices=1,2"], "job 1 of the sweep (trainer.devices=2)", "trainer.num_nodes=1 trainer.devices=2"),
-    (["trainer.num_nodes=range(1,3)"], "job 1 of the sweep (trainer.num_nodes=2)", "trainer.num_nodes=2 trainer.devices=1"),
-    (["trainer=default,ddp"], "job 1 of the sweep (trainer=ddp)", "trainer.num_nodes=1 trainer.devices=2"),
-    # a preset of the user's own that sets the device count, found through hydra.searchpath
-    (["experiment=one_gpu,four_gpus", "seed=0,1"], "job 2 of the sweep (experiment=four_gpus seed=0)",
-     "trainer.num_nodes=1 trainer.devices=4"),
+ASKS_FOR_ONE = "but with hydra/launcher=slurm every job asks for trainer.num_nodes=1 trainer.devices=1"
+
+
+@pytest.mark.parametrize("sweep, problem", [
+    (["trainer.devices=1,2"], f"job 1 of the sweep (trainer.devices=2) runs on trainer.num_nodes=1 trainer.devices=2, {ASKS_FOR_ONE}"),
+    (["trainer.num_nodes=range(1,3)"], "job 1 of the sweep (trainer.num_nodes=2) runs on trainer.num_nodes=2 trainer.devices=1"),
+    (["trainer=default,ddp"], "job 1 of the sweep (trainer=ddp) runs on trainer.num_nodes=1 trainer.devices=2"),
+    (["trainer.devices=shuffle(1,2)"], "a job of the sweep (trainer.devices=2) runs on"),  # Hydra numbers them anew
+    # presets of the user's own that set the device count, found through hydra.searchpath
+    (["experiment=one_gpu,four_gpus", "seed=0,1"],
+     f"job 2 of the sweep (experiment=four_gpus seed=0) runs on trainer.num_nodes=1 trainer.devices=4, {ASKS_FOR_ONE}"),
+    (["trainer=glob(d*)"], "job 0 of the sweep (trainer=ddp) runs on trainer.num_nodes=1 trainer.devices=2"),
+    (["experiment=one_gpu,env_gpus"], "job 1 of the sweep (experiment=env_gpus): its trainer.num_nodes / trainer.devices "
+                                      "do not resolve"),
 ])
-def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path, sweep, job, runs_on):
+def test_a_slurm_sweep_over_the_gpu_count_is_refused_before_submitting(tmp_path, sweep, problem):
     """Hydra resolves the launcher once, without the sweep: every job would ask SLURM for the same GPUs."""
     presets = tmp_path / "my_conf" / "experiment"
     presets.mkdir(parents=True)
-    for name, devices in (("one_gpu", 1), ("four_gpus", 4)):
+    for name, devices in (("one_gpu", 1), ("four_gpus", 4), ("env_gpus", "${oc.env:MTC_TEST_UNSET_GPUS}")):
         (presets / f"{name}.yaml").write_text(f"# @package _global_\ntrainer:\n  devices: {devices}\n")
     env = dict(os.environ, MTC_ROOT=str(tmp_path))
+    env.pop("MTC_TEST_UNSET_GPUS", None)
     result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", "hydra/launcher=slurm",
                              f"hydra.searchpath=[file://{tmp_path / 'my_conf'}]", *sweep],
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 2, result.stderr[-3000:]
-    assert f"mtc-train: error: {job} runs on {runs_on}, but with hydra/launcher=slurm every job asks for " \
-           "trainer.num_nodes=1 trainer.devices=1" in result.stderr, result.stderr[-3000:]
-    assert "run one sweep per device count" in result.stderr and "Traceback" not in result.stderr
+    assert f"mtc-train: error: {problem}" in result.stderr, result.stderr[-3000:]
+    assert "Traceback" not in result.stderr
     assert not (tmp_path / "outputs").exists()  # nothing submitted, no sweep folder
+
+
+def test_jobs_that_differ_in_plain_values_are_composed_once(monkeypatch):
+    from omegaconf import OmegaConf
+
+    from mtc.engine.sweep_checks import value_keys
+
+    swept = ["seed", "experiment", "trainer.devices", "trainer", "recipe.optimizer.lr", "painter/backbone", "cascade"]
+    config = OmegaConf.create({"seed": 0, "trainer": {"devices": 1, "num_nodes": 1}})
+    assert value_keys(config, swept, {"experiment", "cascade", "trainer"}) == {"seed", "recipe.optimizer.lr"}
+    # a count that interpolates may follow any value: every job is composed
+    config = OmegaConf.create({"seed": 0, "gpus": 2, "trainer": {"devices": "${gpus}", "num_nodes": 1}})
+    assert value_keys(config, swept, {"experiment"}) == set()
 
 
 def test_a_slurm_sweep_job_that_does_not_compose_is_refused_once_by_hydra(tmp_path):

@@ -138,6 +138,7 @@ def list_jobs(overrides: list[str], config_module: str = "mtc.conf", config_name
     The configuration is composed with the non-sweep overrides (a sweep over a group whose options
     set different ``hydra.sweeper.params``, e.g. ``experiment=a,b``, is not supported here)."""
     from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     parsed = OverridesParser.create().parse_overrides(overrides)
@@ -145,17 +146,17 @@ def list_jobs(overrides: list[str], config_module: str = "mtc.conf", config_name
     task = [o.input_line for o in parsed if not o.is_hydra_override()]  # hydra.* overrides are not a job's
     with initialize_config_module(config_module=config_module, version_base="1.3"):
         cfg = compose(config_name, overrides=fixed, return_hydra_config=True)
-    return expand_sweep(cfg.hydra.sweeper.get("params"), task)
+        return expand_sweep(cfg.hydra.sweeper.get("params"), task, GlobalHydra.instance().config_loader())
 
 
-def expand_sweep(sweeper_params, task_overrides: list[str]) -> list[list[str]]:
+def expand_sweep(sweeper_params, task_overrides: list[str], config_loader=None) -> list[list[str]]:
     """Every job's override list, as :meth:`BasicSweeper.sweep` expands them: ``hydra.sweeper.params``
     (a mapping of key to values) first, then the command line's overrides, where a key of the
     command line replaces the same key of the params; HydraException for a sweep that is not a
-    list of values (an interval)."""
+    list of values (an interval), or a ``glob(...)`` of a group without ``config_loader``."""
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
     params = [f"{key}={value}" for key, value in (sweeper_params or {}).items()]
-    overrides = OverridesParser.create().parse_overrides(params + list(task_overrides))
+    overrides = OverridesParser.create(config_loader=config_loader).parse_overrides(params + list(task_overrides))
     return [list(job) for batch in BasicSweeper.split_arguments(overrides, max_batch_size=None) for job in batch]

@@ -53,13 +53,14 @@ _ONE_REQUEST = ("the launcher asks SLURM for the same nodes and GPUs for every j
                 "run one sweep per device count (mtc-train -m hydra/launcher=slurm trainer.devices=4 ...)")
 
 
-def sweep_jobs(command_line: list[str], sweeper_params: dict | None) -> list[list[str]] | None:
-    """Every job's overrides, expanded as Hydra's basic sweeper does (:func:`expand_sweep`); None when
-    a sweep is not a list of values (an interval, another sweeper's)."""
+def sweep_jobs(command_line: list[str], sweeper_params: dict | None, config_loader=None) -> list[list[str]] | None:
+    """Every job's overrides, expanded as Hydra's basic sweeper does (:func:`expand_sweep`; the
+    loader expands ``glob(...)`` over a group's options); None when a sweep is not a list of values
+    (an interval, another sweeper's)."""
     from hydra.errors import HydraException
 
     try:
-        return expand_sweep(sweeper_params, command_line)
+        return expand_sweep(sweeper_params, command_line, config_loader)
     except HydraException:
         return None
 
@@ -68,29 +69,74 @@ def resources(config) -> dict[str, Any]:
     """What the SLURM request is made of: the configuration's ``trainer.num_nodes`` and ``trainer.devices``."""
     from omegaconf import OmegaConf
 
-    return {key: OmegaConf.select(config, key, default=None) for key in ("trainer.num_nodes", "trainer.devices")}
+    return {key: OmegaConf.select(config, key, default=None, throw_on_resolution_failure=True)
+            for key in ("trainer.num_nodes", "trainer.devices")}
 
 
-def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str]) -> str | None:
+def _interpolated_resources(config) -> bool:
+    from omegaconf import OmegaConf
+
+    trainer = OmegaConf.select(config, "trainer")
+    return trainer is not None and any(OmegaConf.is_interpolation(trainer, key) for key in ("num_nodes", "devices"))
+
+
+def value_keys(config, swept: list[str], groups: set[str]) -> set[str]:
+    """The swept keys that set a value outside ``trainer`` (``seed``, ``recipe.optimizer.lr``), not a
+    group (``experiment``, ``painter/backbone``): they change a job's node or device count only
+    through an interpolation, which :func:`mismatched_job_problem` looks for."""
+    if _interpolated_resources(config):
+        return set()
+
+    def sets_a_value(key: str) -> bool:
+        if key == "trainer" or key.startswith("trainer.") or "/" in key or "@" in key:
+            return False
+        return "." in key or key not in groups
+
+    return {key for key in swept if sets_a_value(key)}
+
+
+def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], numbered: bool = True) -> str | None:
     """The first job (0-based, as Hydra numbers them) whose node or device count differs from the
-    unswept configuration's, which the launcher asks for every job (None: none differs)."""
+    unswept configuration's, which the launcher asks for every job (None: none differs, or a job
+    does not compose: the sweeper refuses that one in its own words).
+
+    Jobs that differ only in :func:`value_keys` are composed once (Hydra takes ~0.3-0.6 s a
+    composition, and ``seed=0,1,2`` triples a sweep), unless their node or device count is an
+    interpolation that such a value could feed."""
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
 
     loader = GlobalHydra.instance().config_loader()
-    requested = resources(config)
+    try:
+        requested = resources(config)
+    except OmegaConfBaseException:
+        return None  # the launcher cannot resolve its request either, and says so
+    values = value_keys(config, swept, set(loader.list_groups("")))
+    composed: set[tuple[str, ...]] = set()
     for number, overrides in enumerate(jobs):
+        kind = tuple(override for override in overrides if override_key(override) not in values)
+        if kind in composed:
+            continue
+        varied = [override for override in overrides if override_key(override) in swept]
+        job_name = f"{'job ' + str(number) + ' of the sweep' if numbered else 'a job of the sweep'} ({' '.join(varied)})"
         try:
-            job = resources(loader.load_sweep_config(config, list(overrides)))
-        except Exception:  # noqa: BLE001 -- the sweeper refuses a job that does not compose, in its own words
+            job_config = loader.load_sweep_config(config, list(overrides))
+        except HydraException:
             return None
+        try:
+            job = resources(job_config)
+        except OmegaConfBaseException as error:
+            return (f"{job_name}: its trainer.num_nodes / trainer.devices do not resolve "
+                    f"({str(error).splitlines()[0]}), so it cannot be checked against the SLURM request")
+        if not _interpolated_resources(job_config):
+            composed.add(kind)
         if job != requested:
-            varied = [override for override in overrides if override_key(override) in swept]
+            def said(resources_of: dict) -> str:
+                return " ".join(f"{key}={value}" for key, value in resources_of.items())
 
-            def said(values: dict) -> str:
-                return " ".join(f"{key}={value}" for key, value in values.items())
-
-            return (f"job {number} of the sweep ({' '.join(varied)}) runs on {said(job)}, but with "
-                    f"hydra/launcher=slurm every job asks for {said(requested)}: {_ONE_REQUEST}")
+            return (f"{job_name} runs on {said(job)}, but with hydra/launcher=slurm every job asks for "
+                    f"{said(requested)}: {_ONE_REQUEST}")
     return None
 
 
@@ -103,13 +149,17 @@ class ResourceSweeps(Callback):
         launcher = hydra.launcher.get("_target_")
         if launcher != SLURM_LAUNCHER:
             return
+        from hydra.core.global_hydra import GlobalHydra
+
         command_line, params = list(hydra.overrides.task), hydra.sweeper.get("params")
         swept = swept_keys(command_line, params)
-        jobs = sweep_jobs(command_line, params)
+        jobs = sweep_jobs(command_line, params, GlobalHydra.instance().config_loader())
         if jobs is None:
             problem = resource_sweep_problem(launcher, swept)
         else:
-            problem = mismatched_job_problem(config, jobs, swept)
+            # shuffle(...) orders the jobs anew in each expansion: Hydra's job numbers are not these.
+            shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
+            problem = mismatched_job_problem(config, jobs, swept, numbered=not shuffled)
         if problem:
             # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
             print(f"mtc-train: error: {problem}", file=sys.stderr)
