@@ -231,13 +231,15 @@ def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
     torch.manual_seed(3)
     [state] = RNGState().state_dict()["ranks"]
     expected = torch.rand(4)
-    for stored in ({"ranks": [state]}, state):  # a checkpoint of one process; one of before the per-rank streams
+    # a checkpoint of one process; one of before the per-rank streams
+    for stored, warning in (({"ranks": [state]}, "holds the random streams of 1 process"),
+                            (state, "written before each DDP rank had a random stream of its own")):
         callback = RNGState()
         callback.load_state_dict(stored)
         with pytest.MonkeyPatch.context() as patch:
             patch.setattr("mtc.engine.resume._world", lambda trainer: (2, 0))
             callback.setup(None, None, "fit")
-            with pytest.warns(UserWarning, match="holds the random streams of 1 process"):
+            with pytest.warns(UserWarning, match=warning):
                 callback.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)
         assert torch.equal(torch.rand(4), expected)
     other = RNGState()

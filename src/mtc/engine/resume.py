@@ -89,13 +89,18 @@ class RNGState(Callback):
     by a resume just before its first training batch, the point of the stream where the interrupted
     run saved them (data loading between the two draws from per-sample generators, not from these).
 
-    A single process keeps the stream ``pl.seed_everything`` started, and so does rank 0 of DDP;
-    rank ``r > 0`` is reseeded from ``(torch.initial_seed(), r)`` when training starts (after the
-    model is built, so the ranks' initial weights still agree). The checkpoint holds ``{"ranks":
-    [state of rank 0, state of rank 1, ...]}`` (a checkpoint written before the streams were per rank
-    holds one state, rank 0's). A resume with as many processes restores each rank's own; with
-    another number, the ranks the checkpoint has no state for start new streams, with a warning
-    that the resume is not exact.
+    A single process keeps the stream of the run's seed (``pl.seed_everything``; Lightning seeds it
+    again when it sets DDP up), and so does rank 0 of DDP; rank ``r > 0`` is reseeded from
+    ``(seed, r)`` when training starts. The checkpoint holds ``{"ranks": [state of rank 0, state of
+    rank 1, ...]}`` (one written before the streams were per rank holds the one state every rank
+    shared). A resume with as many processes restores each rank's own; with another number, the
+    ranks the checkpoint has no state for start new streams, with a warning that the resume is not
+    exact.
+
+    ``state_dict`` gathers the states from every rank, so a checkpoint must be saved by all ranks
+    together, as Lightning's own callbacks do; a save from one rank alone (a signal handler, an
+    exception on one rank) would wait for the others -- as Lightning's ``save_checkpoint`` barrier
+    already does.
     """
 
     def __init__(self) -> None:
@@ -132,14 +137,19 @@ class RNGState(Callback):
         stored, self._pending = self._pending, None
         states = stored["ranks"] if "ranks" in stored else [stored]
         world, rank = self._world
-        if len(states) != world:
+        if "ranks" not in stored and world > 1:
+            rank_zero_warn("RNGState: the checkpoint was written before each DDP rank had a random stream of its own "
+                           "(every rank drew rank 0's): the ranks other than 0 start new streams, so the resume is not "
+                           "exact.")
+        elif len(states) != world:
             rank_zero_warn(f"RNGState: the checkpoint holds the random streams of {len(states)} process(es) and "
                            f"this run has {world}: the ranks beyond them start new streams, so the resume is not "
                            "exact.")
         if rank < len(states):
             restore_rng_state(states[rank])
         else:
-            # Salted with the step, so that the stream is not the one this rank began the run with.
+            # torch.initial_seed() is this rank's stream seed of on_train_start here; salted with the
+            # step, so that the new stream is not the one this rank began the run with.
             seed_rank_stream(torch.initial_seed(), rank, trainer.global_step)
 
 
