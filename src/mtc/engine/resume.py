@@ -111,7 +111,6 @@ class RNGState(Callback):
         self._world = _world(trainer)
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self._world = _world(trainer)
         world, rank = self._world
         if world > 1 and rank > 0:
             seed_rank_stream(torch.initial_seed(), rank)

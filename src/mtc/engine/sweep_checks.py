@@ -95,19 +95,18 @@ def value_keys(config, swept: list[str], groups: set[str]) -> set[str]:
     return {key for key in swept if sets_a_value(key)}
 
 
-def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], numbered: bool = True) -> str | None:
+def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], loader,
+                           numbered: bool = True) -> str | None:
     """The first job (0-based, as Hydra numbers them) whose node or device count differs from the
     unswept configuration's, which the launcher asks for every job (None: none differs, or a job
     does not compose: the sweeper refuses that one in its own words).
 
     Jobs that differ only in :func:`value_keys` are composed once (Hydra takes ~0.3-0.6 s a
     composition, and ``seed=0,1,2`` triples a sweep), unless their node or device count is an
-    interpolation that such a value could feed."""
-    from hydra.core.global_hydra import GlobalHydra
+    interpolation that such a value could feed. ``loader``: Hydra's config loader of the run."""
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    loader = GlobalHydra.instance().config_loader()
     try:
         requested = resources(config)
     except OmegaConfBaseException:
@@ -119,7 +118,8 @@ def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], numb
         if kind in composed:
             continue
         varied = [override for override in overrides if override_key(override) in swept]
-        job_name = f"{'job ' + str(number) + ' of the sweep' if numbered else 'a job of the sweep'} ({' '.join(varied)})"
+        which = f"job {number} of the sweep" if numbered else "a job of the sweep"
+        job_name = f"{which} ({' '.join(varied)})"
         try:
             job_config = loader.load_sweep_config(config, list(overrides))
         except HydraException:
@@ -151,15 +151,16 @@ class ResourceSweeps(Callback):
             return
         from hydra.core.global_hydra import GlobalHydra
 
+        loader = GlobalHydra.instance().config_loader()
         command_line, params = list(hydra.overrides.task), hydra.sweeper.get("params")
         swept = swept_keys(command_line, params)
-        jobs = sweep_jobs(command_line, params, GlobalHydra.instance().config_loader())
+        jobs = sweep_jobs(command_line, params, loader)
         if jobs is None:
             problem = resource_sweep_problem(launcher, swept)
         else:
             # shuffle(...) orders the jobs anew in each expansion: Hydra's job numbers are not these.
             shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
-            problem = mismatched_job_problem(config, jobs, swept, numbered=not shuffled)
+            problem = mismatched_job_problem(config, jobs, swept, loader, numbered=not shuffled)
         if problem:
             # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
             print(f"mtc-train: error: {problem}", file=sys.stderr)
