@@ -138,14 +138,12 @@ def read_last_validation(csv_path: Path) -> dict[str, float]:
     return {key: float(value) for key, value in rows[-1].items() if is_metric(key) and value != ""}
 
 
-@pytest.fixture(scope="module")
-def ddp_run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ddp")
-    run = root / "run"
+def run_ddp(root: Path, overrides: list[str], expect_success: bool = True) -> subprocess.CompletedProcess:
+    """``mtc-train *overrides`` as a 2-process run (the overrides bring ``trainer=ddp`` and its
+    devices), with ``root`` as MTC_ROOT and its working directory; its output goes to ``<root>/ddp.log``."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]),
                HYDRA_FULL_ERROR="1", MTC_ROOT=str(root), OMP_NUM_THREADS="1", MASTER_PORT=str(29500 + os.getpid() % 1000))
-    command = [sys.executable, "-m", "mtc.cli.train", *TINY_DDP, f"hydra.run.dir={run}",
-               "+callbacks.record._target_=test_ddp.RecordScenes", f"+callbacks.record.folder={run / 'scenes'}"]
+    command = [sys.executable, "-m", "mtc.cli.train", *overrides]
     log = root / "ddp.log"
     # A session of its own, so that a timeout ends rank 1 too (Lightning starts it as rank 0's child).
     with log.open("w") as stream:
@@ -157,7 +155,17 @@ def ddp_run(tmp_path_factory):
             os.killpg(process.pid, signal.SIGKILL)
             process.wait()
             pytest.fail(f"the 2-process run took over {DDP_TIMEOUT_S} s; its log ends:\n{log.read_text()[-4000:]}")
-    assert returncode == 0, log.read_text()[-8000:]
+    if expect_success:
+        assert returncode == 0, log.read_text()[-8000:]
+    return subprocess.CompletedProcess(command, returncode, log.read_text())
+
+
+@pytest.fixture(scope="module")
+def ddp_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ddp")
+    run = root / "run"
+    run_ddp(root, [*TINY_DDP, f"hydra.run.dir={run}", "+callbacks.record._target_=test_ddp.RecordScenes",
+                   f"+callbacks.record.folder={run / 'scenes'}"])
     return run
 
 
@@ -250,6 +258,28 @@ def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
         with pytest.warns(UserWarning):
             other.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)
     assert not torch.equal(torch.rand(4), expected)  # rank 1 has no state: a new stream, not rank 0's
+
+
+def test_a_killed_ddp_run_resumes_to_the_weights_of_the_uninterrupted_one(tmp_path):
+    """Each rank continues its own random stream and its own shard where the kill stopped it."""
+    from test_resume import KILL_AT_STEP  # 3 steps an epoch, 2 epochs, checkpoints every 2 steps
+
+    ddp_resume = [*TINY_DDP, "data.synthesize.train=12", "trainer.max_epochs=2",
+                  "callbacks.step_checkpoint.every_n_train_steps=2"]  # 6 scenes a rank: 3 steps an epoch
+    uninterrupted, killed = tmp_path / "uninterrupted", tmp_path / "killed"
+    run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={uninterrupted}"])
+    crash = run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={killed}", "+callbacks.kill._target_=test_resume.KillAtStep",
+                               f"+callbacks.kill.step={KILL_AT_STEP}"], expect_success=False)
+    assert crash.returncode != 0 and f"killed after step {KILL_AT_STEP}" in crash.stdout
+    checkpoint = torch.load(killed / "checkpoints" / "last.ckpt", weights_only=True)
+    assert checkpoint["global_step"] == 4 and checkpoint["callbacks"]["DataPosition"] == {"epoch": 1, "batches_done": 1}
+    assert len(checkpoint["callbacks"]["RNGState"]["ranks"]) == 2
+    run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={killed}", "ckpt_path=last"])
+    weights = [torch.load(run / "checkpoints" / "last.ckpt", weights_only=True) for run in (uninterrupted, killed)]
+    assert weights[0]["global_step"] == weights[1]["global_step"] == 6
+    assert weights[0]["state_dict"].keys() == weights[1]["state_dict"].keys()
+    for key, value in weights[0]["state_dict"].items():
+        assert torch.equal(value, weights[1]["state_dict"][key]), key
 
 
 def test_ddp_epoch_training_losses_are_the_mean_over_every_ranks_batches(ddp_run):
