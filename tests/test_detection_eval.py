@@ -168,6 +168,25 @@ def test_matches_the_naive_reference_with_tied_scores():
     np.testing.assert_allclose(fast.ap, naive["ap"], rtol=0, atol=1e-12)
 
 
+def test_tied_scores_rank_by_scene_order_whatever_the_scenes_input_order():
+    """A DDP validation gathers the scenes rank by rank; mtc-eval reads them in dataset order."""
+    preds, gts = bench.synthetic_set(20, predictions=30, seed=7)
+    for p in preds:
+        p["scores"] = np.round(p["scores"] * 4) / 4
+    ids = [f"{i:06d}" for i in range(20)]
+    reference = evaluate_detections(preds, gts, iou_thresholds=(0.25, 0.5))
+    order = np.random.default_rng(0).permutation(20)
+    shuffled = ([preds[i] for i in order], [gts[i] for i in order])
+    assert not np.array_equal(evaluate_detections(*shuffled, iou_thresholds=(0.25, 0.5)).ap, reference.ap)
+    for keys in ([ids[i] for i in order], [int(ids[i]) for i in order]):   # text or numbers rank alike
+        again = evaluate_detections(*shuffled, iou_thresholds=(0.25, 0.5), scene_order=keys)
+        np.testing.assert_array_equal(again.ap, reference.ap)
+    np.testing.assert_array_equal(evaluate_detections(preds, gts, iou_thresholds=(0.25, 0.5), scene_order=ids).ap,
+                                  reference.ap)
+    with pytest.raises(EvaluationInputError, match="one key per scene"):
+        evaluate_detections(preds, gts, scene_order=ids[:3])
+
+
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(1, 6), st.integers(0, 12), st.integers(0, 2 ** 31), st.integers(1, 3))
 def test_matches_the_naive_reference_property(num_scenes, predictions, seed, num_classes):

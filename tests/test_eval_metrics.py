@@ -24,11 +24,17 @@ _spec.loader.exec_module(bench)
 NUM_SCENES = 24
 
 
-def detection_data():
+def detection_data(tied: bool = False):
     preds, gts = bench.synthetic_set(NUM_SCENES, predictions=30, seed=11)
     preds[3] = {"boxes": np.zeros((0, 7)), "scores": np.zeros(0), "labels": np.zeros(0, dtype=np.int64)}
     gts[5] = {"boxes": np.zeros((0, 7)), "labels": np.zeros(0, dtype=np.int64)}
+    if tied:
+        for pred in preds:
+            pred["scores"] = np.round(pred["scores"] * 4) / 4   # five score values: ties across scenes
     return preds, gts
+
+
+SCENE_IDS = [f"{100 + i:06d}" for i in range(NUM_SCENES)]   # the dataset's order is the ids' order
 
 
 def segmentation_data():
@@ -87,6 +93,19 @@ def test_segmentation_metric_equals_the_function():
 
 # -- DDP ---------------------------------------------------------------------------------------
 
+def test_detection_metric_takes_scene_ids_with_every_batch_or_none():
+    preds, gts = detection_data()
+    metric = DetectionAP()
+    metric.update(preds[:2], gts[:2], SCENE_IDS[:2])
+    metric.update(preds[2:4], gts[2:4])
+    with pytest.raises(EvaluationInputError, match="scene ids were given for 2 of 4 scenes"):
+        metric.compute()
+    with pytest.raises(EvaluationInputError, match="scene_ids must be numbers"):
+        DetectionAP().update(preds[:1], gts[:1], ["kitchen"])
+    with pytest.raises(EvaluationInputError, match="must name each of the 2 scenes"):
+        DetectionAP().update(preds[:2], gts[:2], SCENE_IDS[:1])
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as handle:
         handle.bind(("127.0.0.1", 0))
@@ -96,11 +115,11 @@ def free_port() -> int:
 def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world_size)
     try:
-        preds, gts = detection_data()
         logits, gt = segmentation_data()
-        for scenario in ("interleaved", "rank_one_idle"):
+        for scenario in ("interleaved", "rank_one_idle", "interleaved_tied"):
+            preds, gts = detection_data(tied=scenario.endswith("tied"))
             detection, segmentation = DetectionAP(), SegmentationIoU()
-            if scenario == "interleaved":
+            if scenario.startswith("interleaved"):
                 # Interleaved shards, in batches of 3: the gathered scene order is not 0..N-1.
                 mine = list(range(rank, NUM_SCENES, world_size))
             else:
@@ -108,7 +127,8 @@ def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
                 mine = list(range(NUM_SCENES)) if rank == 0 else []
             for start in range(0, len(mine), 3):
                 index = mine[start:start + 3]
-                detection.update([preds[i] for i in index], [gts[i] for i in index])
+                ids = [SCENE_IDS[i] for i in index] if scenario.endswith("tied") else None
+                detection.update([preds[i] for i in index], [gts[i] for i in index], ids)
                 segmentation.update(logits[index], gt[index])
             result = {"detection": {k: v.item() for k, v in detection.compute().items()},
                       "segmentation": {k: v.item() for k, v in segmentation.compute().items()}}
@@ -121,9 +141,17 @@ def test_ddp_sync_gives_the_single_process_result(tmp_path):
     mp.spawn(ddp_worker, args=(2, free_port(), str(tmp_path)), nprocs=2, join=True)
     preds, gts = detection_data()
     logits, gt = segmentation_data()
-    expected_detection = evaluate_detections(preds, gts).to_flat_dict()
     expected_segmentation = evaluate_segmentation(list(logits.argmax(1)), list(gt)).to_flat_dict()
-    for scenario in ("interleaved", "rank_one_idle"):
+    tied_preds, _ = detection_data(tied=True)
+    detection_by_scenario = {"interleaved": evaluate_detections(preds, gts).to_flat_dict(),
+                             "interleaved_tied": evaluate_detections(tied_preds, gts).to_flat_dict()}
+    detection_by_scenario["rank_one_idle"] = detection_by_scenario["interleaved"]
+    # The guard: in the gathered order (rank 0's scenes, then rank 1's) the ties rank otherwise.
+    gathered = [*range(0, NUM_SCENES, 2), *range(1, NUM_SCENES, 2)]
+    in_gathered_order = evaluate_detections([tied_preds[i] for i in gathered], [gts[i] for i in gathered])
+    assert in_gathered_order.map != detection_by_scenario["interleaved_tied"]["mAP"]
+    for scenario in ("interleaved", "rank_one_idle", "interleaved_tied"):
+        expected_detection = detection_by_scenario[scenario]
         for rank in range(2):
             result = torch.load(tmp_path / f"{scenario}_rank{rank}.pt")
             for expected, got in ((expected_detection, result["detection"]),

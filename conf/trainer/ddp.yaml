@@ -9,8 +9,8 @@
 #
 # data.batch_size is per process: the paper's batch of 8 on 4 GPUs is data.batch_size=2. Each process
 # trains on its own shard (EpochSampler shards itself); validation shards without padding, and the
-# metrics gather every rank's scenes, so the per-epoch figures are a single process's (up to the order
-# of exactly tied scores of different scenes); the final evaluation runs on rank 0 alone. Each rank
+# metrics gather every rank's scenes, so the per-epoch figures are a single process's (tied scores
+# rank by scene id, whatever the ranks' order); the final evaluation runs on rank 0 alone. Each rank
 # draws from a random stream of its own (mtc.engine.resume.RNGState), kept per rank in checkpoints. Every
 # process needs a validation batch: mtc-train says so before the fit when data.eval_batch_size is too
 # large. A painted cascade's cache is painted by rank 0; the others wait for it.

@@ -177,7 +177,7 @@ def evaluate_once(model, datamodule, seed: int, device: torch.device, split: str
             detections.append(PassDetections(tuple(scene_ids), every_stage, ground_truth, seed, split))
         kwargs = {} if iou_thresholds is None else {"iou_thresholds": tuple(iou_thresholds)}
         result = evaluate_detections(predictions, ground_truth, list(model.class_names),
-                                     return_curves=curves is not None, **kwargs)
+                                     return_curves=curves is not None, scene_order=scene_ids, **kwargs)
         flat.update(result.to_flat_dict())
         if curves is not None:
             curves.append(result.curves)

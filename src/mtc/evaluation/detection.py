@@ -29,9 +29,11 @@ Conventions where the references are silent or differ:
   every mean (the references would put a NaN, or crash, into their mean). A class with ground
   truth but no detection has AP 0 and recall 0 (as MMDetection3D and VoteNet's multiprocessing
   evaluator do).
-* Detections with equal scores keep their input order (scene order, then order within the
-  scene): the ranking uses a stable sort. The references use numpy's default (unstable) sort,
-  whose tie order is unspecified; with continuous scores there are no ties.
+* Detections with equal scores rank by scene, then by their order within the scene: by the
+  scenes' ``scene_order`` keys (their ids) when given, so that the figures do not depend on the
+  order the scenes arrive in (a DDP validation gathers them rank by rank), else in input order.
+  The references use numpy's default (unstable) sort, whose tie order is unspecified. Ties are
+  not rare: a float32 sigmoid is exactly 1.0 above ~17, so confident detections tie at 1.
 * The IoU is exact also for degenerate pairs. VoteNet's ``polygon_clip`` can be wrong when edges
   are collinear (e.g. a box shifted along its own heading), see :mod:`mtc.geometry.iou`; there
   the two evaluations can differ, and this one is right.
@@ -375,10 +377,20 @@ def _true_positives(best_index: np.ndarray, best_iou: np.ndarray, thresholds: np
     return tp
 
 
+def _scene_ranks(scene_order: Sequence) -> np.ndarray:
+    """(S,) each scene's rank among the ``scene_order`` keys: ids that are numbers by value (so
+    ``"000201"`` and ``201`` rank alike, the form DDP gathers them in), any other keys as text."""
+    try:
+        keys = np.array([int(key) for key in scene_order], dtype=np.float64)
+    except (TypeError, ValueError):
+        keys = np.array([str(key) for key in scene_order])
+    return np.unique(keys, return_inverse=True)[1].reshape(-1)
+
+
 def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]],
                         class_names: Sequence[str] = CLASS_NAMES,
                         iou_thresholds: Sequence[float] = MAP_IOU_THRESHOLDS,
-                        return_curves: bool = False) -> DetectionResult:
+                        return_curves: bool = False, scene_order: Sequence | None = None) -> DetectionResult:
     """AP and recall of every class at every IoU threshold (the definition is in the module doc).
 
     Args:
@@ -392,6 +404,8 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
             (0.25:0.95:0.05).
         return_curves: also keep every class's precision-recall curve at every threshold
             (``DetectionResult.curves``); the figures are the same either way.
+        scene_order: one sortable key per scene (its id): detections of equal score rank by it,
+            whatever the scenes' order in ``preds``; default: the input order.
 
     Returns:
         A :class:`DetectionResult`.
@@ -405,6 +419,9 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
     num_classes = len(names)
     pred = _flatten(preds, "preds", num_classes)
     gt = _flatten(gts, "gts", num_classes)
+    if scene_order is not None and len(scene_order) != len(preds):
+        raise EvaluationInputError(f"scene_order must have one key per scene: got {len(scene_order)} for "
+                                   f"{len(preds)} scenes")
     with _single_threaded_torch():
         best_index, best_iou = _best_gt(pred, gt, num_classes, float(thresholds.min()))
 
@@ -412,8 +429,10 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
     num_pred = np.bincount(pred.labels, minlength=num_classes)
     ap = np.full((thresholds.size, num_classes), np.nan)
     recall = np.full((thresholds.size, num_classes), np.nan)
-    # Rank by class, then descending score; np.lexsort is stable, so ties keep input order.
-    ranked = np.lexsort((-pred.scores, pred.labels))
+    # Rank by class, then descending score, then scene (its scene_order key, else its position);
+    # np.lexsort is stable, so the detections of one scene keep their order.
+    scene_rank = pred.scenes if scene_order is None else _scene_ranks(scene_order)[pred.scenes]
+    ranked = np.lexsort((scene_rank, -pred.scores, pred.labels))
     class_start = np.searchsorted(pred.labels[ranked], np.arange(num_classes + 1))
     eps = np.finfo(np.float64).eps
     curves: dict[tuple[str, str], PRCurve] | None = {} if return_curves else None

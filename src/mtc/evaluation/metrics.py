@@ -5,9 +5,10 @@
 per-batch parts, so every scene of every rank has to be gathered first. Its states are lists of
 flat float64 tensors with ``dist_reduce_fx="cat"`` (boxes flattened, plus the number of boxes of
 each scene so that the scenes can be cut apart again): torchmetrics gathers them across DDP ranks
-(uneven sizes allowed) and concatenates them rank by rank. The result equals a single-process
-evaluation of the same scenes; the one thing the rank order can change is the order of
-detections with *exactly* equal scores in different scenes (ties keep input order).
+(uneven sizes allowed) and concatenates them rank by rank. Given the scenes' ids, detections of
+exactly equal score rank by scene id (``evaluate_detections(scene_order=...)``), so the result
+equals a single-process evaluation of the same scenes whatever the rank order; without them such
+ties keep the gathered order.
 
 ``SegmentationIoU`` keeps a (C, C) confusion matrix, summed over ranks.
 
@@ -40,7 +41,7 @@ from .segmentation import SegmentationResult, confusion_matrix, label_map, segme
 __all__ = ["DetectionAP", "SegmentationIoU"]
 
 _DETECTION_STATES = ("pred_boxes", "pred_scores", "pred_labels", "pred_counts",
-                     "gt_boxes", "gt_labels", "gt_counts")
+                     "gt_boxes", "gt_labels", "gt_counts", "scene_ids")
 
 
 class DetectionAP(Metric):
@@ -71,12 +72,15 @@ class DetectionAP(Metric):
         self.last_result: DetectionResult | None = None
         self._scenes_seen = 0
 
-    def update(self, preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]]) -> None:
-        """Add a batch of scenes (``preds[i]`` and ``gts[i]`` describe the same scene)."""
+    def update(self, preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]],
+               scene_ids: Sequence[str | int] | None = None) -> None:
+        """Add a batch of scenes (``preds[i]`` and ``gts[i]`` describe the same scene, numbered
+        ``scene_ids[i]``: give them with every batch or with none)."""
         try:
             _check_arguments(preds, gts, self.class_names, self.iou_thresholds)
             pred = _flatten(preds, "preds", len(self.class_names))
             gt = _flatten(gts, "gts", len(self.class_names))
+            numbers = None if scene_ids is None else _scene_numbers(scene_ids, len(preds))
         except EvaluationInputError as error:
             first = self._scenes_seen
             raise EvaluationInputError(f"DetectionAP.update (batch of scenes {first}..{first + len(preds) - 1} "
@@ -93,15 +97,19 @@ class DetectionAP(Metric):
         store("gt_boxes", gt.boxes)
         store("gt_labels", gt.labels)
         store("gt_counts", np.bincount(gt.scenes, minlength=len(gts)))
+        if numbers is not None:
+            store("scene_ids", numbers)
+
+    def _flat_state(self, name: str) -> np.ndarray:
+        """One accumulated (gathered) state as a flat array."""
+        state = getattr(self, name)
+        if isinstance(state, list) and not state:
+            return np.zeros(0)
+        return dim_zero_cat(state).detach().cpu().numpy()
 
     def _scenes(self) -> tuple[list[dict], list[dict]]:
         """The accumulated (gathered) states cut back into per-scene dicts."""
-        def flat(name: str) -> np.ndarray:
-            state = getattr(self, name)
-            if isinstance(state, list) and not state:
-                return np.zeros(0)
-            return dim_zero_cat(state).detach().cpu().numpy()
-
+        flat = self._flat_state
         scenes = []
         for prefix, keys in (("pred", ("boxes", "scores", "labels")), ("gt", ("boxes", "labels"))):
             counts = flat(f"{prefix}_counts").astype(np.int64)
@@ -113,15 +121,37 @@ class DetectionAP(Metric):
                             for key in keys} for i in range(counts.size)])
         return scenes[0], scenes[1]
 
+    def _scene_order(self, count: int) -> np.ndarray | None:
+        """The gathered scenes' ids (None when no update gave them)."""
+        numbers = self._flat_state("scene_ids")
+        if numbers.size == 0:
+            return None
+        if numbers.size != count:
+            raise EvaluationInputError(f"DetectionAP: scene ids were given for {numbers.size} of {count} scenes; "
+                                       "give them with every update or with none")
+        return numbers
+
     def compute(self) -> dict[str, torch.Tensor]:
         preds, gts = self._scenes()
-        self.last_result = evaluate_detections(preds, gts, self.class_names, self.iou_thresholds)
+        self.last_result = evaluate_detections(preds, gts, self.class_names, self.iou_thresholds,
+                                               scene_order=self._scene_order(len(preds)))
         return {key: torch.tensor(value, dtype=torch.float64)
                 for key, value in self.last_result.to_flat_dict().items()}
 
     def reset(self) -> None:
         super().reset()
         self._scenes_seen = 0
+
+
+def _scene_numbers(scene_ids: Sequence[str | int], count: int) -> np.ndarray:
+    """Scene ids as numbers, the form a metric state gathers across ranks."""
+    if len(scene_ids) != count:
+        raise EvaluationInputError(f"scene_ids must name each of the {count} scenes; got {len(scene_ids)}")
+    try:
+        return np.array([int(scene_id) for scene_id in scene_ids], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise EvaluationInputError(f"scene_ids must be numbers (SUN RGB-D's six-digit ids); got "
+                                   f"{list(scene_ids)[:5]!r}") from None
 
 
 class SegmentationIoU(Metric):

@@ -117,7 +117,7 @@ class SavedDetections:
         if name not in self.stages:
             raise KeyError(f"{self.path}: no stage {name!r}; it holds {', '.join(self.stages)}")
         return evaluate_detections(self.stages[name], self.ground_truth, list(self.class_names),
-                                   iou_thresholds=tuple(iou_thresholds))
+                                   iou_thresholds=tuple(iou_thresholds), scene_order=self.scene_ids)
 
 
 def _split_by_scene(data, prefix: str, count: int, with_scores: bool) -> list[dict[str, np.ndarray]]:

@@ -54,7 +54,7 @@ class DetectionStage(Stage):
     def update_metrics(self, batch: dict, split: str) -> None:
         # AP needs NMS over every candidate: measured on the validation split only.
         if split == "val":
-            self.val_detection.update(self.detections(batch), ground_truth_per_scene(batch))
+            self.val_detection.update(self.detections(batch), ground_truth_per_scene(batch), batch[keys.SCENE_ID])
 
     def compute_metrics(self, split: str) -> dict[str, float]:
         if split != "val" or not self.val_detection.update_called:
