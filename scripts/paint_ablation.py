@@ -29,6 +29,7 @@ def stage_figures(model, datamodule, seed: int, zero_paint: bool) -> dict[str, d
     datamodule.set_sampling_seed(seed)
     detections: dict[str, list] = {}
     ground_truth: list = []
+    scene_ids: list[str] = []
     for batch in evaluation_loader(datamodule, "val"):
         batch = move_batch(batch, torch.device("cpu"))
         if zero_paint:
@@ -39,7 +40,9 @@ def stage_figures(model, datamodule, seed: int, zero_paint: bool) -> dict[str, d
         for name, scenes in stage_detections(model, outputs).items():
             detections.setdefault(name, []).extend(scenes)
         ground_truth += ground_truth_per_scene(outputs)
-    return {name: evaluate_detections(scenes, ground_truth, list(model.class_names)).to_flat_dict()
+        scene_ids += [str(scene) for scene in outputs["scene_id"]]
+    return {name: evaluate_detections(scenes, ground_truth, list(model.class_names),
+                                      scene_order=scene_ids).to_flat_dict()
             for name, scenes in detections.items()}
 
 

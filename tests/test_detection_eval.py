@@ -187,6 +187,16 @@ def test_tied_scores_rank_by_scene_order_whatever_the_scenes_input_order():
         evaluate_detections(preds, gts, scene_order=ids[:3])
 
 
+def test_scene_keys_are_numbers_when_every_id_is_one_and_must_differ():
+    from mtc.evaluation import scene_keys
+
+    np.testing.assert_array_equal(scene_keys(["000201", "12", 7, 3.0]), [201.0, 12.0, 7.0, 3.0])
+    assert scene_keys(["99", "kitchen"]).dtype.kind == "U"   # all as text then: '99' after '100'
+    for bad, message in ((["7", "007"], "must differ"), ([12.5], "not an integer"), ([2 ** 53], "too large")):
+        with pytest.raises(EvaluationInputError, match=message):
+            scene_keys(bad)
+
+
 @settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.integers(1, 6), st.integers(0, 12), st.integers(0, 2 ** 31), st.integers(1, 3))
 def test_matches_the_naive_reference_property(num_scenes, predictions, seed, num_classes):

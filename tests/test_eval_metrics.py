@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +14,7 @@ import torch.multiprocessing as mp
 
 from mtc.evaluation import (DetectionAP, EvaluationInputError, SegmentationIoU, evaluate_detections,
                             evaluate_repeated, evaluate_segmentation, summarize_runs)
+from tiny_runs import free_port
 
 _spec = importlib.util.spec_from_file_location(
     "bench_evaluation", Path(__file__).resolve().parents[1] / "scripts" / "bench_evaluation.py")
@@ -106,12 +106,6 @@ def test_detection_metric_takes_scene_ids_with_every_batch_or_none():
         DetectionAP().update(preds[:2], gts[:2], SCENE_IDS[:1])
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as handle:
-        handle.bind(("127.0.0.1", 0))
-        return handle.getsockname()[1]
-
-
 def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
     dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=world_size)
     try:
@@ -127,7 +121,7 @@ def ddp_worker(rank: int, world_size: int, port: int, out_dir: str) -> None:
                 mine = list(range(NUM_SCENES)) if rank == 0 else []
             for start in range(0, len(mine), 3):
                 index = mine[start:start + 3]
-                ids = [SCENE_IDS[i] for i in index] if scenario.endswith("tied") else None
+                ids = None if scenario == "interleaved" else [SCENE_IDS[i] for i in index]
                 detection.update([preds[i] for i in index], [gts[i] for i in index], ids)
                 segmentation.update(logits[index], gt[index])
             result = {"detection": {k: v.item() for k, v in detection.compute().items()},

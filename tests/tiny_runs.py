@@ -17,3 +17,12 @@ TINY_IMAGES = [
     "data.augmentation.short_side_range=[56,72]",
     "data.eval_short_side=64",
 ]
+
+
+def free_port() -> int:
+    """A TCP port free on this machine now, for a process group's rendezvous."""
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as handle:
+        handle.bind(("127.0.0.1", 0))
+        return handle.getsockname()[1]

@@ -16,6 +16,7 @@ from .detection import (
     EvaluationInputError,
     PRCurve,
     evaluate_detections,
+    scene_keys,
     threshold_key,
     voc_ap,
 )
@@ -35,7 +36,7 @@ from .tables import (
 
 __all__ = [
     "MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError", "PRCurve",
-    "evaluate_detections", "threshold_key", "voc_ap", "DetectionAP", "SegmentationIoU",
+    "evaluate_detections", "scene_keys", "threshold_key", "voc_ap", "DetectionAP", "SegmentationIoU",
     "PAPER_EVALUATION_SEEDS", "RepeatedResult", "evaluate_repeated", "summarize_runs",
     "SavedDetections", "load_detections", "save_detections",
     "SegmentationResult", "confusion_matrix", "evaluate_segmentation", "label_map", "segmentation_iou",

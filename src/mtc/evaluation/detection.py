@@ -57,7 +57,7 @@ from ..geometry.boxes import BOX_DIM
 from ..geometry.iou import box3d_iou_aligned, box3d_iou_upper_bound
 
 __all__ = ["MAP_IOU_THRESHOLDS", "PAPER_IOU_THRESHOLDS", "DetectionResult", "EvaluationInputError", "PRCurve",
-           "evaluate_detections", "voc_ap", "threshold_key", "check_iou_thresholds"]
+           "evaluate_detections", "scene_keys", "voc_ap", "threshold_key", "check_iou_thresholds"]
 
 # 0.25, 0.30, ..., 0.95 (rounded so that 0.7 is the double nearest 0.7, not 0.25 + 9 * 0.05).
 MAP_IOU_THRESHOLDS: tuple[float, ...] = tuple(round(0.25 + 0.05 * i, 2) for i in range(15))
@@ -377,14 +377,34 @@ def _true_positives(best_index: np.ndarray, best_iou: np.ndarray, thresholds: np
     return tp
 
 
-def _scene_ranks(scene_order: Sequence) -> np.ndarray:
-    """(S,) each scene's rank among the ``scene_order`` keys: ids that are numbers by value (so
-    ``"000201"`` and ``201`` rank alike, the form DDP gathers them in), any other keys as text."""
-    try:
-        keys = np.array([int(key) for key in scene_order], dtype=np.float64)
-    except (TypeError, ValueError):
-        keys = np.array([str(key) for key in scene_order])
-    return np.unique(keys, return_inverse=True)[1].reshape(-1)
+# float64 holds every integer up to 2**53 exactly: the form DetectionAP gathers scene ids in.
+_EXACT_INTEGERS = 2 ** 53
+
+
+def scene_keys(scene_ids: Sequence) -> np.ndarray:
+    """Scene ids as sortable keys: float64 numbers when every id is an integer (``"000201"`` and
+    ``201`` alike), else text for all of them. EvaluationInputError for a number that is not an
+    integer, one beyond float64's exact integers, and for an id given twice."""
+    def number(key) -> int | None:
+        if isinstance(key, (float, np.floating)):
+            if not float(key).is_integer():
+                raise EvaluationInputError(f"scene id {key!r} is not an integer")
+            key = int(key)
+        try:
+            value = int(key)
+        except (TypeError, ValueError):
+            return None
+        if abs(value) >= _EXACT_INTEGERS:
+            raise EvaluationInputError(f"scene id {key!r} is too large to rank exactly (|id| < 2**53)")
+        return value
+
+    numbers = [number(key) for key in scene_ids]
+    keys = (np.array(numbers, dtype=np.float64) if None not in numbers
+            else np.array([str(key) for key in scene_ids]))
+    if np.unique(keys).size != keys.size:
+        raise EvaluationInputError(f"scene ids must differ; {len(keys) - np.unique(keys).size} of "
+                                   f"{len(keys)} repeat another (as numbers: '7' and '007' are one id)")
+    return keys
 
 
 def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mapping[str, Any]],
@@ -404,8 +424,9 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
             (0.25:0.95:0.05).
         return_curves: also keep every class's precision-recall curve at every threshold
             (``DetectionResult.curves``); the figures are the same either way.
-        scene_order: one sortable key per scene (its id): detections of equal score rank by it,
-            whatever the scenes' order in ``preds``; default: the input order.
+        scene_order: each scene's id: detections of equal score rank by it (numerically when
+            every id is an integer, else as text: :func:`scene_keys`), whatever the scenes' order
+            in ``preds``; default: the input order.
 
     Returns:
         A :class:`DetectionResult`.
@@ -431,7 +452,8 @@ def evaluate_detections(preds: Sequence[Mapping[str, Any]], gts: Sequence[Mappin
     recall = np.full((thresholds.size, num_classes), np.nan)
     # Rank by class, then descending score, then scene (its scene_order key, else its position);
     # np.lexsort is stable, so the detections of one scene keep their order.
-    scene_rank = pred.scenes if scene_order is None else _scene_ranks(scene_order)[pred.scenes]
+    scene_rank = (pred.scenes if scene_order is None
+                  else np.unique(scene_keys(scene_order), return_inverse=True)[1].reshape(-1)[pred.scenes])
     ranked = np.lexsort((scene_rank, -pred.scores, pred.labels))
     class_start = np.searchsorted(pred.labels[ranked], np.arange(num_classes + 1))
     eps = np.finfo(np.float64).eps

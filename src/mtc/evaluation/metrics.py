@@ -17,7 +17,7 @@ In a LightningModule::
     self.val_ap = DetectionAP()
     ...
     def validation_step(self, batch, _):
-        self.val_ap.update(predictions, ground_truth)       # lists of per-scene dicts
+        self.val_ap.update(predictions, ground_truth, batch["scene_id"])   # lists of per-scene dicts, the ids
     def on_validation_epoch_end(self):
         self.log_dict({f"val/{k}": v for k, v in self.val_ap.compute().items()})
         self.val_ap.reset()
@@ -35,7 +35,7 @@ from torchmetrics.utilities.data import dim_zero_cat
 from ..data.classes import CLASS_NAMES, NUM_SEG_CLASSES, SEG_BACKGROUND, SEG_CLASS_NAMES, SEG_IGNORE
 from ..geometry.boxes import BOX_DIM
 from .detection import (MAP_IOU_THRESHOLDS, DetectionResult, EvaluationInputError, _check_arguments,
-                        _flatten, evaluate_detections)
+                        _flatten, evaluate_detections, scene_keys)
 from .segmentation import SegmentationResult, confusion_matrix, label_map, segmentation_iou
 
 __all__ = ["DetectionAP", "SegmentationIoU"]
@@ -47,9 +47,9 @@ _DETECTION_STATES = ("pred_boxes", "pred_scores", "pred_labels", "pred_counts",
 class DetectionAP(Metric):
     """SUN RGB-D detection AP/mAP over all scenes seen since the last ``reset()``.
 
-    ``update(preds, gts)`` takes a batch of scenes in the format of
+    ``update(preds, gts, scene_ids)`` takes a batch of scenes in the format of
     :func:`~mtc.evaluation.detection.evaluate_detections` (lists of dicts; tensors on any device
-    or arrays). ``compute()`` returns :meth:`DetectionResult.to_flat_dict` as 0-d float64 tensors
+    or arrays) and their ids, by which tied scores rank (optional, but then for every batch). ``compute()`` returns :meth:`DetectionResult.to_flat_dict` as 0-d float64 tensors
     (``"mAP"``, ``"AP@0.25"``, ``"AP@0.25/bed"``, ...) and keeps the full result in
     ``self.last_result``.
     """
@@ -144,14 +144,15 @@ class DetectionAP(Metric):
 
 
 def _scene_numbers(scene_ids: Sequence[str | int], count: int) -> np.ndarray:
-    """Scene ids as numbers, the form a metric state gathers across ranks."""
+    """Scene ids as numbers (:func:`~mtc.evaluation.detection.scene_keys`), the form a metric
+    state gathers across ranks."""
     if len(scene_ids) != count:
         raise EvaluationInputError(f"scene_ids must name each of the {count} scenes; got {len(scene_ids)}")
-    try:
-        return np.array([int(scene_id) for scene_id in scene_ids], dtype=np.float64)
-    except (TypeError, ValueError):
+    keys = scene_keys(scene_ids)
+    if keys.dtype != np.float64:
         raise EvaluationInputError(f"scene_ids must be numbers (SUN RGB-D's six-digit ids); got "
-                                   f"{list(scene_ids)[:5]!r}") from None
+                                   f"{list(scene_ids)[:5]!r}")
+    return keys
 
 
 class SegmentationIoU(Metric):
