@@ -4,6 +4,7 @@ single process gets from the same weights on the same data."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import json
@@ -19,7 +20,7 @@ import torch
 from pytorch_lightning.callbacks import Callback
 
 from mtc.data.dataset import EpochSampler, EvaluationSampler
-from tiny_runs import TINY_IMAGES, TINY_PROPOSER
+from tiny_runs import TINY_IMAGES, TINY_PROPOSER, free_port
 
 TESTS = Path(__file__).resolve().parent
 DDP_TIMEOUT_S = 900  # about 90 s on an idle 2-core machine; far more when the cores are shared
@@ -138,23 +139,27 @@ def read_last_validation(csv_path: Path) -> dict[str, float]:
     return {key: float(value) for key, value in rows[-1].items() if is_metric(key) and value != ""}
 
 
-def run_ddp(root: Path, overrides: list[str], expect_success: bool = True) -> subprocess.CompletedProcess:
+def run_ddp(root: Path, name: str, overrides: list[str], expect_success: bool = True) -> subprocess.CompletedProcess:
     """``mtc-train *overrides`` as a 2-process run (the overrides bring ``trainer=ddp`` and its
-    devices), with ``root`` as MTC_ROOT and its working directory; its output goes to ``<root>/ddp.log``."""
+    devices), with ``root`` as MTC_ROOT and its working directory; its output goes to ``<root>/<name>.log``."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")]),
-               HYDRA_FULL_ERROR="1", MTC_ROOT=str(root), OMP_NUM_THREADS="1", MASTER_PORT=str(29500 + os.getpid() % 1000))
+               HYDRA_FULL_ERROR="1", MTC_ROOT=str(root), OMP_NUM_THREADS="1", MASTER_PORT=str(free_port()))
     command = [sys.executable, "-m", "mtc.cli.train", *overrides]
-    log = root / "ddp.log"
-    # A session of its own, so that a timeout ends rank 1 too (Lightning starts it as rank 0's child).
+    log = root / f"{name}.log"
+    # A session of its own, so that ending it ends rank 1 too (Lightning starts it as rank 0's child).
     with log.open("w") as stream:
         process = subprocess.Popen(command, cwd=root, env=env, stdout=stream, stderr=subprocess.STDOUT,
                                    start_new_session=True)
         try:
             returncode = process.wait(timeout=DDP_TIMEOUT_S)
         except subprocess.TimeoutExpired:
-            os.killpg(process.pid, signal.SIGKILL)
+            returncode = None
+        finally:
+            with contextlib.suppress(ProcessLookupError):   # a rank left behind by a failed run
+                os.killpg(process.pid, signal.SIGKILL)
             process.wait()
-            pytest.fail(f"the 2-process run took over {DDP_TIMEOUT_S} s; its log ends:\n{log.read_text()[-4000:]}")
+    if returncode is None:
+        pytest.fail(f"the 2-process run took over {DDP_TIMEOUT_S} s; its log ends:\n{log.read_text()[-4000:]}")
     if expect_success:
         assert returncode == 0, log.read_text()[-8000:]
     return subprocess.CompletedProcess(command, returncode, log.read_text())
@@ -164,8 +169,8 @@ def run_ddp(root: Path, overrides: list[str], expect_success: bool = True) -> su
 def ddp_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("ddp")
     run = root / "run"
-    run_ddp(root, [*TINY_DDP, f"hydra.run.dir={run}", "+callbacks.record._target_=test_ddp.RecordScenes",
-                   f"+callbacks.record.folder={run / 'scenes'}"])
+    run_ddp(root, "run", [*TINY_DDP, f"hydra.run.dir={run}", "+callbacks.record._target_=test_ddp.RecordScenes",
+                          f"+callbacks.record.folder={run / 'scenes'}"])
     return run
 
 
@@ -261,20 +266,24 @@ def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
 
 
 def test_a_killed_ddp_run_resumes_to_the_weights_of_the_uninterrupted_one(tmp_path):
-    """Each rank continues its own random stream and its own shard where the kill stopped it."""
-    from test_resume import KILL_AT_STEP  # 3 steps an epoch, 2 epochs, checkpoints every 2 steps
-
+    """Each rank continues its own random stream and its own shard where the kill stopped it. The
+    kill is an exception on both ranks before step 6 (test_resume's KillAtStep); the 3d2d cascade
+    draws from the global generators in training (fusion sampling and dropout), so a rank that
+    resumed another rank's stream would end with other weights."""
+    kill_at_step = 5   # 6 scenes a rank in batches of 2: 3 steps an epoch; a checkpoint every 2 steps
     ddp_resume = [*TINY_DDP, "data.synthesize.train=12", "trainer.max_epochs=2",
-                  "callbacks.step_checkpoint.every_n_train_steps=2"]  # 6 scenes a rank: 3 steps an epoch
+                  "callbacks.step_checkpoint.every_n_train_steps=2"]
     uninterrupted, killed = tmp_path / "uninterrupted", tmp_path / "killed"
-    run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={uninterrupted}"])
-    crash = run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={killed}", "+callbacks.kill._target_=test_resume.KillAtStep",
-                               f"+callbacks.kill.step={KILL_AT_STEP}"], expect_success=False)
-    assert crash.returncode != 0 and f"killed after step {KILL_AT_STEP}" in crash.stdout
+    run_ddp(tmp_path, "uninterrupted", [*ddp_resume, f"hydra.run.dir={uninterrupted}"])
+    crash = run_ddp(tmp_path, "killed", [*ddp_resume, f"hydra.run.dir={killed}",
+                                         "+callbacks.kill._target_=test_resume.KillAtStep",
+                                         f"+callbacks.kill.step={kill_at_step}"], expect_success=False)
+    assert crash.returncode != 0 and f"killed after step {kill_at_step}" in crash.stdout
     checkpoint = torch.load(killed / "checkpoints" / "last.ckpt", weights_only=True)
-    assert checkpoint["global_step"] == 4 and checkpoint["callbacks"]["DataPosition"] == {"epoch": 1, "batches_done": 1}
+    assert checkpoint["global_step"] == 4  # the step-4 checkpoint: epoch 1 after its first batch
+    assert checkpoint["callbacks"]["DataPosition"] == {"epoch": 1, "batches_done": 1}
     assert len(checkpoint["callbacks"]["RNGState"]["ranks"]) == 2
-    run_ddp(tmp_path, [*ddp_resume, f"hydra.run.dir={killed}", "ckpt_path=last"])
+    run_ddp(tmp_path, "resumed", [*ddp_resume, f"hydra.run.dir={killed}", "ckpt_path=last"])
     weights = [torch.load(run / "checkpoints" / "last.ckpt", weights_only=True) for run in (uninterrupted, killed)]
     assert weights[0]["global_step"] == weights[1]["global_step"] == 6
     assert weights[0]["state_dict"].keys() == weights[1]["state_dict"].keys()
