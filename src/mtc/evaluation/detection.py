@@ -386,10 +386,8 @@ def scene_keys(scene_ids: Sequence) -> np.ndarray:
     ``201`` alike), else text for all of them. EvaluationInputError for a number that is not an
     integer, one beyond float64's exact integers, and for an id given twice."""
     def number(key) -> int | None:
-        if isinstance(key, (float, np.floating)):
-            if not float(key).is_integer():
-                raise EvaluationInputError(f"scene id {key!r} is not an integer")
-            key = int(key)
+        if isinstance(key, (float, np.floating)) and not float(key).is_integer():
+            raise EvaluationInputError(f"scene id {key!r} is not an integer")
         try:
             value = int(key)
         except (TypeError, ValueError):

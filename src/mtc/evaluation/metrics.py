@@ -49,9 +49,9 @@ class DetectionAP(Metric):
 
     ``update(preds, gts, scene_ids)`` takes a batch of scenes in the format of
     :func:`~mtc.evaluation.detection.evaluate_detections` (lists of dicts; tensors on any device
-    or arrays) and their ids, by which tied scores rank (optional, but then for every batch). ``compute()`` returns :meth:`DetectionResult.to_flat_dict` as 0-d float64 tensors
-    (``"mAP"``, ``"AP@0.25"``, ``"AP@0.25/bed"``, ...) and keeps the full result in
-    ``self.last_result``.
+    or arrays) and their ids, by which tied scores rank (optional, but then for every batch).
+    ``compute()`` returns :meth:`DetectionResult.to_flat_dict` as 0-d float64 tensors (``"mAP"``,
+    ``"AP@0.25"``, ``"AP@0.25/bed"``, ...) and keeps the full result in ``self.last_result``.
     """
 
     is_differentiable = False
