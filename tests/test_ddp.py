@@ -42,7 +42,7 @@ TINY_DDP = [
     "trainer.sync_batchnorm=false",
     "trainer.max_epochs=1",
     "trainer.check_val_every_n_epoch=1",
-    "trainer.enable_progress_bar=false",
+    "trainer.enable_progress_bar=true",  # the default: rank 0's bar asks for the epoch's figures first
     "trainer.enable_model_summary=false",
 ]
 

@@ -74,6 +74,9 @@ class CascadeModule(pl.LightningModule):
         self.weight_decay = dict(DEFAULT_WEIGHT_DECAY if weight_decay is None else weight_decay)
         self.name = name
         self.mtc_config: dict | None = None
+        # This rank's sums over the epoch's training batches: loss x batch size per key, and scenes.
+        self._epoch_loss_sums: dict[str, torch.Tensor] = {}
+        self._epoch_scenes = 0
 
     def __getitem__(self, name: str) -> Stage:
         return self.stages[name]
@@ -145,13 +148,14 @@ class CascadeModule(pl.LightningModule):
         size = batch_size(batch)
         if split == "train":
             # Each step's value as this rank has it (a collective every step would cost more than the
-            # figure is worth), and the epoch's mean over every rank's batches, gathered once an epoch
-            # (Lightning syncs an epoch-only value when it computes it). The names are those Lightning
-            # gives a value logged on both (<key>_step, <key>_epoch), which the curves read.
+            # figure is worth); the epoch's mean over every rank's batches is logged by
+            # on_train_epoch_end. The names are those Lightning gives a value logged on both
+            # (<key>_step, <key>_epoch), which the curves read.
             self.log_dict({f"{key}_step": value for key, value in flat.items()}, batch_size=size,
                           on_step=True, on_epoch=False)
-            self.log_dict({f"{key}_epoch": value for key, value in flat.items()}, batch_size=size,
-                          on_step=False, on_epoch=True, sync_dist=True)
+            for key, value in flat.items():
+                self._epoch_loss_sums[key] = self._epoch_loss_sums.get(key, 0) + value * size
+            self._epoch_scenes += size
         else:
             self.log_dict(flat, batch_size=size, on_step=False, on_epoch=True, sync_dist=True)
         for stage in self.stages.values():
@@ -171,7 +175,29 @@ class CascadeModule(pl.LightningModule):
                 # torchmetrics states are already reduced over the DDP ranks.
                 self.log_dict({f"{split}/{name}/{key}": float(value) for key, value in metrics.items()})
 
+    def on_train_epoch_start(self) -> None:
+        self._epoch_loss_sums, self._epoch_scenes = {}, 0
+
+    def _log_epoch_losses(self) -> None:
+        """The epoch's training losses, each the mean over every rank's scenes.
+
+        Reduced here, not by Lightning's ``sync_dist``: Lightning reduces such a value when a
+        figure is first asked for, and at an epoch's end the progress bar asks first -- on rank 0
+        alone, before this hook -- so rank 0's all-reduce met the other ranks' gather of the train
+        mIoU below, and a DDP run with a progress bar hung at the end of its first epoch. Every
+        collective of the epoch's end is in this hook, in the same order on every rank (the
+        sampler gives every rank as many batches, so each has these sums)."""
+        if not self._epoch_loss_sums:
+            return
+        names = sorted(self._epoch_loss_sums)
+        sums = torch.stack([self._epoch_loss_sums[name] for name in names]
+                           + [torch.tensor(float(self._epoch_scenes), device=self.device)])
+        total = self.trainer.strategy.reduce(sums, reduce_op="sum")
+        self.log_dict({f"{name}_epoch": float(value) for name, value in zip(names, total[:-1] / total[-1])},
+                      on_step=False, on_epoch=True)
+
     def on_train_epoch_end(self) -> None:
+        self._log_epoch_losses()
         self._log_epoch_metrics("train")
 
     def on_validation_epoch_end(self) -> None:
