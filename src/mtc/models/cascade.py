@@ -153,8 +153,8 @@ class CascadeModule(pl.LightningModule):
             # (<key>_step, <key>_epoch), which the curves read.
             self.log_dict({f"{key}_step": value for key, value in flat.items()}, batch_size=size,
                           on_step=True, on_epoch=False)
-            for key, value in flat.items():
-                self._epoch_loss_sums[key] = self._epoch_loss_sums.get(key, 0) + value * size
+            for key, value in flat.items():  # float32 as Lightning logged them: a bf16 sum stops growing
+                self._epoch_loss_sums[key] = self._epoch_loss_sums.get(key, 0) + value.float() * size
             self._epoch_scenes += size
         else:
             self.log_dict(flat, batch_size=size, on_step=False, on_epoch=True, sync_dist=True)
@@ -175,8 +175,14 @@ class CascadeModule(pl.LightningModule):
                 # torchmetrics states are already reduced over the DDP ranks.
                 self.log_dict({f"{split}/{name}/{key}": float(value) for key, value in metrics.items()})
 
-    def on_train_epoch_start(self) -> None:
+    def _reset_epoch_losses(self) -> None:
         self._epoch_loss_sums, self._epoch_scenes = {}, 0
+
+    def on_train_start(self) -> None:
+        self._reset_epoch_losses()  # a fit resumed mid-epoch skips on_train_epoch_start
+
+    def on_train_epoch_start(self) -> None:
+        self._reset_epoch_losses()
 
     def _log_epoch_losses(self) -> None:
         """The epoch's training losses, each the mean over every rank's scenes.
@@ -184,9 +190,12 @@ class CascadeModule(pl.LightningModule):
         Reduced here, not by Lightning's ``sync_dist``: Lightning reduces such a value when a
         figure is first asked for, and at an epoch's end the progress bar asks first -- on rank 0
         alone, before this hook -- so rank 0's all-reduce met the other ranks' gather of the train
-        mIoU below, and a DDP run with a progress bar hung at the end of its first epoch. Every
-        collective of the epoch's end is in this hook, in the same order on every rank (the
-        sampler gives every rank as many batches, so each has these sums)."""
+        mIoU below, and a DDP run with a progress bar hung at the end of its first epoch. The
+        module's collectives of the epoch's end are all in this hook, in the same order on every
+        rank, and the training logs hold no ``sync_dist`` value for the bar to start one (a
+        ``sync_dist=True, on_epoch=True`` log in ``training_step`` would bring the hang back). Every
+        rank has these sums under the same keys: the sampler gives every rank as many batches, and
+        every stage returns the same loss keys each step."""
         if not self._epoch_loss_sums:
             return
         names = sorted(self._epoch_loss_sums)
@@ -195,6 +204,7 @@ class CascadeModule(pl.LightningModule):
         total = self.trainer.strategy.reduce(sums, reduce_op="sum")
         self.log_dict({f"{name}_epoch": float(value) for name, value in zip(names, total[:-1] / total[-1])},
                       on_step=False, on_epoch=True)
+        self._reset_epoch_losses()
 
     def on_train_epoch_end(self) -> None:
         self._log_epoch_losses()
