@@ -250,7 +250,7 @@ def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
         callback = RNGState()
         callback.load_state_dict(stored)
         with pytest.MonkeyPatch.context() as patch:
-            patch.setattr("mtc.engine.resume._world", lambda trainer: (2, 0))
+            patch.setattr("mtc.engine.resume.distributed_world", lambda: (2, 0))
             callback.setup(None, None, "fit")
             with pytest.warns(UserWarning, match=warning):
                 callback.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)
@@ -258,7 +258,7 @@ def test_rng_state_of_fewer_processes_restores_the_ones_it_has_and_warns():
     other = RNGState()
     other.load_state_dict({"ranks": [state]})
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr("mtc.engine.resume._world", lambda trainer: (2, 1))
+        patch.setattr("mtc.engine.resume.distributed_world", lambda: (2, 1))
         other.setup(None, None, "fit")
         with pytest.warns(UserWarning):
             other.on_train_batch_start(SimpleNamespace(global_step=4), None, None, 0)

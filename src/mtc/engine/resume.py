@@ -35,6 +35,8 @@ import torch
 from pytorch_lightning.callbacks import Callback
 from pytorch_lightning.utilities import rank_zero_warn
 
+from ..data.dataset import distributed_world
+
 
 def collect_rng_state() -> dict[str, Any]:
     """The global random states as weights-only-safe values (tensors, ints, lists, strings)."""
@@ -77,13 +79,6 @@ def seed_rank_stream(seed: int, rank: int, *salt: int) -> None:
     random.seed(stream_seed)
 
 
-def _world(trainer: pl.Trainer) -> tuple[int, int]:
-    """(number of processes, this one's global rank) of a fit; (1, 0) outside DDP."""
-    if trainer.world_size > 1 and torch.distributed.is_available() and torch.distributed.is_initialized():
-        return trainer.world_size, trainer.global_rank
-    return 1, 0
-
-
 class RNGState(Callback):
     """The global random streams of training: one per rank, saved in every checkpoint and set back
     by a resume just before its first training batch, the point of the stream where the interrupted
@@ -108,7 +103,7 @@ class RNGState(Callback):
         self._world = (1, 0)
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
-        self._world = _world(trainer)
+        self._world = distributed_world()  # the fit's process group, set up before this hook
 
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         world, rank = self._world
