@@ -184,6 +184,15 @@ def test_ddp_ranks_train_on_disjoint_shards_and_validate_every_scene_once(ddp_ru
     assert sorted(len(rank["val"]) for rank in ranks) == [1, 2]
 
 
+def test_ddp_run_logs_its_reduced_epoch_figures_without_lightnings_sync_dist_advice(ddp_run):
+    """The epoch losses and the train / val metrics are reduced over the ranks before they are
+    logged; Lightning, which cannot know that, advised ``sync_dist=True`` for each of them (34
+    warnings in this run, 35 in a painted 2d3d2d3d)."""
+    log = (ddp_run.parent / "run.log").read_text()
+    assert "train/seg3dto2d/loss_epoch" in (ddp_run / "csv" / "version_0" / "metrics.csv").read_text()
+    assert "sync_dist=True)` when logging on epoch level" not in log
+
+
 def test_ddp_ranks_draw_random_streams_of_their_own_and_the_checkpoint_keeps_each(ddp_run):
     """Every rank was seeded alike, so they drew the same dropout masks, fusion dropout and point
     samplings for their different scenes; the checkpoint kept rank 0's stream alone."""

@@ -31,11 +31,14 @@ The optimiser gets one parameter group per modality over all stages (weight deca
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+import re
+import warnings
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.utilities.warnings import PossibleUserWarning
 from torch import nn
 
 from ..data import batch as keys
@@ -46,6 +49,20 @@ from .stage import DEFAULT_WEIGHT_DECAY, Stage, batch_size, configure_modality_o
 
 # Added by a recursive forward: (boxes, scores, class probabilities) of every pass, concatenated over K.
 ENSEMBLE_CANDIDATES = "cascade_candidates"
+
+_HUSHED_SYNC_ADVICE: set[str] = set()
+
+
+def hush_sync_dist_advice(names: Iterable[str]) -> None:
+    """Silences Lightning's advice to log ``names`` with ``sync_dist=True``, for figures already
+    reduced over every rank when they are logged. Lightning gives that advice (a PossibleUserWarning,
+    35 of them in a painted 2d3d2d3d DDP run) for every epoch-level tensor it has not reduced itself,
+    and cannot know these were; a filter per exact name, so its advice on any other figure remains."""
+    for name in names:
+        if name not in _HUSHED_SYNC_ADVICE:
+            _HUSHED_SYNC_ADVICE.add(name)
+            warnings.filterwarnings("ignore", category=PossibleUserWarning,
+                                    message=re.escape(f"It is recommended to use `self.log({name!r}, ..., sync_dist=True)`"))
 
 
 class CascadeModule(pl.LightningModule):
@@ -171,9 +188,13 @@ class CascadeModule(pl.LightningModule):
     def _log_epoch_metrics(self, split: str) -> None:
         for name, stage in self.stages.items():
             metrics = stage.compute_metrics(split)
-            if metrics:
-                # torchmetrics states are already reduced over the DDP ranks.
-                self.log_dict({f"{split}/{name}/{key}": float(value) for key, value in metrics.items()})
+            if metrics:  # torchmetrics states are already reduced over the DDP ranks
+                self._log_reduced({f"{split}/{name}/{key}": float(value) for key, value in metrics.items()})
+
+    def _log_reduced(self, figures: dict[str, float]) -> None:
+        """Logs epoch figures that every rank already holds reduced over all ranks."""
+        hush_sync_dist_advice(figures)
+        self.log_dict(figures, on_step=False, on_epoch=True)
 
     def _reset_epoch_losses(self) -> None:
         self._epoch_loss_sums, self._epoch_scenes = {}, 0
@@ -202,8 +223,7 @@ class CascadeModule(pl.LightningModule):
         sums = torch.stack([self._epoch_loss_sums[name] for name in names]
                            + [torch.tensor(float(self._epoch_scenes), device=self.device)])
         total = self.trainer.strategy.reduce(sums, reduce_op="sum")
-        self.log_dict({f"{name}_epoch": float(value) for name, value in zip(names, total[:-1] / total[-1])},
-                      on_step=False, on_epoch=True)
+        self._log_reduced({f"{name}_epoch": float(value) for name, value in zip(names, total[:-1] / total[-1])})
         self._reset_epoch_losses()
 
     def on_train_epoch_end(self) -> None:
