@@ -358,3 +358,27 @@ def test_fewer_validation_batches_than_processes_is_refused_before_the_fit(tmp_p
     (tmp_path / "not_yet" / "val_data_idx.txt").write_text("1\n2\n")
     with pytest.raises(ConfigError, match="the 2 validation scenes"):
         check_validation_shards(cfg(50, 2), 2)
+
+
+def test_a_fit_gives_back_the_cpu_threads_lightning_split_between_its_processes(monkeypatch):
+    """Lightning's DDP launcher sets each process's share of the CPU threads and leaves it: rank 0
+    evaluated alone on it after the fit (its boxes an ulp off mtc-eval's on a 2-core CPU), and a
+    painted cascade's fit inherited the Painter's OMP_NUM_THREADS."""
+    from lightning_fabric.utilities.distributed import _set_num_threads_if_needed
+
+    from mtc.engine.train import cpu_threads_kept
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr("lightning_fabric.utilities.distributed._num_cpus_available", lambda: 4)
+    before = torch.get_num_threads()
+    try:
+        with cpu_threads_kept():
+            _set_num_threads_if_needed(num_processes=4)  # what the launcher does at fit time
+            assert torch.get_num_threads() == 1 and os.environ["OMP_NUM_THREADS"] == "1"
+        assert torch.get_num_threads() == before and "OMP_NUM_THREADS" not in os.environ
+        monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's own setting is kept as it was
+        with cpu_threads_kept():
+            os.environ["OMP_NUM_THREADS"] = "1"
+        assert os.environ["OMP_NUM_THREADS"] == "3"
+    finally:
+        torch.set_num_threads(before)

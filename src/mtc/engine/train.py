@@ -13,6 +13,7 @@ figures of the base evaluation and of every variant) / failed.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import logging
@@ -92,7 +93,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
-        trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+        with cpu_threads_kept():
+            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
         save_final_last_checkpoint(trainer)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
@@ -104,6 +106,24 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         raise
     finish_loggers(trainer.loggers)
     return figures
+
+
+@contextlib.contextmanager
+def cpu_threads_kept():
+    """Gives the process back the CPU threads it had before a DDP fit. Lightning splits a machine's
+    threads between its processes (``torch.set_num_threads`` and ``OMP_NUM_THREADS``, unless set)
+    and leaves them so: rank 0 then evaluated alone on its share (one of two threads on a 2-core
+    CPU, its boxes off mtc-eval's by an ulp), and a painted cascade's fit found the Painter's split
+    already made."""
+    threads, omp = torch.get_num_threads(), os.environ.get("OMP_NUM_THREADS")
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+        if omp is None:
+            os.environ.pop("OMP_NUM_THREADS", None)
+        else:
+            os.environ["OMP_NUM_THREADS"] = omp
 
 
 PATH_KEYS = ("data.root", "data.painter_cache_dir", "data.point_cache_dir",
