@@ -137,6 +137,21 @@ def test_image_size_disagreeing_with_calibration(writable_mini):
     _expect(SUNRGBDReader(writable_mini), "000002", "image/000002.jpg", "image size disagrees with the calibration")
 
 
+def test_an_exif_orientation_tag_does_not_turn_the_image_away_from_its_points(writable_mini):
+    """MATLAB's imread (the points' colours) and mtc-data convert ignore the tag; decoding with it
+    rotated the image 180 degrees under the points without a word (orientation 3)."""
+    path = writable_mini / "image" / "000001.jpg"
+    original = SUNRGBDReader(writable_mini, use_cache=False).read_scene("000001")
+    tiff = b"MM\x00\x2a\x00\x00\x00\x08" + b"\x00\x01" + b"\x01\x12\x00\x03\x00\x00\x00\x01\x00\x03\x00\x00" + b"\x00" * 4
+    exif = b"Exif\x00\x00" + tiff
+    data = path.read_bytes()
+    path.write_bytes(data[:2] + b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif + data[2:])
+    scene = SUNRGBDReader(writable_mini, use_cache=False).read_scene("000001")
+    assert np.array_equal(scene.image, original.image)
+    colours = scene.image[scene.pixels[:, 1], scene.pixels[:, 0]] / 255.0
+    assert np.abs(colours - scene.points[:, 3:6]).mean() < 1e-3
+
+
 def test_corrupt_cache_file(writable_mini, capsys):
     assert cache_dataset(writable_mini, workers=1) == 0
     reader = SUNRGBDReader(writable_mini)

@@ -289,7 +289,10 @@ class SUNRGBDReader:
             raise DataError("image file is missing", scene_id, path) from error
         except OSError as error:
             raise DataError(f"cannot read image file ({error.strerror or error})", scene_id, path) from error
-        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
+        # The pixels as stored, as MATLAB's imread and mtc-data convert read them: the points' colours
+        # and the calibration are of that grid, so an EXIF orientation tag must not turn it.
+        flags = cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+        image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags) if data else None
         if image is None:
             raise DataError("image cannot be decoded (corrupt or not an image)", scene_id, path)
         # cvtColor, not a copy of image[:, :, ::-1]: 0.06 ms against 2.2 ms for a 730 x 530 image
