@@ -84,8 +84,9 @@ def random_points_and_boxes(seed: int, num_points: int = 3000, num_boxes: int = 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_the_compiled_selections_equal_their_torch_twins_and_the_containment_matrix(dtype):
     points, boxes = random_points_and_boxes(3, dtype=dtype)
+    points[torch.arange(3), torch.arange(3)] = float("nan")  # a NaN coordinate is in no box, on either path
     inside = points_in_boxes(points, boxes)
-    assert torch.equal(inside, points_in_boxes_torch(points, boxes))
+    assert torch.equal(inside, points_in_boxes_torch(points, boxes)) and not inside[:3].any()
     for function, twin, extra in ((first_containing_box, first_containing_box_torch, ()),
                                   (boxes_holding_points, boxes_holding_points_torch, (25,)),
                                   (first_points_in_boxes, first_points_in_boxes_torch, (20,))):

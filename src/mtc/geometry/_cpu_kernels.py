@@ -19,15 +19,16 @@ import numpy as np
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _inside(px, py, pz, boxes: np.ndarray, j: int, cos, sin, eps: float) -> bool:
-    """Point (px, py, pz) in box ``j`` (faces included). A NaN coordinate compares False to every
-    bound, so it never fails a test: written as "not outside", exactly the original loop's rule."""
-    if abs(pz - boxes[j, 2]) > boxes[j, 5] / 2 + eps:
+    """Point (px, py, pz) in box ``j`` (faces included). Each test is written as "not within", so a
+    NaN coordinate, which compares False to every bound, is outside every box, as in the torch twin
+    (it was inside every box here, and in no box there)."""
+    if not abs(pz - boxes[j, 2]) <= boxes[j, 5] / 2 + eps:
         return False
     ox = px - boxes[j, 0]
     oy = py - boxes[j, 1]
-    if abs(ox * cos + oy * sin) > boxes[j, 3] / 2 + eps:
+    if not abs(ox * cos + oy * sin) <= boxes[j, 3] / 2 + eps:
         return False
-    if abs(oy * cos - ox * sin) > boxes[j, 4] / 2 + eps:
+    if not abs(oy * cos - ox * sin) <= boxes[j, 4] / 2 + eps:
         return False
     return True
 
