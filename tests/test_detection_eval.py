@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from mtc.data.classes import CLASS_NAMES
 from mtc.data.sunrgbd import SUNRGBDReader
-from mtc.evaluation import MAP_IOU_THRESHOLDS, EvaluationInputError, evaluate_detections, voc_ap
+from mtc.evaluation import MAP_IOU_THRESHOLDS, EvaluationInputError, evaluate_detections, threshold_key, voc_ap
 from mtc.geometry import box3d_iou_aligned
 
 _spec = importlib.util.spec_from_file_location(
@@ -42,6 +42,13 @@ def test_default_thresholds_are_the_papers_fifteen():
     assert len(MAP_IOU_THRESHOLDS) == 15
     np.testing.assert_allclose(MAP_IOU_THRESHOLDS, np.arange(0.25, 0.951, 0.05), atol=1e-12)
     assert MAP_IOU_THRESHOLDS[9] == 0.7
+
+
+def test_a_threshold_finer_than_a_hundredth_keeps_its_digits_in_the_keys():
+    preds, gts = good_pair()
+    flat = evaluate_detections(preds, gts, iou_thresholds=(0.125, 0.5)).to_flat_dict()
+    assert "AP@0.125" in flat and "AP@0.50" in flat and "AP@0.12" not in flat
+    assert [threshold_key(t) for t in MAP_IOU_THRESHOLDS[:3]] == ["0.25", "0.30", "0.35"]
 
 
 def test_perfect_detections_give_ap_one():

@@ -2,7 +2,7 @@
 seeds (the paper uses 5) and report mean +- std of every metric.
 
 One pass gives a flat ``{metric: value}``: the 3D detection figures of the cascade's final boxes
-(``mAP``, ``AP@0.25``, ``AP/<class>@0.25``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
+(``mAP``, ``AP@0.25``, ``AP@0.25/<class>``, ... -- :meth:`DetectionResult.to_flat_dict`) when it
 has a 3D stage, and for every 2D stage and head ``<stage>/<head>/mIoU``, ``<stage>/<head>/IoU/<label>``
 (heads ``dl3``, ``aux`` and their ensemble ``dl3+aux``), on the generated 2D ground truth.
 :func:`evaluate_model` also keeps three things of its first pass (:class:`EvaluatedResult`): the

@@ -69,8 +69,10 @@ class EvaluationInputError(ValueError):
 
 
 def threshold_key(threshold: float) -> str:
-    """The name a threshold has in result keys: ``0.25 -> "0.25"``, ``0.5 -> "0.50"``."""
-    return f"{threshold:.2f}"
+    """The name a threshold has in result keys: ``0.25 -> "0.25"``, ``0.5 -> "0.50"``; one with
+    more digits keeps them, ``0.125 -> "0.125"`` (not the "0.12" of another threshold)."""
+    short = f"{threshold:.2f}"
+    return short if float(short) == float(threshold) else repr(float(threshold))
 
 
 @dataclass(frozen=True)
