@@ -36,6 +36,14 @@ def test_label_line_converts_to_the_box_convention(tmp_path):
     np.testing.assert_allclose(labels.boxes_2d[0], [327, 151, 327 + 346, 151 + 320])
 
 
+def test_a_non_finite_value_fails_the_scene_only_in_a_line_of_an_evaluated_class(tmp_path):
+    values = "328 152 346 320 1.047307 4.168696 -0.246859 0.943792 1.151035 0.984807 -0.124529 -0.992216"
+    labels = parse_label_lines(f"lamp {values.replace('328', 'NaN')}\nbed {values}\n", "000001", tmp_path / "x.txt")
+    assert labels.skipped_names == {"lamp": 1} and labels.labels.tolist() == [CLASS_TO_INDEX["bed"]]
+    with pytest.raises(DataError, match="line 2 has a non-finite value"):
+        parse_label_lines(f"lamp {values}\nchair {values.replace('346', 'inf')}\n", "000001", tmp_path / "x.txt")
+
+
 def test_boxes_hold_their_objects_points(sunrgbd_mini):
     """Convention check on real data: the annotated boxes contain dense point clusters, which
     turning them by 90 degrees (swapping dx and dy's meaning) would not."""

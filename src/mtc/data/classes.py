@@ -15,8 +15,8 @@ CLASS_NAMES: tuple[str, ...] = (
 NUM_CLASSES = len(CLASS_NAMES)
 CLASS_TO_INDEX = {name: index for index, name in enumerate(CLASS_NAMES)}
 
-# Mean full sizes (dx along the heading, dy across, dz up) in metres over SUN RGB-D v2 train,
-# as VoteNet and MMDetection3D use them for size-class anchors.
+# Full sizes (dx along the heading, dy across, dz up) in metres per class, VoteNet's size-class
+# anchors (its type_mean_size, the medians over SUN RGB-D v2 train, not means), as MMDetection3D uses them.
 MEAN_SIZES = np.array([
     [2.114256, 1.620300, 0.927272],  # bed
     [0.791118, 1.279516, 0.718182],  # table

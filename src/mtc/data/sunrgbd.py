@@ -139,11 +139,11 @@ def parse_label_lines(text: str, scene_id: str, path: Path) -> Labels:
             values = np.array([float(v) for v in fields[1:]], dtype=np.float64)
         except ValueError as error:
             raise DataError(f"line {line_number} is not numeric ({error})", scene_id, path) from error
-        if not np.isfinite(values).all():
-            raise DataError(f"line {line_number} has a non-finite value", scene_id, path)
-        if name not in CLASS_TO_INDEX:
+        if name not in CLASS_TO_INDEX:  # read past, whatever its values: a lamp's NaN is no scene's loss
             skipped[name] = skipped.get(name, 0) + 1
             continue
+        if not np.isfinite(values).all():
+            raise DataError(f"line {line_number} has a non-finite value", scene_id, path)
         xmin, ymin, w2d, h2d, cx, cy, cz, c1, c2, c3, ox, oy = values
         if min(c1, c2, c3) <= 0:
             dropped += 1

@@ -41,7 +41,8 @@ IMAGENET_STD_RGB = (58.395, 57.12, 57.375)
 # The SUN RGB-D toolbox clips depth at 8 m when it builds the point clouds (the four real scenes
 # reach 8.00005 m), so depth / 8 fills [0, 1] and almost nothing is clipped.
 DEFAULT_MAX_DEPTH = 8.0
-# Floor height estimate: this percentile of the points' z (VoteNet: np.percentile(z, 0.99)).
+# Floor height estimate: this percentile of the points' z. VoteNet takes np.percentile(z, 0.99), the
+# 0.99th percentile; the two differ by a point or so of the lowest 1 %, a negligible height.
 FLOOR_PERCENTILE = 1.0
 
 
