@@ -142,6 +142,20 @@ def test_loss_targets_on_a_perfect_prediction_are_zero():
     assert float(loss(prediction, gt, labels, valid)["semantic"]) > 10
 
 
+def test_vote_loss_of_several_votes_per_seed_is_the_nearest_vote_target_pair():
+    """vote_factor F > 1 (VotingModule's option): each seed's F votes, seed-major, against its up to
+    3 targets; VoteNet charges the nearest pair (the loss failed on the shape mismatch before)."""
+    loss = VoteNetLoss()
+    gt = torch.tensor([[[0.0, 2.0, -0.5, 1.0, 0.6, 0.8, 0.4], [0.2, 2.0, -0.5, 1.0, 1.0, 1.0, 0.0]]])
+    valid = torch.tensor([[True, True]])
+    seeds = torch.tensor([[[0.1, 2.0, -0.5], [5.0, 5.0, 5.0]]])  # the first in both boxes, the second in none
+    votes = torch.tensor([[[1.0, 2.0, -0.5], [0.3, 2.0, -0.5], [0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]])  # (1, 2 x 2, 3)
+    # Seed 0: vote (0.3, 2, -0.5) is 0.1 from the second box's centre, the nearest of the four pairs.
+    assert float(loss.vote_loss(seeds, votes, gt, valid)) == pytest.approx(0.1, abs=1e-6)
+    one_vote = votes.reshape(1, 2, 2, 3)[:, :, 0]  # vote_factor 1: the first vote of each seed
+    assert float(loss.vote_loss(seeds, one_vote, gt, valid)) == pytest.approx(0.8, abs=1e-6)
+
+
 def test_scenes_without_gt_and_padding_do_not_break_the_loss():
     torch.manual_seed(2)
     net = tiny_votenet()

@@ -73,7 +73,10 @@ class VoteNetLoss(nn.Module):
         ranked = torch.where(slot < count, ranked, ranked[..., :1])
         centres = torch.gather(gt_boxes[..., :3][:, None].expand(-1, seed_xyz.shape[1], -1, -1), 2,
                                ranked[..., None].expand(-1, -1, -1, 3))  # (B, S, V, 3)
-        distance = (vote_xyz[:, :, None, :] - centres).abs().sum(-1).min(-1).values  # L1, nearest target
+        # Each seed's vote_factor votes (seed-major, as VotingModule lays them out) against its
+        # targets: the L1 distance of the nearest (vote, target) pair, VoteNet's min over both.
+        votes = vote_xyz.reshape(*seed_xyz.shape[:2], -1, 1, 3)  # (B, S, F, 1, 3)
+        distance = (votes - centres[:, :, None]).abs().sum(-1).flatten(-2).min(-1).values
         return _masked_mean(distance, has_object)
 
     def forward(self, prediction: dict[str, torch.Tensor], gt_boxes: torch.Tensor, gt_labels: torch.Tensor,
