@@ -9,20 +9,38 @@ rows use it:
 
 Both splits are painted (the val split too: this is an upper bound, not a detector). An
 interrupted painting resumes; a folder that another source painted is refused (``--overwrite``
-repaints it).
+repaints it). The maps follow the labels, which the cache's per-map file digests (image, depth,
+calibration) do not cover, so the source names the label version and a digest of the painted
+scenes' label files: after a relabelling, or with ``--label-version v1`` into a v2 folder, the old
+masks are refused instead of kept.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import sys
 from pathlib import Path
 
+from mtc.data.cache import file_digest
 from mtc.data.datamodule import SUNRGBDDataModule
 from mtc.data.errors import DataError
+from mtc.data.sunrgbd import SUNRGBDReader
 from mtc.engine.paint import DEFAULT_CACHE_FOLDER, DEFAULT_SPLITS, GroundTruthPainter, paint
 
 SOURCE = "ground truth: the projected 2D masks, one-hot (scripts/paint_ground_truth.py)"
+
+
+def labels_digest(root: Path, label_version: str, splits: list[str]) -> str:
+    """SHA-1 over the painted scenes' ids and their label files' SHA-1s (a missing file counts as
+    such; the painting names it)."""
+    reader = SUNRGBDReader(root, label_version)
+    digest = hashlib.sha1()
+    for split in splits:
+        for scene_id in reader.scene_ids(split):
+            path = reader.label_path(scene_id)
+            digest.update(f"{split} {scene_id} {file_digest(path) if path.is_file() else 'missing'}\n".encode())
+    return digest.hexdigest()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -40,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
                                    pin_memory=False)
     try:
         datamodule.prepare_data()
-        report = paint(GroundTruthPainter(), datamodule, out, splits=args.splits, source=SOURCE,
+        source = f"{SOURCE}, labels {args.label_version} sha1 {labels_digest(args.root, args.label_version, args.splits)}"
+        report = paint(GroundTruthPainter(), datamodule, out, splits=args.splits, source=source,
                        overwrite=args.overwrite, progress=False)
     except (DataError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -213,6 +213,17 @@ def test_ground_truth_painting_script_paints_the_one_hot_masks(mixed_root, tmp_p
     assert "reference/meta.json: the cache was painted by" in capsys.readouterr().err
     assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0", "--overwrite"]) == 0
     assert "train: 4 written" in capsys.readouterr().out
+    # The masks follow the labels, which the per-map digests do not cover: a relabelled scene's
+    # folder is refused, not kept with its old masks ("0 written, 6 skipped" before).
+    label = sorted((mixed_root / "label").glob("*.txt"))[0]
+    text = label.read_text()
+    name, rest = text.split(" ", 1)
+    try:
+        label.write_text(("sofa" if name != "sofa" else "bed") + " " + rest)
+        assert script.main([str(mixed_root), "--out", str(out), "--workers", "0"]) == 1
+        assert "ground_truth/meta.json: the cache was painted by" in capsys.readouterr().err
+    finally:
+        label.write_text(text)  # the dataset is the module's
 
 
 def test_resized_batches_go_back_to_the_native_pixels(mixed_root, tmp_path):

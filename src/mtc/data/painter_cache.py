@@ -7,8 +7,9 @@ C x H x W x 4 B = 11 x 530 x 730 x 4 B = 17 MB a scene, 176 GB for SUN RGB-D's 1
 the cache stores them compactly:
 
 * **downsampled** by ``downsample`` (default 4) with area averaging (``cv2.INTER_AREA``, which
-  keeps probabilities summing to 1). The 2D network predicts at stride 8 and upsamples, so
-  factor 4 loses nothing it resolved;
+  keeps probabilities summing to 1). The 2D network's DL3 head predicts at stride 4 and
+  upsamples, so factor 4 keeps what it resolved, bilinear detail aside (the painted points differ
+  from the network's own probabilities by about 0.001 on average, uint8 rounding included);
 * **quantised** to ``uint8`` (``round(p * 255)``, error <= 1/510; the default) or stored as
   ``float16``.
 
