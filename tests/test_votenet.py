@@ -156,6 +156,26 @@ def test_vote_loss_of_several_votes_per_seed_is_the_nearest_vote_target_pair():
     assert float(loss.vote_loss(seeds, one_vote, gt, valid)) == pytest.approx(0.8, abs=1e-6)
 
 
+def test_conv_init_kaiming_starts_the_point_mlps_as_votenets_sharedmlp():
+    """VoteNet's SharedMLP initialises its convs Kaiming-normal (std sqrt(2 / fan_in)), 2.45x
+    PyTorch's default; the voting and proposal layers keep PyTorch's."""
+    nets = {}
+    for conv_init in ("pytorch", "kaiming"):
+        torch.manual_seed(0)
+        nets[conv_init] = VoteNet(conv_init=conv_init)
+    first = {name: net.backbone.set_abstractions[0].mlp[0].weight for name, net in nets.items()}
+    fan_in = first["kaiming"].shape[1]
+    assert float(first["kaiming"].std()) == pytest.approx(math.sqrt(2 / fan_in), rel=0.1)
+    assert float(first["pytorch"].std()) == pytest.approx(math.sqrt(1 / (3 * fan_in)), rel=0.1)
+    aggregation = nets["kaiming"].proposal_head.aggregation.mlp[0].weight
+    assert float(aggregation.std()) == pytest.approx(math.sqrt(2 / aggregation.shape[1]), rel=0.05)
+    for name in ("voting", "proposal_head.layers"):
+        a, b = (dict(net.named_parameters()) for net in nets.values())
+        assert all(torch.equal(a[key], b[key]) for key in a if key.startswith(name)), name
+    with pytest.raises(ValueError, match="conv_init must be one of"):
+        VoteNet(conv_init="xavier")
+
+
 def test_scenes_without_gt_and_padding_do_not_break_the_loss():
     torch.manual_seed(2)
     net = tiny_votenet()

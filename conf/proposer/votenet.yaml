@@ -2,6 +2,10 @@
 _target_: mtc.models.proposer.Proposer
 network:
   _target_: mtc.models.votenet.VoteNet
+  # The point MLPs' first weights: pytorch (PyTorch's default) | kaiming (VoteNet's SharedMLP init,
+  # Kaiming-normal, 2.45x larger). One main-job run each (2026-12-24): 15.0 / 1.7 / 3.4 against
+  # 13.9 / 1.6 / 3.3 AP@0.25 / AP@0.50 / mAP, within the evaluation seeds' spread (docs/results.md).
+  conv_init: pytorch
   backbone:
     _target_: mtc.models.pointnet2.PointNet2Backbone
     input_feature_dim: null       # null: 1 (height) + the data's painted channels (data.painter_channels)

@@ -89,6 +89,27 @@ class FeaturePropagation(nn.Module):
         return self.mlp(interpolated.transpose(1, 2)).transpose(1, 2).contiguous()
 
 
+# How the point MLPs' convs start: PyTorch's default (kaiming_uniform with a = sqrt(5)), or VoteNet's
+# SharedMLP init, Kaiming-normal with the ReLU gain, 2.45x larger. BN follows every such conv, so the
+# forward is the same either way; AdamW's steps are of a size, so the scale sets how fast the weights'
+# directions move.
+CONV_INITS = ("pytorch", "kaiming")
+
+
+def init_point_mlps(module: nn.Module, conv_init: str) -> None:
+    """Re-initialise the convs of every SetAbstraction / FeaturePropagation MLP in ``module`` by
+    ``conv_init`` (:data:`CONV_INITS`); ``"pytorch"`` leaves them, drawing no random number."""
+    if conv_init not in CONV_INITS:
+        raise ValueError(f"conv_init must be one of {CONV_INITS}, got {conv_init!r}")
+    if conv_init == "pytorch":
+        return
+    for part in module.modules():
+        if isinstance(part, (SetAbstraction, FeaturePropagation)):
+            for layer in part.mlp:
+                if isinstance(layer, (nn.Conv1d, nn.Conv2d)):
+                    nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+
+
 @dataclass
 class BackboneOutput:
     seed_xyz: torch.Tensor        # (B, S, 3)

@@ -15,7 +15,7 @@ from torch import nn
 from ..data.classes import NUM_CLASSES
 from ..ops import FPSBackend, furthest_point_sample
 from .box_coder import BoxCoder
-from .pointnet2 import PointNet2Backbone, SetAbstraction
+from .pointnet2 import PointNet2Backbone, SetAbstraction, init_point_mlps
 
 
 class VotingModule(nn.Module):
@@ -139,14 +139,20 @@ class ProposalHead(nn.Module):
 
 
 class VoteNet(nn.Module):
-    """Points (B, N, 3 + F) -> proposals. Parts are injected; defaults build VoteNet for SUN RGB-D."""
+    """Points (B, N, 3 + F) -> proposals. Parts are injected; defaults build VoteNet for SUN RGB-D.
+
+    ``conv_init``: how the point MLPs (backbone, vote aggregation) start
+    (:data:`mtc.models.pointnet2.CONV_INITS`): ``"pytorch"`` (the default, and every result in
+    docs/results.md) or ``"kaiming"``, VoteNet's SharedMLP init (Kaiming-normal, fan in); the voting
+    and proposal layers keep PyTorch's, as in VoteNet."""
 
     def __init__(self, backbone: PointNet2Backbone | None = None, voting: VotingModule | None = None,
-                 proposal_head: ProposalHead | None = None):
+                 proposal_head: ProposalHead | None = None, conv_init: str = "pytorch"):
         super().__init__()
         self.backbone = backbone or PointNet2Backbone()
         self.voting = voting or VotingModule(self.backbone.out_channels)
         self.proposal_head = proposal_head or ProposalHead(seed_feature_dim=self.backbone.out_channels)
+        init_point_mlps(self, conv_init)
 
     @property
     def box_coder(self) -> BoxCoder:
