@@ -158,6 +158,32 @@ def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpo
             config_from_checkpoint(stored, [override])
 
 
+def test_an_override_keeps_the_kind_of_value_the_stored_key_has():
+    """The stored configuration has no schema: a group's settings replaced by a name, or a number by
+    a word, failed later with "'str' object has no attribute 'stages'" and the like."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.checkpoint import config_from_checkpoint
+
+    stored = {"mtc_config": {"cascade": {"name": "3d3d", "recursions": 1}, "data": {"batch_size": 8, "root": None},
+                             "proposer": {"nms_iou": 0.25, "flip": True, "points": [64, 32]}}}
+    cfg = config_from_checkpoint(stored, ["proposer.nms_iou=0", "data.root=/elsewhere", "data.batch_size=2",
+                                          "proposer.points=[8,4]", "cascade.name=other"])
+    assert cfg.proposer.nms_iou == 0 and cfg.data.batch_size == 2 and cfg.proposer.points == [8, 4]
+    for override, message in [
+        ("cascade=3d", r"'cascade' is a group .* cannot be switched at evaluation; override its keys instead "
+                       r"\(cascade\.<name>=\.\.\.\)$"),
+        ("data.batch_size=abc", r"data.batch_size is an integer in the checkpoint's configuration \(8\), got 'abc'$"),
+        ("data.batch_size=2.5", r"data.batch_size is an integer"),
+        ("cascade.recursions=true", r"cascade.recursions is an integer"),
+        ("proposer.nms_iou=nan", r"proposer.nms_iou is a number in the checkpoint's configuration \(0.25\), got 'nan'$"),
+        ("proposer.nms_iou=.nan", r"proposer.nms_iou must be a number, got NaN$"),
+        ("proposer.flip=1", r"proposer.flip is true or false"),
+        ("proposer.points=5", r"proposer.points is a list in the checkpoint's configuration \(\[64, 32\]\), got 5$"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            config_from_checkpoint(stored, [override])
+
+
 def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, monkeypatch):
     """The stored configuration is rebuilt with instantiate: an edited one, still weights_only-safe,
     named numpy.savetxt and mtc-eval wrote a file of the checkpoint's choosing."""

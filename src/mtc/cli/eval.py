@@ -196,6 +196,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         datamodule = build_datamodule(cfg)
+    except ConfigError as error:  # a data.* override the data module refuses (data.num_points=-5)
+        print(f"mtc-eval: error: {error}", file=sys.stderr)
+        return 2
+    try:
         datamodule.prepare_data()
         result = evaluate_model(model, datamodule, seeds=seeds, device=device, split=split,
                                 iou_thresholds=cfg.get("eval", {}).get("iou_thresholds"),
