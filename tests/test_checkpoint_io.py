@@ -134,11 +134,20 @@ def test_cpu_ddp_with_sync_batchnorm_is_a_config_error(tmp_path):
         build_trainer(cfg)
 
 
+def assert_refused(stored: dict, cases: list[tuple[str, str]]) -> None:
+    """Each override of ``cases`` is refused by config_from_checkpoint with a message matching its pattern."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.checkpoint import config_from_checkpoint
+
+    for override, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            config_from_checkpoint(stored, [override])
+
+
 def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpoint():
     """A checkpoint's stored configuration predates options added to mtc later: ``+key=value`` adds
     one under an existing group (mtc-eval last.ckpt +proposer.network.proposal_head.eval_cluster_sampling=seed_fps);
     ``key=value`` changes only keys it has, and the errors say which form to use."""
-    from mtc.engine.build import ConfigError
     from mtc.engine.checkpoint import config_from_checkpoint
 
     stored = {"mtc_config": {"proposer": {"network": {"proposal_head": {"num_proposals": 256}}}, "seed": 0}}
@@ -146,22 +155,19 @@ def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpo
                                           "seed=3"])
     assert cfg.proposer.network.proposal_head == {"num_proposals": 256, "eval_cluster_sampling": "seed_fps"}
     assert cfg.seed == 3 and stored["mtc_config"]["seed"] == 0
-    for override, message in [
+    assert_refused(stored, [
         ("proposer.network.proposal_head.radius=0.3",
          r"has no key 'proposer.network.proposal_head.radius'.*added with \+proposer.network.proposal_head.radius=\.\.\.$"),
         ("+seed=1", r"has 'seed' already \(change it with seed=\.\.\.\)$"),
         ("+voting.vote_factor=2", r"has no group 'voting' to add 'vote_factor' to$"),
         ("+seed.x=1", r"has no group 'seed' to add 'x' to$"),
         ("+=1", r"is not of the form key=value$"),
-    ]:
-        with pytest.raises(ConfigError, match=message):
-            config_from_checkpoint(stored, [override])
+    ])
 
 
 def test_an_override_keeps_the_kind_of_value_the_stored_key_has():
     """The stored configuration has no schema: a group's settings replaced by a name, or a number by
     a word, failed later with "'str' object has no attribute 'stages'" and the like."""
-    from mtc.engine.build import ConfigError
     from mtc.engine.checkpoint import config_from_checkpoint
 
     stored = {"mtc_config": {"cascade": {"name": "3d3d", "recursions": 1}, "data": {"batch_size": 8, "root": None},
@@ -169,7 +175,7 @@ def test_an_override_keeps_the_kind_of_value_the_stored_key_has():
     cfg = config_from_checkpoint(stored, ["proposer.nms_iou=0", "data.root=/elsewhere", "data.batch_size=2",
                                           "proposer.points=[8,4]", "cascade.name=other"])
     assert cfg.proposer.nms_iou == 0 and cfg.data.batch_size == 2 and cfg.proposer.points == [8, 4]
-    for override, message in [
+    assert_refused(stored, [
         ("cascade=3d", r"'cascade' is a group .* cannot be switched at evaluation; override its keys instead "
                        r"\(cascade\.<name>=\.\.\.\)$"),
         ("data.batch_size=abc", r"data.batch_size is an integer in the checkpoint's configuration \(8\), got 'abc'$"),
@@ -179,9 +185,7 @@ def test_an_override_keeps_the_kind_of_value_the_stored_key_has():
         ("proposer.nms_iou=.nan", r"proposer.nms_iou must be a number, got NaN$"),
         ("proposer.flip=1", r"proposer.flip is true or false"),
         ("proposer.points=5", r"proposer.points is a list in the checkpoint's configuration \(\[64, 32\]\), got 5$"),
-    ]:
-        with pytest.raises(ConfigError, match=message):
-            config_from_checkpoint(stored, [override])
+    ])
 
 
 def test_a_stored_configuration_may_instantiate_only_mtcs_own_classes(tmp_path, monkeypatch):
