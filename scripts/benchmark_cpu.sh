@@ -19,6 +19,7 @@ run() {  # run SUBDIR_PREFIX OVERRIDES...
         hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=${prefix}\${hydra.job.num}"
 }
 mkdir -p "$sweep_dir"
+rm -rf "$sweep_dir/.prepare"  # its own scratch run: a rerun into SWEEP_DIR starts it afresh
 # Synthesise and cache the rooms once, before two lanes would race to do it.
 mtc-train experiment=synthetic_benchmark_cpu "$rows=3d" trainer.max_steps=0 evaluate=false \
     hydra.run.dir="$sweep_dir/.prepare" > "$sweep_dir/prepare.log" 2>&1

@@ -255,6 +255,22 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     assert [path.stat().st_mtime_ns for path in before] == stamps
 
 
+def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained_run):
+    """hydra.run.dir=<a finished run> without ckpt_path trained from scratch into it, replacing its
+    last.ckpt, config.yaml and evaluation without a word, its epoch checkpoints left beside."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import train
+
+    tmp_path, _, _ = trained_run
+    before = sorted((tmp_path / "run").rglob("*"))
+    stamps = [path.stat().st_mtime_ns for path in before]
+    with pytest.raises(ConfigError, match=r"holds an earlier run's checkpoints \(.*\.ckpt.*\): resume it with "
+                                          r"ckpt_path=last, or train into another folder"):
+        train(compose_train(tmp_path, TINY + ["trainer.max_epochs=1"]))  # status.json included: untouched
+    assert sorted((tmp_path / "run").rglob("*")) == before
+    assert [path.stat().st_mtime_ns for path in before] == stamps
+
+
 def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path, caplog):
     from mtc.engine.build import ConfigError
     from mtc.engine.train import check_resume_checkpoint

@@ -54,6 +54,8 @@ def train(cfg: DictConfig, summary: bool = True) -> float | None:
     runs its Painter first (:mod:`mtc.engine.pointpainting`). ``summary``: end with where the run
     landed and how to evaluate it again (rank 0, evaluated runs)."""
     started = time.monotonic()
+    if cfg.get("ckpt_path") is None:
+        check_no_earlier_run(Path(cfg.paths.output_dir))  # before status.json is written over the run's
     with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
         status["headline"] = fit_and_evaluate(cfg)
     base = {k: v for k, v in status["headline"].items() if k != VARIANTS_DIR}
@@ -185,6 +187,18 @@ def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
                           "hydra.run.dir=<run folder> resumes a run)")
     return Path(ckpt_path)
+
+
+def check_no_earlier_run(run_dir: Path) -> None:
+    """A fresh fit into a run folder that holds checkpoints (``hydra.run.dir`` of an earlier run)
+    would replace its last.ckpt, config.yaml and evaluation without a word, and leave its other
+    checkpoints beside the new ones: refused, naming the ways on."""
+    found = sorted((run_dir / "checkpoints").glob("*.ckpt")) if (run_dir / "checkpoints").is_dir() else []
+    if found:
+        raise ConfigError(f"{run_dir} holds an earlier run's checkpoints ({found[0].name}"
+                          f"{f' and {len(found) - 1} more' if len(found) > 1 else ''}): resume it with "
+                          "ckpt_path=last, or train into another folder (leave hydra.run.dir out for a new "
+                          "one, or delete this one)")
 
 
 def stored_config(checkpoint: Path) -> DictConfig:
