@@ -190,6 +190,7 @@ def load_model(path: str | Path, overrides: list[str] | None = None):
 def model_with_weights(cfg: DictConfig, state_dict: dict, source: str):
     """The model ``cfg`` describes (no ``<stage>.ckpt`` initialisation) holding exactly ``state_dict``,
     in eval mode; a :class:`CheckpointError` starting with ``source`` when the weights do not fit."""
+    check_finite_weights(state_dict, source)
     try:
         model = build_model(cfg, load_init_weights=False)
     except ConfigError as error:  # an override a stage refuses, e.g. refiner.fusion_test=dl4
@@ -204,6 +205,16 @@ def model_with_weights(cfg: DictConfig, state_dict: dict, source: str):
     return model.eval()
 
 
+def check_finite_weights(state_dict: dict, source: str) -> None:
+    """CheckpointError naming the first weight tensor with a NaN or an infinity: a diverged
+    training's weights otherwise fail deep in an op ("ball_query: xyz contains NaN")."""
+    broken = [key for key, tensor in state_dict.items()
+              if torch.is_tensor(tensor) and tensor.is_floating_point() and not torch.isfinite(tensor).all()]
+    if broken:
+        raise CheckpointError(f"{source}: {len(broken)} weight tensor(s) hold NaN or infinite values, e.g. "
+                              f"{broken[0]!r} (a training that diverged?)")
+
+
 def load_stage_weights(stage, name: str, path: str | Path) -> None:
     """Start ``stage`` from the weights of the stage called ``name`` in an mtc checkpoint (``<stage>.ckpt``)."""
     checkpoint = read_checkpoint(path)
@@ -212,6 +223,7 @@ def load_stage_weights(stage, name: str, path: str | Path) -> None:
     if not state:
         stored = sorted({key.split(".")[1] for key in checkpoint["state_dict"] if key.startswith("stages.")})
         raise CheckpointError(f"{path}: has no {name!r} stage to start from (its stages: {stored})")
+    check_finite_weights(state, f"{path} ({name} weights)")
     try:
         stage.load_state_dict(state, strict=True)
     except RuntimeError as error:
