@@ -146,6 +146,13 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert ("cannot build its model with these settings: proposer: nms_mode must be 'axis_aligned' or 'rotated', "
             "got 'bev'") in error
     assert "Traceback" not in error
+    diverged = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    name = next(key for key, value in diverged["state_dict"].items() if value.is_floating_point())
+    diverged["state_dict"][name][0] = float("nan")
+    torch.save(diverged, tmp_path / "diverged.ckpt")
+    assert main([str(tmp_path / "diverged.ckpt")]) == 2  # an 80-line traceback from ball_query before
+    assert f"1 weight tensor(s) hold NaN or infinite values, e.g. {name!r}" in (error := capsys.readouterr().err)
+    assert "diverged.ckpt" in error and "Traceback" not in error
     for override, message in (("cascade=3d3d", "'cascade' is a group of the checkpoint's configuration"),
                               ("data.num_points=-5", "data: num_points must be >= 1, got -5"),
                               ("data.batch_size=abc", "data.batch_size is an integer in the checkpoint's")):
@@ -247,6 +254,12 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
         assert f"stored in {checkpoint}" in message and "recipe.optimizer.lr=0.1 (the checkpoint's: 0.002)" in message
         assert "recipe.scheduler.milestones=[1] (the checkpoint's: [8])" in message
         assert "weight_decay" not in message and "betas" not in message  # unchanged keys are not named
+    # Another cascade's checkpoint failed inside the fit, after the data was prepared, with
+    # PyTorch's list of missing keys.
+    other = compose_train(tmp_path, TINY + [f"ckpt_path={checkpoint}", "cascade=3d3d"])
+    with pytest.raises(ConfigError, match=r"it holds cascade 3d \(stages \['proposer'\]\), not the configured "
+                                          r"cascade 3d3d \(stages \['proposer', 'refiner'\]\)"):
+        fit_and_evaluate(other)
     # Extending the run with the recipe it trained with passes the check.
     same = compose_train(tmp_path, TINY + ["ckpt_path=last", "trainer.max_epochs=3"])
     check_resumed_recipe(same, stored_config(checkpoint), checkpoint)

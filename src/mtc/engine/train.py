@@ -73,6 +73,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     check_evaluation(cfg)
     if resumed is not None:
         stored = stored_config(resumed)
+        check_resumed_cascade(cfg, stored, resumed)
         check_resumed_recipe(cfg, stored, resumed)
         cfg = paint_of_resumed_run(cfg, stored, resumed)
     if needs_painting(cfg):
@@ -212,6 +213,18 @@ def _leaves(node, prefix: str) -> dict[str, object]:
     if not isinstance(node, dict):
         return {prefix: node}
     return {key: value for name, child in node.items() for key, value in _leaves(child, f"{prefix}.{name}").items()}
+
+
+def check_resumed_cascade(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
+    """A resumed fit loads every weight of its checkpoint into the configured cascade: one of other
+    stages failed inside the fit, after the data and any Painter were prepared, with PyTorch's
+    list of missing keys. ConfigError naming both cascades, before anything runs."""
+    now, then = list(cfg.cascade.stages), list((stored.get("cascade") or {}).get("stages") or [])
+    if then and now != then:
+        raise ConfigError(f"ckpt_path={checkpoint}: it holds cascade {stored.cascade.get('name', '?')} "
+                          f"(stages {then}), not the configured cascade {cfg.cascade.get('name', '?')} "
+                          f"(stages {now}); resume it with its own cascade, or start the stages from it "
+                          f"with <stage>.ckpt=... instead")
 
 
 def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
