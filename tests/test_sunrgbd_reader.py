@@ -505,6 +505,18 @@ def test_corrupt_cached_maps_are_named(writable_mini):
     assert "maps_v2/000002.npz" in str(info.value) and "scene 000002" in str(info.value)
 
 
+def test_check_reads_the_cached_2d_maps_as_training_does(writable_mini, capsys):
+    """mtc-data check read the scenes without their maps: "4 good, 0 bad" over a corrupt cached map,
+    on which training then failed."""
+    assert cache_dataset(writable_mini, workers=1) == 0
+    capsys.readouterr()
+    assert check_dataset(writable_mini, workers=1) == 0
+    SUNRGBDReader(writable_mini).cache.maps_path("000003", "v2").write_bytes(b"PK broken zip")
+    assert check_dataset(writable_mini, workers=1) == 1
+    printed = capsys.readouterr().out
+    assert "000003" in printed and "cached 2D maps are corrupt" in printed
+
+
 def test_image_size_is_checked_with_cached_maps_too(writable_mini):
     import cv2
 

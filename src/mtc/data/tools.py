@@ -16,7 +16,6 @@ from .cache import ABSENT, COPIED, NO_SOURCE, STALE, STATUS_REASONS, UNRECORDED,
 from .classes import CLASS_NAMES, SEG_BACKGROUND, SEG_IGNORE
 from .errors import DataError
 from .painter_cache import PainterCache
-from .seg_gt import seg_gt_from_boxes
 from .sunrgbd import SPLITS, SUNRGBDReader
 
 
@@ -185,9 +184,9 @@ class _CheckJob:
         try:
             cached_points = (reader.cache.status(scene_id, reader.depth_path(scene_id)) if self.use_cache
                              else ABSENT)
-            scene = reader.read_scene(scene_id)
-            mask = seg_gt_from_boxes(scene.points, scene.pixels, scene.boxes, scene.labels,
-                                     scene.height, scene.width)
+            # With its 2D maps, as the dataset reads it: cached ones are read (a corrupt one is bad).
+            scene = reader.read_scene(scene_id, with_maps=True)
+            mask = scene.seg_gt
             if self.painter is not None:  # what a painted dataset checks: a good scene has its map
                 self.painter.read_map(scene_id, (scene.height, scene.width), scene.painter_inputs)
         except DataError as error:
