@@ -551,6 +551,13 @@ def test_ensure_dataset_reuses_replaces_or_refuses(tmp_path):
         ensure_dataset(out, 5, 1, seed=3, height=H, width=W)
     (out / META_FILE).unlink()          # a dataset of the user's own: taken as it is
     assert ensure_dataset(out, 5, 1, seed=3, height=H, width=W) == "reused"
+    # A folder of other things (data.root mistyped onto the user's own): a line that names it, no
+    # traceback advising --overwrite, a flag mtc-train does not have, onto the user's files.
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    with pytest.raises(DataError, match=r"mine: this folder is not empty and holds no dataset"):
+        ensure_dataset(tmp_path / "mine", 2, 1, seed=0, height=H, width=W)
+    assert sorted(path.name for path in (tmp_path / "mine").iterdir()) == ["notes.txt"]
 
 
 def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):

@@ -234,9 +234,11 @@ def ensure_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: int,
         try:
             generate_dataset(out, **arguments)
             return "written"
-        except FileExistsError:
-            if not (out / "train_data_idx.txt").is_file():
-                raise  # not a dataset: the folder holds something else
+        except FileExistsError as error:
+            if not (out / "train_data_idx.txt").is_file():  # not a dataset: the folder holds something else
+                raise DataError("this folder is not empty and holds no dataset (no train_data_idx.txt), so no "
+                                "synthetic scenes are written over what it holds: give a dataset's folder, or "
+                                "a new or empty one (mtc-train: data.root=...)", path=out) from error
     meta_path = out / META_FILE
     if not meta_path.is_file():
         return "reused"
