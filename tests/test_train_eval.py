@@ -171,6 +171,8 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
             "so this changes nothing" in capsys.readouterr().err)
     # Found before the evaluation (it used to fail after it, as a traceback), and a data error is a line.
     (run / "afile").write_text("x")
+    assert main([checkpoint, f"eval.output_dir={run / 'run' / 'evaluation'}"]) == 2  # its figures were kept
+    assert "evaluation: holds an earlier evaluation (metrics.json)" in capsys.readouterr().err
     assert main([checkpoint, f"eval.output_dir={run / 'afile' / 'sub'}"]) == 2
     assert f"eval.output_dir={run / 'afile' / 'sub'}: {run / 'afile'} is not a folder" in capsys.readouterr().err
     assert main([checkpoint, f"data.root={run / 'gone'}", "data.synthesize=null"]) == 2

@@ -191,6 +191,9 @@ def main(argv: list[str] | None = None) -> int:
     default_dir = checkpoint.resolve().parent.parent / f"eval_{datetime.now():%Y-%m-%d_%H-%M-%S}"
     output_dir = Path(settings.get("eval.output_dir") or default_dir)
     problem = unwritable_folder_problem(output_dir)
+    if problem is None and (output_dir / "metrics.json").exists():
+        # Its tables would be replaced and its figures and pictures of other scenes or weights kept.
+        problem = "holds an earlier evaluation (metrics.json); give another folder, or delete this one"
     if problem:  # before the evaluation, not after minutes of it
         print(f"mtc-eval: error: eval.output_dir={output_dir}: {problem}", file=sys.stderr)
         return 2
