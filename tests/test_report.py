@@ -566,6 +566,11 @@ def test_bad_folders_and_the_cli(tmp_path, table1_sweep, capsys):
     out = tmp_path / "elsewhere"
     assert main([str(table1_sweep), "--out", str(out), "--ignore-key", "seed"]) == 0
     assert (out / "report.md").is_file() and "report written to" in capsys.readouterr().out
+    (tmp_path / "afile").write_text("x")  # a traceback after the printed table before
+    for target in (tmp_path / "afile", tmp_path / "afile" / "sub"):
+        assert main([str(table1_sweep), "--out", str(target)]) == 2
+        captured = capsys.readouterr()
+        assert f"{tmp_path / 'afile'} is a file, not a folder" in captured.err and "Bathtub" not in captured.out
     with pytest.raises(SystemExit):
         main(["--help"])
 

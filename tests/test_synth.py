@@ -576,6 +576,9 @@ def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "other"), "--train", "2", "--val", "0", *size]) == 2
     assert "mtc-data synth: error: --val must be at least 1 (scenes in the split), got 0" in capsys.readouterr().err
     assert not (tmp_path / "other").exists()
+    with pytest.raises(SystemExit) as exit_code:  # accepted, for mtc-data check too, before
+        main(["synth", str(tmp_path / "other"), "--train", "1", "--val", "1", "--workers", "-3", *size])
+    assert exit_code.value.code == 2 and "argument --workers: must be a whole number >= 1, got -3" in capsys.readouterr().err
     # An OSError (here: a file where a parent folder should be) is one line, not a traceback.
     (tmp_path / "afile").write_text("x")
     assert main(["synth", str(tmp_path / "afile" / "data"), "--train", "1", "--val", "1", *size]) == 2

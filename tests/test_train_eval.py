@@ -116,6 +116,8 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     run, _, _ = trained_run
     assert main([str(tmp_path / "missing.ckpt")]) == 2
     assert "does not exist" in capsys.readouterr().err
+    assert main([str(run / "run")]) == 2  # a run folder: "does not exist" before
+    assert "is a folder, not a checkpoint file (a run's is <run>/checkpoints/last.ckpt)" in capsys.readouterr().err
     broken = tmp_path / "broken.ckpt"
     broken.write_bytes(b"not a checkpoint")
     assert main([str(broken)]) == 2

@@ -16,6 +16,17 @@ from pathlib import Path
 from ..data.errors import DataError
 
 
+def _positive(text: str) -> int:
+    """--workers: a count of processes, 1 or more (argparse names the option when this raises)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {value}")
+    return value
+
+
 def _add_root(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("root", type=Path, help="the sunrgbd_trainval folder")
     parser.add_argument("--label-version", default="v2", choices=["v2", "v1"])
@@ -35,17 +46,17 @@ def build_parser() -> argparse.ArgumentParser:
                          help="the folder holding SUNRGBD/, SUNRGBDMeta3DBB_v2.mat, SUNRGBDMeta2DBB_v2.mat and "
                               "SUNRGBDtoolbox/ (MMDetection3D's OFFICIAL_SUNRGBD)")
     convert.add_argument("out", type=Path, metavar="OUT", help="the sunrgbd_trainval folder to write")
-    convert.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    convert.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
     convert.add_argument("--force", action="store_true", help="reconvert scenes that are already converted")
 
     cache = commands.add_parser("cache", help="convert every scene's depth .mat to a fast .npy cache")
     _add_root(cache)
-    cache.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    cache.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
     cache.add_argument("--force", action="store_true", help="rewrite files that are already cached")
 
     check = commands.add_parser("check", help="validate every scene and print a summary")
     _add_root(check)
-    check.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    check.add_argument("--workers", type=_positive, default=None, help="processes (default: all cores)")
     check.add_argument("--no-cache", action="store_true", help="read every depth .mat even where the cache has the scene (a cached scene is checked from the cache, as training reads it)")
     check.add_argument("--painted", type=Path, default=None, metavar="DIR",
                        help="also check this painter cache (mtc-paint's paint.out, data.painter_cache_dir): every "
@@ -63,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--height", type=int, default=240)
     synth.add_argument("--width", type=int, default=320)
-    synth.add_argument("--workers", type=int, default=1)
+    synth.add_argument("--workers", type=_positive, default=1)
     synth.add_argument("--overwrite", action="store_true", help="replace an existing dataset at OUT")
     synth.add_argument("--reuse", action="store_true",
                        help="keep a dataset at OUT made with these settings by this generator (what mtc-train "

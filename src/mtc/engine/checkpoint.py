@@ -32,6 +32,8 @@ class CheckpointError(ValueError):
 
 def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a folder, not a checkpoint file (a run's is <run>/checkpoints/last.ckpt)")
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint file does not exist")
     try:

@@ -118,6 +118,9 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     """
     sweep = load_sweep(path)
     folder = Path(out) if out is not None else sweep.path / "report"
+    blocking = next((part for part in (folder, *folder.parents) if part.exists()), None)
+    if blocking is not None and not blocking.is_dir():  # before the table, not after it (a traceback)
+        raise ValueError(f"{folder}: cannot write the report there: {blocking} is a file, not a folder")
     rows = build_rows(sweep, ignored_keys, group_by)
     problems = _problems(sweep)
     if not rows:
