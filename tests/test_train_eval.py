@@ -361,6 +361,8 @@ def test_evaluation_settings_are_refused_before_training(tmp_path, override, mes
     ("refiner.fusion_test=dl4", r"^refiner: Refiner: fusion_test must be one of"),
     ("recipe.optimizer.lr=-1", r"^recipe: the optimiser or its schedule refuses these settings: Invalid learning rate"),
     ("data.num_points=0", r"^data: num_points must be >= 1, got 0$"),
+    ("data.eval_short_side=-5", r"^data: eval_short_side must be positive or None, got -5$"),  # inside the fit before
+    ("data.max_depth=0", r"^data: max_depth must be positive, got 0"),
     ("data.label_version=v3", r"^data: label_version must be one of \['v1', 'v2'\], got 'v3'$"),
     ("data.batch_size=1", r"^data.batch_size=1: seg3dto2d trains a DeepLabV3\+, whose image-pooling BatchNorm "),
 ])

@@ -26,7 +26,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
-from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset
+from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset, check_sampling_settings
 from .errors import DataError
 from .folds import HeldOutFold
 from .sunrgbd import SUNRGBDReader, check_label_version
@@ -92,8 +92,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             raise ValueError(f"batch sizes must be >= 1, got {batch_size} and {eval_batch_size}")
         if num_workers < 0:
             raise ValueError(f"num_workers must be >= 0, got {num_workers}")
-        if num_points < 1:  # here, not only in the datasets: they are made in setup, once the fit has begun
-            raise ValueError(f"num_points must be >= 1, got {num_points}")
+        check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side)
         self.root = Path(root)
         self.label_version = check_label_version(label_version)  # the same: the reader is made in setup
         self.num_points = num_points

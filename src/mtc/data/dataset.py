@@ -232,6 +232,19 @@ class PreparedSample:
     resize: ImageResize
 
 
+def check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side) -> None:
+    """ValueError naming the first bad one; the DataModule checks them too, when it is built (its
+    datasets are made in setup, once the fit has begun)."""
+    if num_points < 1:
+        raise ValueError(f"num_points must be >= 1, got {num_points}")
+    if (seed is not None and seed < 0) or sampling_seed < 0:
+        raise ValueError(f"seed and sampling_seed must be >= 0, got {seed} and {sampling_seed}")
+    if not max_depth > 0:
+        raise ValueError(f"max_depth must be positive, got {max_depth}")
+    if eval_short_side is not None and eval_short_side <= 0:
+        raise ValueError(f"eval_short_side must be positive or None, got {eval_short_side}")
+
+
 class SUNRGBDDataset(Dataset):
     """Scenes of one split as sample dictionaries (see the module docstring).
 
@@ -258,14 +271,7 @@ class SUNRGBDDataset(Dataset):
                  painter_cache_dir: str | Path | None = None, painter_channels: int | None = None,
                  seed: int = 0, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
                  point_cache_dir: str | Path | None = None, scene_ids: list[str] | None = None):
-        if num_points <= 0:
-            raise ValueError(f"num_points must be positive, got {num_points}")
-        if seed < 0 or sampling_seed < 0:
-            raise ValueError(f"seed and sampling_seed must be >= 0, got {seed} and {sampling_seed}")
-        if not max_depth > 0:
-            raise ValueError(f"max_depth must be positive, got {max_depth}")
-        if eval_short_side is not None and eval_short_side <= 0:
-            raise ValueError(f"eval_short_side must be positive or None, got {eval_short_side}")
+        check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side)
         self.reader = SUNRGBDReader(root, label_version=label_version, cache_dir=point_cache_dir)
         self.split = split
         self.scene_ids = ([scene_file_name(s) for s in scene_ids] if scene_ids is not None
