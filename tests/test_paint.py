@@ -585,6 +585,13 @@ def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, m
         assert cli.main([str(fake_checkpoint)]) == 2
         error = capsys.readouterr().err
         assert "no Painter stage" in error and message in error and str(fake_checkpoint) in error
+        assert "this run's Painter is" not in error
+    # A painted cascade's run: its Painter's own checkpoint, beside the cascade's, is named.
+    own = fake_checkpoint.parent.parent / "painter" / "checkpoints" / "last.ckpt"
+    own.parent.mkdir(parents=True)
+    own.write_bytes(b"weights")
+    assert cli.main([str(fake_checkpoint)]) == 2
+    assert f"; this run's Painter is {own}" in capsys.readouterr().err
 
 
 def test_cli_paints_every_scene_with_a_cross_fitting_painter_and_checks_the_device(

@@ -157,7 +157,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         painter = find_painter(model)
     except ValueError as error:
-        print(f"{PROGRAM}: error: {checkpoint}: {error}", file=sys.stderr)
+        # A painted cascade's Painter is a run of its own, beside the cascade's checkpoints.
+        own = Path(checkpoint).resolve().parent.parent / "painter" / "checkpoints" / "last.ckpt"
+        hint = f"; this run's Painter is {own}" if own.is_file() else ""
+        print(f"{PROGRAM}: error: {checkpoint}: {error}{hint}", file=sys.stderr)
         return 2
     data_root = cfg.get("data", {}).get("root")
     if settings.out is None and not data_root:
