@@ -594,6 +594,22 @@ def test_cli_finds_a_bare_painter_and_refuses_models_without_one(tiny_painter, m
     assert f"; this run's Painter is {own}" in capsys.readouterr().err
 
 
+def test_cli_exit_status_tells_a_refused_setting_from_a_data_error(tiny_painter, monkeypatch, fake_checkpoint,
+                                                                  mixed_root, capsys):
+    """2 for a setting the data module refuses (its --help says so; it was 1), 1 for a data error."""
+    from mtc.data.errors import DataError
+    from mtc.engine.build import ConfigError
+
+    patch_loading(monkeypatch, tiny_painter, mixed_root)
+    for error, status in ((ConfigError("data: num_points must be >= 1, got -5"), 2),
+                          (DataError("image file is missing", "000001"), 1)):
+        def refuse(cfg, error=error):
+            raise error
+        monkeypatch.setattr("mtc.engine.build.build_datamodule", refuse)
+        assert cli.main([str(fake_checkpoint), "paint.device=cpu"]) == status
+        assert str(error) in capsys.readouterr().err
+
+
 def test_cli_paints_every_scene_with_a_cross_fitting_painter_and_checks_the_device(
         mixed_root, fake_checkpoint, tmp_path, monkeypatch, capsys):
     """A fold Painter's checkpoint stores data.held_out_fold: its paint covered only the scenes it had

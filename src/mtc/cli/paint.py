@@ -186,9 +186,12 @@ def main(argv: list[str] | None = None) -> int:
         report = paint(painter, datamodule, out, splits=settings.splits, device=device, head=head,
                        batch_size=settings.batch_size, overwrite=settings.overwrite,
                        source=checkpoint_source(checkpoint, head))
-    except (DataError, ValueError) as error:
+    except DataError as error:
         print(f"{PROGRAM}: error: {error}", file=sys.stderr)
         return 1
+    except ValueError as error:  # a setting the data module or the painting refuses (ConfigError too)
+        print(f"{PROGRAM}: error: {error}", file=sys.stderr)
+        return 2
     print("\n".join(report.lines()))
     print("train on the painted points with:\n  "
           + " ".join([override_argument("data.painter_cache_dir", str(out)),
