@@ -101,6 +101,16 @@ def test_reads_jobs_statuses_and_errors(table1_sweep):
     assert broken.status == "broken" and str(broken.path / "evaluation" / "metrics.json") in broken.error
 
 
+def test_a_job_trained_with_evaluate_false_is_incomplete_not_broken(table1_sweep):
+    """Its status.json says completed and it has no metrics.json, by design (it was "broken")."""
+    write_job(table1_sweep, 12, ["seed=5"], {**CONFIG_3D3D, "evaluate": False}, status={"status": "completed"})
+    write_job(table1_sweep, 13, ["seed=6"], CONFIG_3D3D, status={"status": "completed"})
+    jobs = {job.name: job for job in load_sweep(table1_sweep).jobs}
+    assert jobs["12"].status == "incomplete" and "trained with evaluate=false" in jobs["12"].error
+    assert "checkpoints/last.ckpt writes one" in jobs["12"].error
+    assert jobs["13"].status == "broken" and "status.json says completed but" in jobs["13"].error
+
+
 def test_failures_json_fills_in_jobs_without_a_record(table1_sweep):
     (table1_sweep / "12" / ".hydra").mkdir(parents=True)   # started, no status.json, no evaluation
     (table1_sweep / "failures.json").write_text(json.dumps([
@@ -151,6 +161,9 @@ def test_grouping_options(table1_sweep):
     # Grouping by a config key puts both cascades in one row per max_epochs value.
     rows = build_rows(sweep, group_by=["trainer.max_epochs"])
     assert len(rows) == 1 and rows[0].setting == {"trainer.max_epochs": "40"} and len(rows[0].all.runs) == 50
+    # A key no job has (a typo) made one "?" row of every job.
+    with pytest.raises(ValueError, match="--group-by trainer.max_epoch: no job has this key"):
+        build_rows(sweep, group_by=["trainer.max_epoch"])
 
 
 def test_report_files_paper_columns_and_failed_jobs(table1_sweep):

@@ -89,6 +89,10 @@ def group_jobs(jobs: Sequence[Job], ignored_keys: Sequence[str] = DEFAULT_IGNORE
     """Jobs by setting. Settings in the order the sweep's preset lists their values (its
     ``hydra.sweeper.params``: a table's rows in the paper's order, whatever the job folders are
     called), the rest -- and settings that order cannot tell apart -- in the order of their first job."""
+    absent = object()
+    for key in group_by or ():  # a typo would put every job in one "?" row
+        if jobs and all(key not in job.overrides and config_value(job.config, key, absent) is absent for job in jobs):
+            raise ValueError(f"--group-by {key}: no job has this key in its overrides or its configuration")
     groups: dict[tuple, list[Job]] = {}
     for job in jobs:
         groups.setdefault(setting_of(job, ignored_keys, group_by), []).append(job)

@@ -220,6 +220,9 @@ def load_job(path: Path) -> Job:
             job.metrics = with_painter_run(job.path, read_metrics(metrics))
             job.variants = _read_variants(job.path / "evaluation" / "variants")
             job.status = "completed"
+        elif status.get("status") == "completed" and job.config.get("evaluate", True) is False:
+            job.error = (f"trained with evaluate=false, so it has no evaluation (mtc-eval "
+                         f"{job.path / 'checkpoints' / 'last.ckpt'} writes one)")
         elif status.get("status") == "completed":
             job.status, job.error = "broken", f"status.json says completed but {metrics} is missing"
     except _Unreadable as error:
