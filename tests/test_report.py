@@ -111,6 +111,18 @@ def test_a_job_trained_with_evaluate_false_is_incomplete_not_broken(table1_sweep
     assert jobs["13"].status == "broken" and "status.json says completed but" in jobs["13"].error
 
 
+def test_a_job_with_a_nan_headline_is_broken_and_named(table1_sweep):
+    """A NaN mAP ranked nothing and blanked the pooled columns, rc 0, no job named."""
+    runs = detection_runs(0.2, 0.0)
+    runs[1]["mAP"] = float("nan")
+    job = write_job(table1_sweep, 12, ["cascade=3d3d", "seed=9"], CONFIG_3D3D, runs, status={"status": "completed"})
+    loaded = {j.name: j for j in load_sweep(table1_sweep).jobs}["12"]
+    assert loaded.status == "broken"
+    assert loaded.error == f"{job / 'evaluation' / 'metrics.json'}: mAP is NaN in evaluation 2 of {len(runs)}"
+    row = build_rows(load_sweep(table1_sweep))[0]
+    assert "12" not in row.jobs and not math.isnan(row.all.mean["mAP"])
+
+
 def test_failures_json_fills_in_jobs_without_a_record(table1_sweep):
     (table1_sweep / "12" / ".hydra").mkdir(parents=True)   # started, no status.json, no evaluation
     (table1_sweep / "failures.json").write_text(json.dumps([

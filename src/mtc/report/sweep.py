@@ -218,6 +218,7 @@ def load_job(path: Path) -> Job:
             job.error = f"status.json says running since {status.get('started', '?')}: still running, or killed"
         elif metrics.is_file():
             job.metrics = with_painter_run(job.path, read_metrics(metrics))
+            _check_headlines(job.metrics, metrics)
             job.variants = _read_variants(job.path / "evaluation" / "variants")
             job.status = "completed"
         elif status.get("status") == "completed" and job.config.get("evaluate", True) is False:
@@ -228,6 +229,15 @@ def load_job(path: Path) -> Job:
     except _Unreadable as error:
         job.status, job.error = "broken", str(error)
     return job
+
+
+def _check_headlines(result: RepeatedResult, path: Path) -> None:
+    """A NaN mAP or mIoU (a diverged training's, a split without ground truth) would rank nothing
+    and blank the pooled columns: the job is broken, named with the file and the figure."""
+    for index, run in enumerate(result.runs):
+        for key, value in run.items():
+            if (key == "mAP" or key.endswith("/mIoU")) and math.isnan(value):
+                raise _Unreadable(f"{path}: {key} is NaN in evaluation {index + 1} of {len(result.runs)}")
 
 
 def _is_job_folder(path: Path) -> bool:
