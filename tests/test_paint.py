@@ -674,6 +674,10 @@ def test_cli_parses_settings_and_overrides():
     (["a.ckpt", "paint.out="], "paint.out"),
     (["a.ckpt", "paint.splits=[train,"], r"paint.splits=\[train,: cannot parse the value"),
     (["a.ckpt", "paint.batch_size=2,4"], "paint.batch_size=2,4: one value, not a sweep"),
+    # Accepted before, and changing nothing (mtc-eval refuses them too).
+    (["a.ckpt", "trainer.max_epochs=1"], "trainer.max_epochs=1: mtc-paint paints in one process on paint.device"),
+    (["a.ckpt", "seed=3"], "seed=3: mtc-paint trains nothing and draws no random number, so this changes nothing"),
+    (["a.ckpt", "+eval.seeds=[1]"], r"\+eval.seeds=\[1\]: mtc-paint evaluates nothing"),
 ])
 def test_cli_usage_errors_exit_2(argv, match, capsys):
     with pytest.raises(cli.UsageError, match=match):

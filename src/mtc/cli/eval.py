@@ -45,7 +45,7 @@ import sys
 from datetime import datetime
 from pathlib import Path
 
-from .values import check_flag, override_key, parse_value
+from .values import check_flag, parse_value, unused_setting
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
@@ -136,9 +136,7 @@ def main(argv: list[str] | None = None) -> int:
 
     checkpoint, settings, overrides = parse_arguments(sys.argv[1:] if argv is None else argv)
     for override in overrides:
-        key = override_key(override)
-        unused = next((name for name in (key.split(".")[0], ".".join(key.split(".")[:2]))
-                       if name in UNUSED_SETTINGS), None)
+        unused = unused_setting(override, UNUSED_SETTINGS)
         if unused is not None:
             print(f"mtc-eval: error: {override}: mtc-eval {UNUSED_SETTINGS[unused]}, so this changes nothing",
                   file=sys.stderr)

@@ -38,10 +38,27 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .values import UsageError, check_flag, parse_value
+from .values import UsageError, check_flag, parse_value, unused_setting
 
 PROGRAM = "mtc-paint"
 PAINT_KEYS = ("out", "splits", "head", "device", "batch_size", "overwrite")
+# Groups of the stored configuration that painting does not read: set, they would change nothing.
+UNUSED_SETTINGS = {
+    "trainer": "paints in one process on paint.device, without a Lightning Trainer",
+    "callbacks": "runs no Lightning Trainer",
+    "logger": "sends nothing to a logger",
+    "hydra": "is not a Hydra application",
+    "recipe": "trains nothing",
+    "painter_run": "trains nothing",
+    "seed": "trains nothing and draws no random number",
+    "evaluate": "evaluates nothing",
+    "fill_uninitialized_memory": "trains nothing",
+    "table": "labels no sweep table",
+    "task_name": "names no run folder (paint.out is where the maps go)",
+    "paths": "reads the checkpoint's resolved paths (data.root=PATH paints the data elsewhere)",
+    "eval": "evaluates nothing (mtc-eval does)",
+    "viz": "draws no figures (mtc-eval does)",
+}
 
 
 @dataclass
@@ -105,6 +122,8 @@ def parse_arguments(argv: list[str]) -> tuple[Path, PaintSettings]:
                 raise UsageError(f"unknown setting {key!r}; the paint settings are "
                                  f"{', '.join('paint.' + k for k in PAINT_KEYS)}")
             _setting(settings, key[len("paint."):], value)
+        elif (unused := unused_setting(argument, UNUSED_SETTINGS)) is not None:
+            raise UsageError(f"{argument}: {PROGRAM} {UNUSED_SETTINGS[unused]}, so this changes nothing")
         else:
             settings.overrides.append(argument)
     if checkpoint is None:

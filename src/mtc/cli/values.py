@@ -19,6 +19,13 @@ def override_key(override: str) -> str:
     return split_override(override)[0]
 
 
+def unused_setting(override: str, unused: dict[str, str]) -> str | None:
+    """The entry of ``unused`` ({group or group.key: why the tool ignores it}) that ``override``
+    sets, if any: by its first part (``trainer.devices=4`` -> ``trainer``) or its first two."""
+    parts = override_key(override).split(".")
+    return next((name for name in (parts[0], ".".join(parts[:2])) if name in unused), None)
+
+
 class UsageError(ValueError):
     """A setting that cannot be used; the CLI prints the message and exits with 2."""
 
