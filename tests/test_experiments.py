@@ -396,7 +396,7 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
         assert read_status(sweep / job)["status"] == "completed"
     failed = read_status(sweep / "1")
     assert failed["status"] == "failed"
-    assert failed["error"].startswith("CheckpointError: /") and failed["error"].endswith(
+    assert failed["error"].startswith("CheckpointError: proposer.ckpt=/") and failed["error"].endswith(
         "/missing.ckpt: checkpoint file does not exist")   # stored absolute
     assert not (sweep / "1" / "evaluation").exists()
     launched = [OmegaConf.to_container(OmegaConf.load(sweep / str(n) / ".hydra" / "overrides.yaml")) for n in range(3)]

@@ -539,8 +539,8 @@ def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):
     for key, value in model.stages["proposer"].state_dict().items():
         torch.testing.assert_close(value, stored[f"stages.proposer.{key}"], rtol=0, atol=0)
     cfg = compose_train(tmp_path, TINY + ["cascade=2d", f"painter.ckpt={checkpoint}"])
-    with pytest.raises(CheckpointError, match="has no 'painter' stage"):
-        build_model(cfg)
+    with pytest.raises(CheckpointError, match=rf"^painter.ckpt={checkpoint}: {checkpoint}: has no 'painter' stage"):
+        build_model(cfg)  # the key named too
 
 
 @pytest.mark.parametrize("overrides, stage, width", [

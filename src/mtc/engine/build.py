@@ -145,9 +145,12 @@ def build_stage(cfg: DictConfig, name: str, load_init_weights: bool = True):
         extra["eval_iou_thresholds"] = cfg.get("eval", {}).get("iou_thresholds")
     stage = _instantiate(name, node, **extra)
     if init_checkpoint is not None and load_init_weights:
-        from .checkpoint import load_stage_weights
+        from .checkpoint import CheckpointError, load_stage_weights
 
-        load_stage_weights(stage, name, init_checkpoint)
+        try:
+            load_stage_weights(stage, name, init_checkpoint)
+        except CheckpointError as error:  # the file's own words, and the key that named it
+            raise CheckpointError(f"{name}.{INIT_CHECKPOINT_KEY}={init_checkpoint}: {error}") from error
     return stage
 
 
