@@ -25,6 +25,14 @@ def test_reads_the_real_scenes(sunrgbd_mini):
     assert scene.pixels.shape == (280961, 2)
 
 
+def test_scene_file_names_and_ids_that_are_not_numbers():
+    from mtc.data.sunrgbd import scene_file_name
+
+    assert scene_file_name(1) == scene_file_name("1") == scene_file_name("000001") == "000001"
+    with pytest.raises(ValueError, match=r"^a scene id is a number, e.g. 1 or 000001, got 'abc'$"):
+        scene_file_name("abc")  # "invalid literal for int() with base 10: 'abc'" before (mtc-data preview)
+
+
 def test_label_line_converts_to_the_box_convention(tmp_path):
     line = "bed 328 152 346 320 1.047307 4.168696 -0.246859 0.943792 1.151035 0.984807 -0.124529 -0.992216"
     labels = parse_label_lines(line, "000001", tmp_path / "x.txt")

@@ -121,7 +121,11 @@ class Labels:
 
 
 def scene_file_name(scene_id: str | int) -> str:
-    return f"{int(scene_id):06d}"
+    """``1``, ``"1"`` or ``"000001"`` -> ``"000001"``; ValueError in words for anything else."""
+    try:
+        return f"{int(scene_id):06d}"
+    except (TypeError, ValueError):
+        raise ValueError(f"a scene id is a number, e.g. 1 or 000001, got {scene_id!r}") from None
 
 
 def parse_label_lines(text: str, scene_id: str, path: Path) -> Labels:
