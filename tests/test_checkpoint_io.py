@@ -171,20 +171,24 @@ def test_an_override_keeps_the_kind_of_value_the_stored_key_has():
     from mtc.engine.checkpoint import config_from_checkpoint
 
     stored = {"mtc_config": {"cascade": {"name": "3d3d", "recursions": 1}, "data": {"batch_size": 8, "root": None},
-                             "proposer": {"nms_iou": 0.25, "flip": True, "points": [64, 32]}}}
+                             "proposer": {"nms_iou": 0.25, "flip": True, "points": [64, 32], "threshold": 0},
+                             "eval": {"iou_thresholds": [0.25, 0.5]}}}
     cfg = config_from_checkpoint(stored, ["proposer.nms_iou=0", "data.root=/elsewhere", "data.batch_size=2",
-                                          "proposer.points=[8,4]", "cascade.name=other"])
+                                          "proposer.points=[8,4]", "cascade.name=other",
+                                          "proposer.threshold=0.05",      # stored as the int 0 a user typed
+                                          "eval.iou_thresholds=null"])    # null switches a part off
     assert cfg.proposer.nms_iou == 0 and cfg.data.batch_size == 2 and cfg.proposer.points == [8, 4]
+    assert cfg.proposer.threshold == 0.05 and cfg.eval.iou_thresholds is None
     assert_refused(stored, [
         ("cascade=3d", r"'cascade' is a group .* cannot be switched at evaluation; override its keys instead "
                        r"\(cascade\.<name>=\.\.\.\)$"),
-        ("data.batch_size=abc", r"data.batch_size is an integer in the checkpoint's configuration \(8\), got 'abc'$"),
-        ("data.batch_size=2.5", r"data.batch_size is an integer"),
-        ("cascade.recursions=true", r"cascade.recursions is an integer"),
+        ("data.batch_size=abc", r"data.batch_size is a number in the checkpoint's configuration \(8\), got 'abc'$"),
+        ("cascade.recursions=true", r"cascade.recursions is a number"),
         ("proposer.nms_iou=nan", r"proposer.nms_iou is a number in the checkpoint's configuration \(0.25\), got 'nan'$"),
         ("proposer.nms_iou=.nan", r"proposer.nms_iou must be a number, got NaN$"),
         ("proposer.flip=1", r"proposer.flip is true or false"),
         ("proposer.points=5", r"proposer.points is a list in the checkpoint's configuration \(\[64, 32\]\), got 5$"),
+        ("proposer.points.x=1", r"^cannot apply override 'proposer.points.x=1': the checkpoint's configuration has no"),
     ])
 
 

@@ -608,6 +608,11 @@ def test_cli_exit_status_tells_a_refused_setting_from_a_data_error(tiny_painter,
         monkeypatch.setattr("mtc.engine.build.build_datamodule", refuse)
         assert cli.main([str(fake_checkpoint), "paint.device=cpu"]) == status
         assert str(error) in capsys.readouterr().err
+    afile = fake_checkpoint.parent / "afile"
+    afile.write_text("x")
+    for out in (afile, afile / "sub"):  # exit 1 (a DataError), and a NotADirectoryError traceback, before
+        assert cli.main([str(fake_checkpoint), f"paint.out={out}", "paint.device=cpu"]) == 2
+        assert f"paint.out={out}: {afile} is not a folder" in capsys.readouterr().err
 
 
 def test_cli_paints_every_scene_with_a_cross_fitting_painter_and_checks_the_device(

@@ -107,7 +107,7 @@ def test_a_job_trained_with_evaluate_false_is_incomplete_not_broken(table1_sweep
     write_job(table1_sweep, 13, ["seed=6"], CONFIG_3D3D, status={"status": "completed"})
     jobs = {job.name: job for job in load_sweep(table1_sweep).jobs}
     assert jobs["12"].status == "incomplete" and "trained with evaluate=false" in jobs["12"].error
-    assert "checkpoints/last.ckpt writes one" in jobs["12"].error
+    assert f"checkpoints/last.ckpt eval.output_dir={table1_sweep / '12' / 'evaluation'} writes" in jobs["12"].error
     assert jobs["13"].status == "broken" and "status.json says completed but" in jobs["13"].error
 
 

@@ -558,6 +558,8 @@ def test_ensure_dataset_reuses_replaces_or_refuses(tmp_path):
     with pytest.raises(DataError, match=r"mine: this folder is not empty and holds no dataset"):
         ensure_dataset(tmp_path / "mine", 2, 1, seed=0, height=H, width=W)
     assert sorted(path.name for path in (tmp_path / "mine").iterdir()) == ["notes.txt"]
+    with pytest.raises(DataError, match=r"notes.txt: is a file, not a folder"):
+        ensure_dataset(tmp_path / "mine" / "notes.txt", 2, 1, seed=0, height=H, width=W)
 
 
 def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):

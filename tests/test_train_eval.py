@@ -157,7 +157,7 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "diverged.ckpt" in error and "Traceback" not in error
     for override, message in (("cascade=3d3d", "'cascade' is a group of the checkpoint's configuration"),
                               ("data.num_points=-5", "data: num_points must be >= 1, got -5"),
-                              ("data.batch_size=abc", "data.batch_size is an integer in the checkpoint's")):
+                              ("data.batch_size=abc", "data.batch_size is a number in the checkpoint's")):
         assert main([checkpoint, override]) == 2  # tracebacks before
         assert message in (error := capsys.readouterr().err) and "Traceback" not in error, override
     for unused, reason in (("trainer.devices=4", "evaluates in one process on eval.device"),

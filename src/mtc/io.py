@@ -47,3 +47,17 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     with atomic_write(path, "w", encoding="utf-8") as stream:
         stream.write(text)
     return Path(path)
+
+
+def unwritable_folder_problem(folder: Path) -> str | None:
+    """Why ``folder`` could not be created and written (None: it can), found without creating it."""
+    existing = folder
+    while not existing.exists():
+        if existing.parent == existing:
+            break
+        existing = existing.parent
+    if not existing.is_dir():
+        return f"{existing} is not a folder"
+    if not os.access(existing, os.W_OK | os.X_OK):
+        return f"{existing} is not writable"
+    return None

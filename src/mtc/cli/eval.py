@@ -40,11 +40,11 @@ the device and the folder are taken as written.
 
 from __future__ import annotations
 
-import os
 import sys
 from datetime import datetime
 from pathlib import Path
 
+from ..io import unwritable_folder_problem
 from .values import check_flag, parse_value, unused_setting
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
@@ -68,20 +68,6 @@ UNUSED_SETTINGS = {
     "eval.variants": "evaluates one configuration (a variant is its overrides: give them on the command line)",
     "eval.train_split": "evaluates one split (eval.split=train evaluates the training scenes)",
 }
-
-
-def unwritable_folder_problem(folder: Path) -> str | None:
-    """Why ``folder`` could not be created and written (None: it can), found without creating it."""
-    existing = folder
-    while not existing.exists():
-        if existing.parent == existing:
-            break
-        existing = existing.parent
-    if not existing.is_dir():
-        return f"{existing} is not a folder"
-    if not os.access(existing, os.W_OK | os.X_OK):
-        return f"{existing} is not writable"
-    return None
 
 
 def parse_arguments(argv: list[str]) -> tuple[Path, dict, list[str]]:

@@ -38,6 +38,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..io import unwritable_folder_problem
 from .values import UsageError, check_flag, parse_value, unused_setting
 
 PROGRAM = "mtc-paint"
@@ -186,6 +187,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROGRAM}: error: the configuration has no data.root; give paint.out=DIR", file=sys.stderr)
         return 2
     out = settings.out if settings.out is not None else default_output_dir(data_root, checkpoint)
+    problem = unwritable_folder_problem(out)
+    if problem:  # before the data is read (onto a file it was a DataError, exit 1, or a traceback below one)
+        print(f"{PROGRAM}: error: paint.out={out}: {problem}", file=sys.stderr)
+        return 2
     head = settings.head or painter.output_head
     try:  # before the output folder is made
         device = checked_device(settings.device)

@@ -25,7 +25,7 @@ def main(cfg: DictConfig) -> float | None:
     if absent:  # presets may set keys of stages a row lacks; a command line that does so is likely a slip
         logging.getLogger("mtc-train").warning(absent_stages_message(cfg, absent))
     try:
-        return train(cfg)
+        return train(cfg, refuse_earlier_run=HydraConfig.get().mode != RunMode.MULTIRUN)
     except (ConfigError, CheckpointError, DataError) as error:
         # Input the user can fix: one line naming the key, file or scene, not a traceback. A sweep's
         # job raises on, so that Hydra records it as failed and the sweep goes on (failures.json).

@@ -122,7 +122,10 @@ def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None)
         if key.startswith("+"):
             cfg = _add_key(cfg, key[1:], value, override)
             continue
-        stored = OmegaConf.select(cfg, key, default=_ABSENT)
+        try:
+            stored = OmegaConf.select(cfg, key, default=_ABSENT)
+        except OmegaConfBaseException:  # a path through a list or a value: the merge below says so
+            stored = _ABSENT
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([override]))
         except OmegaConfBaseException as error:
@@ -138,25 +141,24 @@ def _check_same_kind(key: str, stored, value, override: str) -> None:
     """The stored configuration has no schema, so an override could put any value anywhere: a
     group's settings replaced by a name (``cascade=3d``), a number by a word (``data.batch_size=abc``,
     ``nms_iou=nan``), each failing later with a message that names neither. ConfigError naming the key."""
-    if isinstance(stored, DictConfig) and not isinstance(value, DictConfig) and value is not None:  # null: off
+    if value is None or stored is None or stored is _ABSENT or isinstance(stored, str):
+        return  # null switches a part off (data.synthesize=null, eval.iou_thresholds=null)
+    if isinstance(stored, DictConfig) and not isinstance(value, DictConfig):
         raise ConfigError(f"cannot apply override {override!r}: {key!r} is a group of the checkpoint's "
                           f"configuration (the settings its model was built with), and a group's choice "
                           f"cannot be switched at evaluation; override its keys instead ({key}.<name>=...)")
     if isinstance(stored, ListConfig) and not isinstance(value, ListConfig):
         raise ConfigError(f"cannot apply override {override!r}: {key} is a list in the checkpoint's "
                           f"configuration ({OmegaConf.to_container(stored)}), got {value!r}")
-    if stored is None or isinstance(stored, str) or value is None:
-        return
-    kinds = {bool: "true or false", int: "an integer", float: "a number"}
-    for kind, words in kinds.items():
-        if type(stored) is kind:
-            fits = type(value) is kind or (kind is float and type(value) is int)
-            if not fits:
-                raise ConfigError(f"cannot apply override {override!r}: {key} is {words} in the checkpoint's "
-                                  f"configuration ({stored!r}), got {value!r}")
-            if kind is float and value != value:
-                raise ConfigError(f"cannot apply override {override!r}: {key} must be a number, got NaN")
-            return
+    number = (int, float)  # either way: a stage group has no schema, so 0 may stand for a float's 0.0
+    if type(stored) is bool and type(value) is not bool:
+        raise ConfigError(f"cannot apply override {override!r}: {key} is true or false in the checkpoint's "
+                          f"configuration ({stored!r}), got {value!r}")
+    if type(stored) in number and type(value) not in number:
+        raise ConfigError(f"cannot apply override {override!r}: {key} is a number in the checkpoint's "
+                          f"configuration ({stored!r}), got {value!r}")
+    if type(value) is float and value != value:
+        raise ConfigError(f"cannot apply override {override!r}: {key} must be a number, got NaN")
 
 
 _ABSENT = object()

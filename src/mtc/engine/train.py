@@ -48,13 +48,16 @@ RESTORED_RECIPE_KEYS = ("optimizer", "weight_decay", "scheduler")
 log = logging.getLogger(__name__)
 
 
-def train(cfg: DictConfig, summary: bool = True) -> float | None:
+def train(cfg: DictConfig, summary: bool = True, refuse_earlier_run: bool = True) -> float | None:
     """Train the configured cascade; returns what a sweep optimises (3D mAP, or the last 2D stage's
     mIoU for a 2D-only cascade), if evaluated. A painted cascade without a painter cache trains and
     runs its Painter first (:mod:`mtc.engine.pointpainting`). ``summary``: end with where the run
-    landed and how to evaluate it again (rank 0, evaluated runs)."""
+    landed and how to evaluate it again (rank 0, evaluated runs). ``refuse_earlier_run``: without
+    ``ckpt_path``, refuse a run folder that holds checkpoints (:func:`check_no_earlier_run`); mtc-train
+    asks it of a single run, not of a sweep's jobs (whose refused folders would keep their old
+    results under the rerun's overrides) nor of a Painter's sub-run."""
     started = time.monotonic()
-    if cfg.get("ckpt_path") is None:
+    if refuse_earlier_run and cfg.get("ckpt_path") is None:
         check_no_earlier_run(Path(cfg.paths.output_dir))  # before status.json is written over the run's
     with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
         status["headline"] = fit_and_evaluate(cfg)
@@ -360,7 +363,7 @@ def train_painter(cfg: DictConfig) -> float | None:
     """The Painter's own run inside a painted cascade's: the cascade's variants are not its own."""
     with open_dict(cfg):
         cfg.eval.variants = {}
-    return train(cfg, summary=False)
+    return train(cfg, summary=False, refuse_earlier_run=False)  # its parent run decided
 
 
 def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
@@ -388,6 +391,8 @@ def rebuild_with_overrides(model, overrides: list[str]):
     try:
         return model_with_weights(cfg, model.state_dict(), f"overrides {overrides}"), cfg
     except CheckpointError as error:
+        if "weights do not fit" not in str(error):  # not a shape: the weights themselves (NaN)
+            raise ConfigError(f"eval.variants: {error}") from error
         raise ConfigError(f"{error}: they change the network's shape, which only a retraining can; a variant "
                           f"may only change inference settings") from error
 

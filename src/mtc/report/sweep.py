@@ -223,7 +223,8 @@ def load_job(path: Path) -> Job:
             job.status = "completed"
         elif status.get("status") == "completed" and job.config.get("evaluate", True) is False:
             job.error = (f"trained with evaluate=false, so it has no evaluation (mtc-eval "
-                         f"{job.path / 'checkpoints' / 'last.ckpt'} writes one)")
+                         f"{job.path / 'checkpoints' / 'last.ckpt'} eval.output_dir={job.path / 'evaluation'} "
+                         f"writes the one this report reads)")
         elif status.get("status") == "completed":
             job.status, job.error = "broken", f"status.json says completed but {metrics} is missing"
     except _Unreadable as error:

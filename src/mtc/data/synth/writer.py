@@ -235,6 +235,8 @@ def ensure_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: int,
             generate_dataset(out, **arguments)
             return "written"
         except FileExistsError as error:
+            if out.exists() and not out.is_dir():
+                raise DataError("is a file, not a folder: no dataset can be written there", path=out) from error
             if not (out / "train_data_idx.txt").is_file():  # not a dataset: the folder holds something else
                 raise DataError("this folder is not empty and holds no dataset (no train_data_idx.txt), so no "
                                 "synthetic scenes are written over what it holds: give a dataset's folder, or "
