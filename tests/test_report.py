@@ -595,7 +595,8 @@ def test_bad_folders_and_the_cli(tmp_path, table1_sweep, capsys):
     for target in (tmp_path / "afile", tmp_path / "afile" / "sub"):
         assert main([str(table1_sweep), "--out", str(target)]) == 2
         captured = capsys.readouterr()
-        assert f"{tmp_path / 'afile'} is a file, not a folder" in captured.err and "Bathtub" not in captured.out
+        assert f"cannot write the report there: {tmp_path / 'afile'} is not a folder" in captured.err
+        assert "Bathtub" not in captured.out
     with pytest.raises(SystemExit):
         main(["--help"])
 

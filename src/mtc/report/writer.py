@@ -21,7 +21,7 @@ from typing import Sequence
 
 from rich.console import Console
 
-from ..io import atomic_write_text
+from ..io import atomic_write_text, unwritable_folder_problem
 from .curves import write_training_curves
 from .stage_logs import (Comparison, TrainingLogs, gaps_markdown, refinement_gains, refinements_markdown,
                          train_val_gaps)
@@ -118,9 +118,9 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     """
     sweep = load_sweep(path)
     folder = Path(out) if out is not None else sweep.path / "report"
-    blocking = next((part for part in (folder, *folder.parents) if part.exists()), None)
-    if blocking is not None and not blocking.is_dir():  # before the table, not after it (a traceback)
-        raise ValueError(f"{folder}: cannot write the report there: {blocking} is a file, not a folder")
+    problem = unwritable_folder_problem(folder)
+    if problem:  # before the table, not after it (a traceback)
+        raise ValueError(f"{folder}: cannot write the report there: {problem}")
     rows = build_rows(sweep, ignored_keys, group_by)
     problems = _problems(sweep)
     if not rows:
