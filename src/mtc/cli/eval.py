@@ -45,7 +45,7 @@ from datetime import datetime
 from pathlib import Path
 
 from ..io import unwritable_folder_problem
-from .values import check_flag, parse_value, unused_setting
+from .values import TRAINING_ONLY_SETTINGS, check_flag, parse_value, unused_setting
 
 PAPER_SEEDS = [0, 1, 2, 3, 4]  # the paper's five evaluations (§4.1)
 EVAL_KEYS = {"seeds", "split", "output_dir", "device", "pictures", "detections"}
@@ -53,15 +53,11 @@ VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
 # Settings of a run that mtc-eval has no use for, and why: an override of one would change nothing
 # while the user took the table for its measure (trainer.devices=4 evaluated in one process).
 UNUSED_SETTINGS = {
+    **TRAINING_ONLY_SETTINGS,
     "trainer": "evaluates in one process on eval.device, without a Lightning Trainer",
-    "callbacks": "runs no Lightning Trainer",
     "logger": "writes its report to eval.output_dir and sends nothing to a logger",
-    "hydra": "is not a Hydra application",
-    "recipe": "trains nothing",
-    "painter_run": "trains nothing",
     "seed": "trains nothing (the evaluation's point-sampling seeds are eval.seeds)",
     "evaluate": "always evaluates",
-    "fill_uninitialized_memory": "trains nothing",
     "table": "labels no sweep table (mtc-report does)",
     "task_name": "names no run folder (eval.output_dir is where the report goes)",
     "paths": "reads the checkpoint's resolved paths (data.root=PATH evaluates on the data elsewhere)",

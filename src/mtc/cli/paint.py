@@ -39,21 +39,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..io import unwritable_folder_problem
-from .values import UsageError, check_flag, parse_value, unused_setting
+from .values import TRAINING_ONLY_SETTINGS, UsageError, check_flag, parse_value, unused_setting
 
 PROGRAM = "mtc-paint"
 PAINT_KEYS = ("out", "splits", "head", "device", "batch_size", "overwrite")
 # Groups of the stored configuration that painting does not read: set, they would change nothing.
 UNUSED_SETTINGS = {
+    **TRAINING_ONLY_SETTINGS,
     "trainer": "paints in one process on paint.device, without a Lightning Trainer",
-    "callbacks": "runs no Lightning Trainer",
     "logger": "sends nothing to a logger",
-    "hydra": "is not a Hydra application",
-    "recipe": "trains nothing",
-    "painter_run": "trains nothing",
     "seed": "trains nothing and draws no random number",
     "evaluate": "evaluates nothing",
-    "fill_uninitialized_memory": "trains nothing",
     "table": "labels no sweep table",
     "task_name": "names no run folder (paint.out is where the maps go)",
     "paths": "reads the checkpoint's resolved paths (data.root=PATH paints the data elsewhere)",

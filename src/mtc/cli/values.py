@@ -19,6 +19,17 @@ def override_key(override: str) -> str:
     return split_override(override)[0]
 
 
+# Settings of a run that mtc-eval and mtc-paint both have no use for (the training's, Hydra's), and
+# what each says of an override of one; each tool adds those it ignores for reasons of its own.
+TRAINING_ONLY_SETTINGS = {
+    "callbacks": "runs no Lightning Trainer",
+    "hydra": "is not a Hydra application",
+    "recipe": "trains nothing",
+    "painter_run": "trains nothing",
+    "fill_uninitialized_memory": "trains nothing",
+}
+
+
 def unused_setting(override: str, unused: dict[str, str]) -> str | None:
     """The entry of ``unused`` ({group or group.key: why the tool ignores it}) that ``override``
     sets, if any: by its first part (``trainer.devices=4`` -> ``trainer``) or its first two."""
