@@ -1,5 +1,6 @@
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -237,6 +238,26 @@ def test_check_reports_every_bad_file(writable_mini, capsys):
     assert "2 good, 2 bad" in out
     assert "scene 000001" in out and "image/000001.jpg" in out
     assert "scene 000004" in out and "calib/000004.txt" in out
+
+
+def test_a_scene_in_both_splits_fails_the_check_and_the_datamodule(writable_mini, capsys):
+    """A scene in train and val: every validation figure would count a scene the model trained on.
+    mtc-data check showed it in yellow and exited 0, and training took the dataset."""
+    from rich.console import Console
+
+    from mtc.data.datamodule import SUNRGBDDataModule
+
+    (writable_mini / "val_data_idx.txt").write_text("1\n2\n3\n4\n")
+    assert check_dataset(writable_mini, workers=1, console=Console(width=300)) == 1
+    out = capsys.readouterr().out
+    assert "4 good, 0 bad" in out
+    assert re.search(r"in both splits +│ 2 scenes are in both train_data_idx.txt and val_data_idx.txt "
+                     r"\(000001, 000002\): a scene belongs to one split", out)
+    with pytest.raises(DataError, match=r"val_data_idx.txt: 2 scenes are in both train_data_idx.txt and "
+                                        r"val_data_idx.txt \(000001, 000002\)"):
+        SUNRGBDDataModule(writable_mini).setup("validate")
+    (writable_mini / "val_data_idx.txt").write_text("3\n4\n")
+    SUNRGBDDataModule(writable_mini).setup("validate")
 
 
 def test_check_says_where_it_read_the_points_and_no_cache_reads_the_source(writable_mini, capsys):

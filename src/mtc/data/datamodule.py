@@ -122,6 +122,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         for split in ("train", "val"):
             if not reader.split_path(split).is_file():
                 raise DataError(f"the {split} split file is missing", path=reader.split_path(split))
+        reader.check_splits_disjoint()
 
     def _scene_ids(self, split: str) -> list[str] | None:
         """The scenes of ``split`` when not its whole split file (a held-out fold of train)."""

@@ -280,6 +280,19 @@ class SUNRGBDReader:
             raise DataError("split file lists no scene", path=path)
         return ids
 
+    def check_splits_disjoint(self) -> None:
+        """DataError naming the split files where a scene is in both train and val: every validation
+        figure would then count scenes the model was trained on (SUN RGB-D's splits share none)."""
+        val = self.scene_ids("val")
+        shared = set(self.scene_ids("train")).intersection(val)
+        if shared:
+            examples = sorted(shared)[:3]
+            more = f" and {len(shared) - len(examples)} more" if len(shared) > len(examples) else ""
+            raise DataError(f"{len(shared)} scenes are in both {self.split_path('train').name} and "
+                            f"{self.split_path('val').name} ({', '.join(examples)}{more}): a scene belongs to "
+                            f"one split, or the validation figures measure scenes the model was trained on",
+                            path=self.split_path("val"))
+
     def read_image(self, scene_id: str) -> np.ndarray:
         return self.read_image_and_digest(scene_id)[0]
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from .cache import ABSENT, COPIED, NO_SOURCE, STALE, STATUS_REASONS, UNRECORDED, USABLE
@@ -225,14 +226,18 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
     good = [r for r in reports if r.error is None]
     bad = [r for r in reports if r.error is not None]
 
-    overlap = set(per_split["train"]) & set(per_split["val"])
+    try:
+        reader.check_splits_disjoint()
+        overlap = None
+    except DataError as error:
+        overlap = error
     table = Table(title=f"SUN RGB-D check: {root} (labels {label_version})", show_header=False)
     table.add_column("what")
     table.add_column("value")
     table.add_row("scenes", f"{len(per_split['train'])} train, {len(per_split['val'])} val, "
                             f"{len(good)} good, {len(bad)} bad")
-    if overlap:
-        table.add_row("[yellow]in both splits[/yellow]", f"{len(overlap)} scenes, e.g. {sorted(overlap)[:3]}")
+    if overlap:  # as bad as a bad scene: training refuses the dataset
+        table.add_row("[red]in both splits[/red]", escape(overlap.reason))
     cache_root = Path(cache_dir) if cache_dir is not None else Path(root) / "mtc_cache"
     table.add_row("points read from", _points_read_from([r.cached_points for r in good], cache_root, use_cache))
     if painter is not None:
@@ -257,7 +262,7 @@ def check_dataset(root: Path, cache_dir: Path | None = None, label_version: str 
                       f"{np.mean([r.object_fraction for r in good]):.1%} (mean over scenes)")
     console.print(table)
     print_bad_scenes(console, [report.error for report in bad])
-    return 1 if bad else 0
+    return 1 if bad or overlap else 0
 
 
 def _points_read_from(statuses: list[str], cache_root: Path, use_cache: bool) -> str:
