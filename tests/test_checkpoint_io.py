@@ -155,12 +155,16 @@ def test_overrides_change_stored_keys_and_plus_adds_a_key_newer_than_the_checkpo
                                           "seed=3"])
     assert cfg.proposer.network.proposal_head == {"num_proposals": 256, "eval_cluster_sampling": "seed_fps"}
     assert cfg.seed == 3 and stored["mtc_config"]["seed"] == 0
+    # A top-level key of mtc's that the checkpoint predates is added like any newer option.
+    assert config_from_checkpoint(stored, ["+fill_uninitialized_memory=false"]).fill_uninitialized_memory is False
     assert_refused(stored, [
         ("proposer.network.proposal_head.radius=0.3",
          r"has no key 'proposer.network.proposal_head.radius'.*added with \+proposer.network.proposal_head.radius=\.\.\.$"),
         ("+seed=1", r"has 'seed' already \(change it with seed=\.\.\.\)$"),
         ("+voting.vote_factor=2", r"has no group 'voting' to add 'vote_factor' to$"),
         ("+seed.x=1", r"has no group 'seed' to add 'x' to$"),
+        # mtc-eval CKPT +foo=bar evaluated the stored run with rc 0: nothing reads 'foo'
+        ("+foo=bar", r"'foo' is none of mtc's top-level keys \(callbacks, .*viz\), so nothing would read it$"),
         ("+=1", r"is not of the form key=value$"),
     ])
 

@@ -24,6 +24,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 from omegaconf.errors import OmegaConfBaseException
 
 from .build import ConfigError, build_model
+from .schema import TOP_LEVEL_KEYS
 
 
 class CheckpointError(ValueError):
@@ -172,6 +173,10 @@ def _add_key(cfg: DictConfig, key: str, value: str, override: str) -> DictConfig
     if parent and not isinstance(OmegaConf.select(cfg, parent, default=None), DictConfig):
         raise ConfigError(f"cannot apply override {override!r}: the checkpoint's configuration has no group "
                           f"{parent!r} to add {leaf!r} to")
+    if not parent and leaf not in TOP_LEVEL_KEYS:
+        # Nothing reads a top-level key mtc does not know: the run would be the stored one, rc 0.
+        raise ConfigError(f"cannot apply override {override!r}: {leaf!r} is none of mtc's top-level keys "
+                          f"({', '.join(sorted(TOP_LEVEL_KEYS))}), so nothing would read it")
     try:
         with open_dict(cfg):
             return OmegaConf.merge(cfg, OmegaConf.from_dotlist([f"{key}={value}"]))

@@ -194,6 +194,10 @@ class TrainSchema:
     painter_run: Any = field(default_factory=dict)
 
 
+# What a ``+key=value`` on a stored configuration may add at its top: a key newer than the checkpoint.
+TOP_LEVEL_KEYS = frozenset(key.name for key in dataclasses.fields(TrainSchema))
+
+
 # ---------------------------------------------------------------------------------------------------
 # The cache. Deriving the schemas imports Lightning and torch (a bad override took 11-12 s to fail,
 # 1.7-1.9 s without that import, on 2026-12-22's 2-core VM); composing needs neither. So the derived
