@@ -584,7 +584,23 @@ def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):
     # An OSError (here: a file where a parent folder should be) is one line, not a traceback.
     (tmp_path / "afile").write_text("x")
     assert main(["synth", str(tmp_path / "afile" / "data"), "--train", "1", "--val", "1", *size]) == 2
-    assert capsys.readouterr().err.startswith("mtc-data synth: error: ")
+    assert capsys.readouterr().err == f"mtc-data synth: error: OUT {tmp_path}/afile/data: {tmp_path}/afile is not a folder\n"
+
+
+def test_mtc_data_names_an_output_folder_it_cannot_write(tmp_path, sunrgbd_mini, capsys):
+    """Every mtc-data command that writes refuses a file in the way before any work, naming the
+    option: "[Errno 20] Not a directory: '.../points/000001.source.json'" (cache) and "[Errno 17]
+    File exists: '...'" (preview) named neither."""
+    from mtc.cli.data import main
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    for argv, what in [(["cache", str(sunrgbd_mini), "--cache-dir", str(afile)], f"--cache-dir {afile}"),
+                       (["preview", str(sunrgbd_mini), "1", "--out", str(afile / "scene.png")], f"--out's folder {afile}"),
+                       (["convert", str(tmp_path), str(afile / "out")], f"OUT {afile}/out")]:
+        assert main(argv) == 2, argv
+        assert capsys.readouterr().err == f"mtc-data {argv[0]}: error: {what}: {afile} is not a folder\n"
+    assert afile.read_text() == "x"
 
 
 def test_generate_dataset_refuses_a_file_as_output(tmp_path):

@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 
 from ..data.errors import DataError
+from ..io import unwritable_folder_problem
 
 
 def _positive(text: str) -> int:
@@ -25,6 +26,14 @@ def _positive(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {value}")
     return value
+
+
+def _check_writable(what: str, folder: Path) -> None:
+    """ValueError naming ``what`` where ``folder`` could not be created and written: before any
+    work, and in words (``[Errno 20] Not a directory: '.../points/000001.source.json'`` after it)."""
+    problem = unwritable_folder_problem(folder)
+    if problem:
+        raise ValueError(f"{what} {folder}: {problem}")
 
 
 def _add_root(parser: argparse.ArgumentParser) -> None:
@@ -88,10 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "convert":
             from ..data.convert_official import run_conversion
 
+            _check_writable("OUT", args.out)
             return run_conversion(args.release, args.out, args.workers, args.force)
         if args.command == "cache":
             from ..data.tools import cache_dataset
 
+            _check_writable("--cache-dir" if args.cache_dir else "the cache folder", args.cache_dir or args.root / "mtc_cache")
             return cache_dataset(args.root, args.cache_dir, args.label_version, args.workers, args.force)
         if args.command == "check":
             from ..data.tools import check_dataset
@@ -101,11 +112,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "preview":
             from ..data.tools import preview_scene
 
+            _check_writable("--out's folder", args.out.parent)
             return preview_scene(args.root, args.scene_id, args.out, args.cache_dir, args.label_version)
         if args.command == "synth":
             from ..data.synth import generate_dataset
             from ..data.synth.writer import ensure_dataset
 
+            _check_writable("OUT", args.out)
             if args.reuse and args.overwrite:
                 raise ValueError("--reuse and --overwrite exclude each other")
             for option, count in (("--train", args.train), ("--val", args.val)):
