@@ -288,19 +288,17 @@ def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained
     assert [path.stat().st_mtime_ns for path in before] == stamps
 
 
-def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path, caplog):
+def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path):
     from mtc.engine.build import ConfigError
-    from mtc.engine.train import check_resume_checkpoint
+    from mtc.engine.train import check_resume_checkpoint, fresh_start_warning
 
     cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
-    with caplog.at_level("WARNING", logger="mtc.engine.train"):
-        assert check_resume_checkpoint(cfg) is None
-    assert "holds no last.ckpt, so the run starts from scratch" in caplog.text
-    caplog.clear()
+    assert check_resume_checkpoint(cfg) is None
+    assert "holds no last.ckpt, so the run starts from scratch" in fresh_start_warning(cfg)
     (tmp_path / "run" / "painter" / "checkpoints").mkdir(parents=True)  # a killed painted cascade's Painter
     (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").write_bytes(b"")
     assert check_resume_checkpoint(cfg) is None  # the cascade resumes nothing; its Painter run resumes
-    assert "starts from scratch" not in caplog.text
+    assert fresh_start_warning(cfg) is None
     (tmp_path / "run" / "checkpoints").mkdir()
     for name in ("last-v1.ckpt", "last.ckpt"):  # Lightning's pick: the newest
         (tmp_path / "run" / "checkpoints" / name).write_bytes(b"")

@@ -73,6 +73,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     cfg = with_absolute_paths(cfg)
     variants = check_variants(cfg)
     resumed = check_resume_checkpoint(cfg)
+    fresh_start = fresh_start_warning(cfg)  # before a Painter run writes its last.ckpt
     check_evaluation(cfg)
     if resumed is not None:
         stored = stored_config(resumed)
@@ -84,6 +85,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
+    if fresh_start:  # under the configuration's print, where it is read (above it, it scrolled away)
+        log.warning(fresh_start)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -100,7 +103,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
         with cpu_threads_kept():
-            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+            # A fresh start is one: Lightning's own words for it would advise ModelCheckpoint(save_last=True).
+            trainer.fit(model, datamodule=datamodule, ckpt_path=None if fresh_start else cfg.get("ckpt_path"))
         save_final_last_checkpoint(trainer)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
@@ -171,21 +175,27 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
         return
 
 
+def fresh_start_warning(cfg: DictConfig) -> str | None:
+    """What to say of ``ckpt_path=last`` on a run folder without a ``last.ckpt``: Lightning then
+    quietly starts from scratch. A warning, not an error: SLURM's requeue idiom passes
+    ``ckpt_path=last`` to a job's first start too."""
+    run_dir = Path(cfg.paths.output_dir)
+    if str(cfg.get("ckpt_path")) != "last" or any(run_dir.rglob("last*.ckpt")):
+        return None  # rglob: the cascade's, or a Painter's of a painted cascade
+    return (f"ckpt_path=last: {run_dir} holds no last.ckpt, so the run starts from scratch (resume a run "
+            f"with hydra.run.dir=<its folder>)")
+
+
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
     """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (the run folder's
-    newest ``last*.ckpt``; said in the log when there is none, since Lightning then quietly starts
-    from scratch), or a name Lightning resolves itself (``hpc``, ``registry...``). Returns the file the
+    newest ``last*.ckpt``; where there is none, :func:`fresh_start_warning` says so), or a name Lightning resolves itself (``hpc``, ``registry...``). Returns the file the
     fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the run's checkpoints folder,
     Lightning's pick -- or None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
         return None
     if str(ckpt_path) == "last":
-        run_dir = Path(cfg.paths.output_dir)
-        if not any(run_dir.rglob("last*.ckpt")):  # the cascade's, or a Painter's of a painted cascade
-            log.warning("ckpt_path=last: %s holds no last.ckpt, so the run starts from scratch (resume a run "
-                        "with hydra.run.dir=<its folder>)", run_dir)
-        candidates = list((run_dir / "checkpoints").glob("last*.ckpt"))
+        candidates = list((Path(cfg.paths.output_dir) / "checkpoints").glob("last*.ckpt"))
         return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
