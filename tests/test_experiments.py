@@ -404,6 +404,10 @@ def test_a_failing_job_does_not_stop_the_sweep(tmp_path):
     failures = json.loads((sweep / "failures.json").read_text())
     assert [(f["job"], f["overrides"][-1]) for f in failures] == [(1, "proposer.ckpt=missing.ckpt")]
     assert "job #1" in result.stdout + result.stderr
+    # The sweep ends with one line naming the job, not with its chained traceback (the job's status.json has it).
+    assert "Traceback" not in result.stderr and "Traceback (most recent call last)" in failed["traceback"]
+    assert (f"mtc-train: the sweep's job #1 failed: {failed['error']} (its traceback: {sweep}/1/status.json); "
+            f"every failed job is listed in {sweep}/failures.json\n") in result.stderr
 
 
 def test_a_sweep_runs_through_the_submitit_launcher(tmp_path):

@@ -15,7 +15,9 @@ In a multirun, Hydra's basic launcher catches a job's exception, runs the remain
 end raises the first failure (the command exits 1 with "Error executing job with overrides: [...]").
 :class:`SweepFailures`, a Hydra callback (``hydra.callbacks`` in conf/train.yaml), logs each failed
 job as it ends, naming its number, overrides and folder, and keeps ``<sweep dir>/failures.json``: the
-failed jobs so far, as ``[{"job", "overrides", "output_dir", "error"}]``. (Under a parallel launcher,
+failed jobs so far, as ``[{"job", "overrides", "output_dir", "error"}]``. It also puts a
+:class:`SweepJobFailed` in the place of the job's exception, so that the sweep ends with one line
+naming the job, its error and failures.json, not the job's chained traceback. (Under a parallel launcher,
 submitit, the per-job ``status.json`` files are the record to trust: two jobs failing at the same
 moment can each rewrite failures.json without the other.)
 
@@ -33,6 +35,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
+from hydra.errors import CompactHydraException
 from hydra.experimental.callback import Callback
 
 from ..io import atomic_write_text
@@ -96,6 +99,10 @@ def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[dict[str, Any]]
                               "seconds": round(time.monotonic() - start, 3), **record})
 
 
+class SweepJobFailed(CompactHydraException):
+    """A failed sweep job's exception as Hydra's sweeper raises it at the end: printed as its message."""
+
+
 class SweepFailures(Callback):
     """Log every failed multirun job when it ends and list it in ``<sweep dir>/failures.json``."""
 
@@ -115,6 +122,14 @@ class SweepFailures(Callback):
         log.error("job #%d (%s) failed: %s -- the sweep goes on; %s, %s",
                   entry["job"], " ".join(entry["overrides"]), entry["error"], Path(output_dir) / STATUS_FILE, path)
         log.error("failed jobs so far: %s", ", ".join(f"#{f['job']}" for f in failures))
+        # Hydra's sweeper raises the first failed job's exception once every job has run, and printed
+        # its chained traceback under the jobs' output; a compact one is printed as one line (the
+        # traceback is in the job's status.json, and HYDRA_FULL_ERROR=1 still shows the chain).
+        where = f" (its traceback: {Path(output_dir) / STATUS_FILE})" if (Path(output_dir) / STATUS_FILE).is_file() else ""
+        compact = SweepJobFailed(f"mtc-train: the sweep's job #{entry['job']} failed: {entry['error']}{where}; "
+                                 f"every failed job is listed in {path}")
+        compact.__cause__ = error
+        job_return.return_value = compact
 
     @staticmethod
     def _read(path: Path) -> list[dict]:
