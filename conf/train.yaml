@@ -86,3 +86,6 @@ hydra:
       _target_: mtc.engine.job_status.SweepFailures
     resource_sweeps:
       _target_: mtc.engine.sweep_checks.ResourceSweeps
+    # Every job's settings are checked before the first is launched (mtc.engine.sweep_checks).
+    sweep_preflight:
+      _target_: mtc.engine.sweep_checks.SweepPreflight

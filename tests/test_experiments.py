@@ -481,6 +481,39 @@ def test_a_slurm_sweep_job_that_does_not_compose_is_refused_once_by_hydra(tmp_pa
     assert "ResourceSweeps" not in result.stderr  # the check stands aside instead of adding a warning
 
 
+def test_a_job_whose_settings_a_run_refuses_stops_the_sweep_before_any_job_runs(tmp_path):
+    """data.num_points=-5 in job 1 failed when its turn came, after job 0 had trained."""
+    env = dict(os.environ, MTC_ROOT=str(tmp_path))
+    result = subprocess.run([sys.executable, "-m", "mtc.cli.train", "-m", *TINY, "cascade=3d",
+                             "data.num_points=1024,-5", "seed=0,1"],
+                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 2, result.stderr[-3000:]
+    assert result.stderr.endswith("mtc-train: error: job 2 of the sweep (data.num_points=-5 seed=0): "
+                                  "data: num_points must be >= 1, got -5\n"), result.stderr[-3000:]
+    assert not (tmp_path / "outputs").exists() and not (tmp_path / "data").exists()  # nothing ran
+
+
+def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monkeypatch):
+    """Jobs that differ only in their seed are checked once; a job's checkpoint is not read (an
+    earlier job may write it); a job that does not compose is left to Hydra's sweeper."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    import mtc.engine.train
+    from mtc.engine.sweep_checks import job_settings_problem
+
+    checked = []
+    monkeypatch.setattr(mtc.engine.train, "check_settings", lambda cfg: checked.append((cfg.seed, cfg.proposer.ckpt)))
+    monkeypatch.setenv("MTC_ROOT", str(tmp_path))
+    jobs = [["cascade=3d", f"seed={seed}", f"proposer.ckpt={ckpt}"] for ckpt in ("a.ckpt", "b.ckpt") for seed in (0, 1)]
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        config = compose("train", overrides=["cascade=3d"], return_hydra_config=True)
+        loader = GlobalHydra.instance().config_loader()
+        assert job_settings_problem(config, jobs, ["seed", "proposer.ckpt"], loader) is None
+        assert checked == [(0, "a.ckpt"), (0, "b.ckpt")]
+        assert job_settings_problem(config, [["cascade=nonesuch"]], ["cascade"], loader) is None
+    assert not (tmp_path / "outputs").exists()
+
+
 def test_sweep_jobs_are_expanded_as_the_basic_sweeper_does():
     from mtc.engine.sweep_checks import sweep_jobs
 

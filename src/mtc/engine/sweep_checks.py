@@ -1,6 +1,11 @@
-"""Checks of a multirun before any job is launched (a Hydra callback).
+"""Checks of a multirun before any job is launched (two Hydra callbacks).
 
-Hydra composes the launcher's settings once, from the configuration without the sweep's overrides,
+:class:`SweepPreflight`: every job's settings, checked as the job itself would check them before
+training (:func:`mtc.engine.train.check_settings`), so that a value a constructor refuses in job 7
+stops the sweep at its start, not after jobs 0-6 have trained. Files are not read: a job's
+checkpoint or data may be written by the jobs before it.
+
+:class:`ResourceSweeps`: Hydra composes the launcher's settings once, from the configuration without the sweep's overrides,
 and hydra-submitit-launcher submits every job of a sweep as one SLURM array of one shape. So
 ``conf/hydra/launcher/slurm.yaml``'s ``gpus_per_node: ${trainer.devices}`` and
 ``nodes: ${trainer.num_nodes}`` take the values of the unswept configuration for every job: a sweep
@@ -15,6 +20,7 @@ basic sweeper cannot expand (an interval, another sweeper's syntax) is checked b
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 from typing import Any
 
 from hydra.experimental.callback import Callback
@@ -161,6 +167,71 @@ class ResourceSweeps(Callback):
             # shuffle(...) orders the jobs anew in each expansion: Hydra's job numbers are not these.
             shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
             problem = mismatched_job_problem(config, jobs, swept, loader, numbered=not shuffled)
+        if problem:
+            # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
+            print(f"mtc-train: error: {problem}", file=sys.stderr)
+            raise SystemExit(2)
+
+
+# A seed changes no setting's validity: jobs that differ only in it are checked once.
+UNCHECKED_KEYS = ("seed",)
+
+
+def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader, numbered: bool = True) -> str | None:
+    """The first job (0-based, as Hydra numbers them) whose settings a run's own checks refuse
+    before it trains (:func:`mtc.engine.train.check_settings`: ``data.num_points=-5``,
+    ``proposer.postprocess.nms_iou=1.5``), in words naming the job; None when none would, or when a
+    job does not compose (Hydra's sweeper composes every job before it launches one, and refuses
+    that one in its own words). Such a job used to fail only when its turn came, after the jobs
+    before it had trained."""
+    from hydra.errors import HydraException
+    from omegaconf import open_dict
+    from omegaconf.errors import OmegaConfBaseException
+
+    from ..data.errors import DataError
+    from .build import ConfigError
+    from .train import check_settings
+
+    checked: set[tuple[str, ...]] = set()
+    for number, overrides in enumerate(jobs):
+        kind = tuple(override for override in overrides if override_key(override) not in UNCHECKED_KEYS)
+        if kind in checked:
+            continue
+        checked.add(kind)
+        varied = [override for override in overrides if override_key(override) in swept]
+        which = f"job {number} of the sweep" if numbered else "a job of the sweep"
+        job_name = f"{which} ({' '.join(varied)})"
+        try:
+            job_config = loader.load_sweep_config(config, list(overrides))
+            with open_dict(job_config):  # the job's folder as the launcher names it; its task sees no hydra node
+                job_config.hydra.job.num = number
+                job_config.paths.output_dir = str(Path(config.hydra.sweep.dir) / str(job_config.hydra.sweep.subdir))
+                del job_config["hydra"]
+        except (HydraException, OmegaConfBaseException):
+            return None  # the sweeper composes every job before launching any, and refuses this one itself
+        try:
+            check_settings(job_config)
+        except (ConfigError, DataError, ValueError) as error:
+            return f"{job_name}: {error}"
+    return None
+
+
+class SweepPreflight(Callback):
+    """Refuses, before any job is launched, a multirun one of whose jobs would fail on its settings
+    (:func:`job_settings_problem`); a job's files (``<stage>.ckpt``, the data) are its own to check."""
+
+    def on_multirun_start(self, config, **kwargs: Any) -> None:
+        from hydra.core.global_hydra import GlobalHydra
+
+        loader = GlobalHydra.instance().config_loader()
+        hydra = config.hydra
+        command_line, params = list(hydra.overrides.task), hydra.sweeper.get("params")
+        jobs = sweep_jobs(command_line, params, loader)
+        if jobs is None:  # not a list of values: the sweeper composes each job as it draws it
+            return
+        shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
+        problem = job_settings_problem(config, jobs, swept_keys(command_line, params), loader,
+                                       numbered=not shuffled)
         if problem:
             # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
             print(f"mtc-train: error: {problem}", file=sys.stderr)

@@ -272,16 +272,30 @@ def check_evaluation(cfg: DictConfig) -> None:
 
 
 def check_cascade_builds(cfg: DictConfig) -> None:
-    """A painted cascade's data module and stages, built once and dropped before its Painter trains:
-    otherwise they are first built after the Painter (minutes to hours), and a value a constructor
-    refuses (``proposer.postprocess.nms_iou=1.5``) would stop the run only then. The stages' input
-    widths follow from the painted channels, which only the painting gives: the Painter's classes
-    stand in (the widths do not decide whether a setting is valid)."""
-    preview = copy.deepcopy(cfg)
-    with open_dict(preview):
-        preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
+    """The data module and the stages, built once and dropped: before a painted cascade's Painter
+    trains (otherwise they are first built after it, minutes to hours on, and a value a constructor
+    refuses, ``proposer.postprocess.nms_iou=1.5``, would stop the run only then), and for each job of
+    a sweep before the first is launched (:func:`check_settings`). A painted cascade's input widths
+    follow from the painted channels, which only the painting gives: the Painter's classes stand in
+    where they are not set (the widths do not decide whether a setting is valid)."""
+    preview = cfg
+    if cfg.cascade.get("painter", False) and cfg.data.get("painter_channels") is None:
+        preview = copy.deepcopy(cfg)
+        with open_dict(preview):
+            preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
     build_datamodule(cfg)
     check_training_batch_size(cfg, build_model(preview, load_init_weights=False))
+
+
+def check_settings(cfg: DictConfig) -> None:
+    """What a run checks of its settings before it trains, short of reading a file: the variants, the
+    evaluation and figures, and every constructor of the data module and the stages. A sweep runs it
+    on each job before launching any (:class:`mtc.engine.sweep_checks.SweepPreflight`); ConfigError,
+    or the constructor's ValueError."""
+    cfg = with_absolute_paths(cfg)
+    check_variants(cfg)
+    check_evaluation(cfg)
+    check_cascade_builds(cfg)
 
 
 def check_training_batch_size(cfg: DictConfig, model) -> None:
