@@ -209,9 +209,31 @@ def test_table4_evaluates_points_per_roi_without_retraining(presets, variant, ba
     for job in rows.values():
         assert job.table.base == base
         assert {name: list(o) for name, o in job.eval.variants.items()} == {
-            str(n): [f"refiner.eval_points_per_roi={n}", f"seg3dto2d.fusion.points_per_proposal={n}"] for n in points}
+            str(n): [f"refiner.eval_points_per_roi={n}", f"seg3dto2d.fusion.eval_points_per_proposal={n}"] for n in points}
     if variant == "paper":
         assert rows["3d2d3d"].refiner.eval_points_per_roi == 512 == rows["3d2d3d"].seg3dto2d.fusion.points_per_proposal
+        assert rows["3d2d3d"].seg3dto2d.fusion.eval_points_per_proposal is None  # the training's 512
+
+
+# The paper's tables whose rows repeat Table 4's 2048-point figures (Table 5's "with", Table 6's and
+# Table 8's 3D->2D->3D row: 51.03 / 31.46; Table 1's means), and the single real-data runs of Table 1.
+EVALUATED_WITH_2048 = ("table1", "table5", "table6", "table8")
+
+
+@pytest.mark.parametrize("table", TABLES)
+def test_paper_presets_evaluate_with_the_points_their_paper_rows_were_measured_with(presets, table):
+    for job in presets["paper", table]:
+        evaluation = 2048 if table in EVALUATED_WITH_2048 else 512
+        assert job.refiner.points_per_roi == 512 == job.seg3dto2d.fusion.points_per_proposal  # training
+        assert job.refiner.eval_points_per_roi == evaluation, table
+        assert (job.seg3dto2d.fusion.eval_points_per_proposal or 512) == evaluation, table
+
+
+@pytest.mark.parametrize("cascade", ["3d3d", "3d2d3d", "2d3d2d3d"])
+def test_the_single_real_data_runs_of_table1_evaluate_with_2048_points(tmp_path, cascade):
+    job = compose_job(tmp_path, [f"experiment=sunrgbd_paper_{cascade}"])
+    assert job.refiner.points_per_roi == 512 and job.refiner.eval_points_per_roi == 2048
+    assert job.seg3dto2d.fusion.points_per_proposal == 512 and job.seg3dto2d.fusion.eval_points_per_proposal == 2048
 
 
 def test_table5_fusion_on_and_off(presets, variant="synthetic"):

@@ -398,6 +398,26 @@ def test_module_modes():
         fusion_feature_map(*args, 4, None, "all")
 
 
+def test_evaluation_draws_its_own_number_of_points_per_proposal():
+    """The paper trains with 512 points per proposal and evaluates Tables 1, 5, 6 and 8 with 2048."""
+    points, pixels, valid, boxes, probs, confidence = random_scene(7, 2, 50, 4, 5, 6, with_invalid=True)
+    args = (points, pixels, valid, boxes, probs, confidence, (5, 6))
+
+    def drawn(module):
+        return module(*args, generator=torch.Generator().manual_seed(1))
+
+    module = ProposalFusion(2, eval_points_per_proposal=8)
+    assert module.training and torch.equal(drawn(module), drawn(ProposalFusion(2)))
+    module.eval()
+    assert torch.equal(drawn(module), drawn(ProposalFusion(8)))
+    assert not torch.equal(drawn(ProposalFusion(2)), drawn(ProposalFusion(8)))  # the count shows in the map
+    assert "points_per_proposal=2, eval_points_per_proposal=8" in repr(module)
+    assert torch.equal(drawn(ProposalFusion(2).eval()), drawn(ProposalFusion(2)))  # None: the training's n
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match=rf"eval_points_per_proposal must be a positive integer, got {bad!r}"):
+            ProposalFusion(2, eval_points_per_proposal=bad)
+
+
 def test_forward_batch_reads_the_batch_contract():
     points, pixels, _, boxes, probs, confidence = random_scene(8, 2, 50, 4, 5, 6)
     batch = {"points": points, "point_pixels": pixels, "image": torch.zeros(2, 4, 5, 6)}

@@ -6,6 +6,7 @@
 #   mtc-train -m experiment=paper_table1            (protocol=paper: x 5 training seeds)
 defaults:
   - base/paper
+  - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)
   - _self_
 table:
   name: table1

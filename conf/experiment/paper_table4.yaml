@@ -14,9 +14,9 @@ table:
   base: "512"
 eval:
   variants:
-    "1024": [refiner.eval_points_per_roi=1024, seg3dto2d.fusion.points_per_proposal=1024]
-    "2048": [refiner.eval_points_per_roi=2048, seg3dto2d.fusion.points_per_proposal=2048]
-    "4096": [refiner.eval_points_per_roi=4096, seg3dto2d.fusion.points_per_proposal=4096]
+    "1024": [refiner.eval_points_per_roi=1024, seg3dto2d.fusion.eval_points_per_proposal=1024]
+    "2048": [refiner.eval_points_per_roi=2048, seg3dto2d.fusion.eval_points_per_proposal=2048]
+    "4096": [refiner.eval_points_per_roi=4096, seg3dto2d.fusion.eval_points_per_proposal=4096]
 hydra:
   sweeper:
     params:

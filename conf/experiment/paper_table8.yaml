@@ -7,6 +7,7 @@
 #   mtc-train -m experiment=paper_table8            (protocol=paper: x 5 training seeds)
 defaults:
   - base/paper
+  - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)
   - override /cascade: 2d3d2d3d
   - _self_
 table:

@@ -8,6 +8,7 @@
 #   mtc-train experiment=sunrgbd_paper_2d3d2d3d data.root=/path/to/sunrgbd_trainval (docs/sunrgbd.md)
 defaults:
   - base/paper
+  - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)
   - rows/table1/2d3d2d3d      # cascade=2d3d2d3d + the eval variant 2d3d_x3
   - override /protocol: paper
 table:

@@ -5,6 +5,7 @@
 #   mtc-train experiment=sunrgbd_paper_3d2d3d data.root=/path/to/sunrgbd_trainval   (docs/sunrgbd.md)
 defaults:
   - base/paper
+  - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)
   - rows/table1/3d2d3d        # cascade=3d2d3d: the Refiner fuses Seg3Dto2D (aux in training, dl3+aux at test)
   - override /protocol: paper
 table:

@@ -4,6 +4,7 @@
 #   mtc-train experiment=sunrgbd_paper_3d3d data.root=/path/to/sunrgbd_trainval     (docs/sunrgbd.md)
 defaults:
   - base/paper                # data=sunrgbd, proposer=votenet, refiner=pointnet, recipe=paper, trainer=gpu
+  - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)
   - rows/table1/3d3d          # cascade=3d3d
   - override /protocol: paper
 table:

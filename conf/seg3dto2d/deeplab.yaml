@@ -18,6 +18,9 @@ loss:
 fusion:
   _target_: mtc.models.fusion.ProposalFusion
   points_per_proposal: 512   # n of Eq. 1
+  # n in evaluation; null: points_per_proposal. The paper trains with 512 and evaluates Tables 1, 5, 6, 8
+  # with 2048 (Table 4's row; conf/experiment/base/inference_2048.yaml), as refiner.eval_points_per_roi.
+  eval_points_per_proposal: null
   # Which points are drawn (the paper's text reads both ways; mtc.models.fusion, rule 2):
   # assigned -- n per proposal among the points assigned to it (each point to the highest-confidence
   # proposal containing it), at most n per proposal in the map; contained -- each proposal draws n of

@@ -300,6 +300,9 @@ class ProposalFusion(nn.Module):
 
     Args:
         points_per_proposal: ``n``, the most points drawn per proposal.
+        eval_points_per_proposal: ``n`` in evaluation (eval mode); None: ``points_per_proposal``. The
+            paper draws 512 in training and evaluates its Tables 1, 5, 6 and 8 with 2048 (Table 4's row),
+            as the Refiner's ``eval_points_per_roi``.
         enabled: False switches the fusion off; the output is then ``"zeros"`` (or ``"drop"`` if
             ``mode="drop"``). Shorthand for ``mode="zeros"``.
         sampling: which points are drawn, ``"assigned"`` or ``"contained"`` (rule 2 of the module doc).
@@ -311,23 +314,37 @@ class ProposalFusion(nn.Module):
     """
 
     def __init__(self, points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL, enabled: bool = True,
-                 mode: str = "fuse", sampling: str = "assigned"):
+                 mode: str = "fuse", sampling: str = "assigned", eval_points_per_proposal: int | None = None):
         super().__init__()
         if mode not in FUSION_MODES:
             raise ValueError(f"fusion mode must be one of {FUSION_MODES}, got {mode!r}")
         if sampling not in FUSION_SAMPLINGS:
             raise ValueError(f"fusion sampling must be one of {FUSION_SAMPLINGS}, got {sampling!r}")
         self.sampling = sampling
-        if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
-            raise ValueError(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
+        for name, value in (("points_per_proposal", points_per_proposal),
+                            ("eval_points_per_proposal", eval_points_per_proposal)):
+            if value is None and name == "eval_points_per_proposal":
+                continue
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.points_per_proposal = points_per_proposal
+        self.eval_points_per_proposal = eval_points_per_proposal
         self.mode = mode if enabled or mode != "fuse" else "zeros"
+
+    @property
+    def drawn_per_proposal(self) -> int:
+        """``n`` of this mode: training's, or evaluation's where it is set."""
+        if self.training or self.eval_points_per_proposal is None:
+            return self.points_per_proposal
+        return self.eval_points_per_proposal
 
     def out_channels(self, num_classes: int) -> int:
         return 0 if self.mode == "drop" else fusion_channels(num_classes)
 
     def extra_repr(self) -> str:
-        return f"points_per_proposal={self.points_per_proposal}, mode={self.mode!r}, sampling={self.sampling!r}"
+        evaluation = "" if self.eval_points_per_proposal is None else f", eval_points_per_proposal={self.eval_points_per_proposal}"
+        return (f"points_per_proposal={self.points_per_proposal}{evaluation}, mode={self.mode!r}, "
+                f"sampling={self.sampling!r}")
 
     def forward(self, points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
                 proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor, proposal_confidence: torch.Tensor,
@@ -335,10 +352,10 @@ class ProposalFusion(nn.Module):
         """Arguments and result as :func:`fusion_feature_map` (result per ``mode``)."""
         if self.mode == "fuse":
             return fusion_feature_map(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
-                                      proposal_confidence, image_hw, self.points_per_proposal, generator,
+                                      proposal_confidence, image_hw, self.drawn_per_proposal, generator,
                                       self.sampling)
         height, width = _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
-                                      proposal_confidence, image_hw, self.points_per_proposal)
+                                      proposal_confidence, image_hw, self.drawn_per_proposal)
         dtype = torch.promote_types(proposal_class_probs.dtype, proposal_boxes.dtype)
         channels = self.out_channels(proposal_class_probs.shape[-1])
         return torch.zeros(points_xyz.shape[0], channels, height, width, dtype=dtype, device=points_xyz.device)
