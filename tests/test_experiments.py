@@ -302,6 +302,20 @@ def test_bad_variants_are_refused_before_training(tmp_path):
         cfg.eval.variants = {"a/b": ["refiner.eval_points_per_roi=64"]}
     with pytest.raises(ConfigError, match="'a/b' is not a usable folder name"):
         check_variants(cfg)
+    # The trained weights must fit the variant's network: this one failed only after the training.
+    with open_dict(cfg):
+        cfg.eval.variants = {"narrow": ["refiner.network.fc=[64,64]"], "drop": ["seg3dto2d.fusion.mode=drop"],
+                             "points": ["refiner.eval_points_per_roi=64"]}
+    with pytest.raises(ConfigError, match=r"eval.variants.narrow: \['refiner.network.fc=\[64,64\]'\] change the "
+                                          r"network's shape \(stages.refiner.*\), which only a retraining can"):
+        check_variants(cfg)
+    with open_dict(cfg):
+        del cfg.eval.variants["narrow"]
+    with pytest.raises(ConfigError, match=r"eval.variants.drop: .* change the network's shape \(stages.seg3dto2d"):
+        check_variants(cfg)
+    with open_dict(cfg):
+        del cfg.eval.variants["drop"]
+    assert check_variants(cfg) == {"points": ["refiner.eval_points_per_roi=64"]}
 
 
 def test_job_status_records_success_and_failure(tmp_path):

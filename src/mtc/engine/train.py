@@ -278,13 +278,19 @@ def check_cascade_builds(cfg: DictConfig) -> None:
     a sweep before the first is launched (:func:`check_settings`). A painted cascade's input widths
     follow from the painted channels, which only the painting gives: the Painter's classes stand in
     where they are not set (the widths do not decide whether a setting is valid)."""
-    preview = cfg
-    if cfg.cascade.get("painter", False) and cfg.data.get("painter_channels") is None:
-        preview = copy.deepcopy(cfg)
-        with open_dict(preview):
-            preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
     build_datamodule(cfg)
-    check_training_batch_size(cfg, build_model(preview, load_init_weights=False))
+    check_training_batch_size(cfg, build_model(with_stand_in_paint(cfg), load_init_weights=False))
+
+
+def with_stand_in_paint(cfg: DictConfig) -> DictConfig:
+    """``cfg`` with ``data.painter_channels`` set to the Painter's classes where a painted cascade
+    does not know them yet (only its painting gives them): enough to build the stages."""
+    if not cfg.cascade.get("painter", False) or cfg.data.get("painter_channels") is not None:
+        return cfg
+    preview = copy.deepcopy(cfg)
+    with open_dict(preview):
+        preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
+    return preview
 
 
 def check_settings(cfg: DictConfig) -> None:
@@ -391,8 +397,10 @@ def train_painter(cfg: DictConfig) -> float | None:
 
 
 def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
-    """``eval.variants`` as plain lists, after checking that every name is a folder name and every
-    override applies to this run's configuration; a :class:`ConfigError` names the variant."""
+    """``eval.variants`` as plain lists, after checking that every name is a folder name, every
+    override applies to this run's configuration, and the run's weights will fit every variant's
+    network (the same names and shapes: a variant changes inference settings only); a
+    :class:`ConfigError` names the variant."""
     node = cfg.eval.get("variants")
     variants = {} if node is None else OmegaConf.to_container(node, resolve=True)
     stored = OmegaConf.to_container(cfg, resolve=True)
@@ -405,7 +413,22 @@ def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
             config_from_checkpoint({"mtc_config": stored}, overrides)
         except ConfigError as error:
             raise ConfigError(f"eval.variants.{name}: {error}") from error
+    if variants:  # the trained weights must fit each variant's network, or it fails after the training
+        shapes = weight_shapes(cfg)
+        for name, overrides in variants.items():
+            variant = weight_shapes(config_from_checkpoint({"mtc_config": stored}, overrides))
+            changed = sorted(key for key in shapes.keys() | variant.keys() if shapes.get(key) != variant.get(key))
+            if changed:
+                raise ConfigError(f"eval.variants.{name}: {overrides} change the network's shape "
+                                  f"({', '.join(changed[:3])}{', ...' if len(changed) > 3 else ''}), which only a "
+                                  f"retraining can; a variant may only change inference settings")
     return variants
+
+
+def weight_shapes(cfg: DictConfig) -> dict[str, tuple[int, ...]]:
+    """``{name: shape}`` of the weights of the model ``cfg`` describes, built without reading any file."""
+    model = build_model(with_stand_in_paint(cfg), load_init_weights=False)
+    return {key: tuple(value.shape) for key, value in model.state_dict().items()}
 
 
 def rebuild_with_overrides(model, overrides: list[str]):
