@@ -436,6 +436,28 @@ def test_preset_labels_name_the_table_and_its_rows(tmp_path):
     assert [t for t in PAPER_TABLES if t.aliases[0] == "table3"][0].lookup(config)["mAP"].mean == 29.31
 
 
+def test_a_table2_sweep_sets_the_papers_train_miou_beside_the_fused_heads_gap(tmp_path):
+    """Table 2 publishes the training-split mIoU of the head the Refiner fuses in training (dl3 89.80,
+    aux 65.37): the gap section gives it beside that head's row, and no other."""
+    for number, row in enumerate(["dl3", "aux"]):
+        config = {**CONFIG_3D2D3D, "refiner": {**CONFIG_3D2D3D["refiner"], "fusion_train": row, "fusion_test": "dl3"},
+                  "table": {"name": "table2", "row": row, "base": "dl3"}}
+        runs = [{**run, "seg3dto2d/dl3/mIoU": 0.40, "seg3dto2d/aux/mIoU": 0.30} for run in detection_runs(0.2, 0.0)]
+        job = write_job(tmp_path, number, [f"+experiment/rows/table2@_global_={row}", "seed=0"], config, runs)
+        write_train_split(job, {"seg3dto2d/dl3/mIoU": 0.70, "seg3dto2d/aux/mIoU": 0.50, "mAP": 0.5})
+    report = make_report(tmp_path)
+    assert report.paper.section == "table2_head_fusion"
+    gaps = {(g["setting"], g["head"]): g["paper_train"]
+            for g in json.loads((tmp_path / "report" / "report.json").read_text())["train_val_gaps"]}
+    labels = {row: label for label, row in zip(report_table(report.rows, report.paper).rows, ["dl3", "aux"])}
+    assert gaps == {(labels["dl3"], "dl3"): pytest.approx(0.898), (labels["dl3"], "aux"): None,
+                    (labels["aux"], "dl3"): None, (labels["aux"], "aux"): pytest.approx(0.6537)}
+    markdown = (tmp_path / "report" / "report.md").read_text()
+    assert "| gap | paper train mIoU |" in markdown
+    assert f"| {labels['aux']} | seg3dto2d | aux | 1 | 50.0 | train split (eval mode) | 30.0 | 20.0 | 65.37 |" in markdown
+    assert f"| {labels['aux']} | seg3dto2d | dl3 | 1 | 70.0 | train split (eval mode) | 40.0 | 30.0 | - |" in markdown
+
+
 def test_variant_rows_follow_the_configured_order(tmp_path):
     config = {**CONFIG_3D3D, "eval": {"variants": {"512": [], "4096": [], "1024": []}}}
     names = ["1024", "4096", "512", "extra_2", "extra_10"]

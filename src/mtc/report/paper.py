@@ -31,10 +31,13 @@ from typing import Any, Callable, Mapping, Sequence
 import yaml
 
 __all__ = ["PaperValue", "PaperTable", "PAPER_TABLES", "FACETS", "load_paper_results", "facets", "config_value", "cascade_stages",
-           "choose_paper_table", "MIOU"]
+           "choose_paper_table", "MIOU", "TRAIN_MIOU"]
 
 # The paper's 2D figure: the mIoU of the last 2D stage (the report's rows hold it under this name).
 MIOU = "2D mIoU"
+# Table 2's other 2D figure: the training-split mIoU of the head the Refiner fuses in training (89.80
+# for dl3, 65.37 for aux), which the report's train / evaluation gap section sets beside its own.
+TRAIN_MIOU = "train 2D mIoU"
 DETECTION = ("AP@0.25", "AP@0.50", "AP@0.75", "mAP")
 
 
@@ -133,8 +136,13 @@ def _table1(section: dict) -> dict:
 
 
 def _table2(section: list) -> dict:
-    return {(row["train"], row["test"]): {MIOU: PaperValue(mean=row["test_miou"]), "mAP": PaperValue(mean=row["map"])}
-            for row in section}
+    rows = {}
+    for row in section:
+        values = {MIOU: PaperValue(mean=row["test_miou"]), "mAP": PaperValue(mean=row["map"])}
+        if row.get("train_miou") is not None:
+            values[TRAIN_MIOU] = PaperValue(mean=row["train_miou"])
+        rows[(row["train"], row["test"])] = values
+    return rows
 
 
 def _table3_key(name: str) -> tuple[str, int]:

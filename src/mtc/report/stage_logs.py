@@ -33,6 +33,7 @@ import numpy as np
 
 from ..engine.evaluate import TRAIN_SPLIT_EVALUATION
 from .curves import read_training_curves
+from .paper import FACETS, TRAIN_MIOU, PaperTable
 from .stats import SEGMENTATION_STAGES, Row
 from .sweep import PAINTER_RUN, Job, Sweep, read_metrics
 
@@ -89,12 +90,13 @@ class Comparison:
     b: tuple[float, float]
     difference: tuple[float, float]
     a_source: str | None = None   # a gap: where its train side was measured (TRAIN_SPLIT / TRAINING_BATCHES)
+    paper_a: float | None = None  # a gap: the paper's train mIoU of this setting and head (fraction), if published
 
     @classmethod
     def of(cls, label: str, subject: tuple[str, ...], a: Sequence[float], b: Sequence[float],
-           a_source: str | None = None) -> Comparison:
+           a_source: str | None = None, paper_a: float | None = None) -> Comparison:
         return cls(label, subject, len(a), _mean_std(a), _mean_std(b), _mean_std([x - y for x, y in zip(a, b)]),
-                   a_source)
+                   a_source, paper_a)
 
 
 def _mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -120,26 +122,32 @@ def _trained_settings(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str]) 
 
 
 def train_val_gaps(sweep: Sweep, rows: Sequence[Row], labels: Sequence[str],
-                   logs: TrainingLogs | None = None) -> list[Comparison]:
+                   logs: TrainingLogs | None = None, paper: PaperTable | None = None) -> list[Comparison]:
     """Every (setting, 2D stage, head) whose trainings all have a train mIoU (an evaluation of the
-    training split, else a logged one) and were evaluated; one source for all trainings of a setting."""
+    training split, else a logged one) and were evaluated; one source for all trainings of a setting.
+    ``paper``: the matched table, whose train mIoU (Table 2's) goes with the Seg3Dto2D head that the
+    setting's Refiner fuses in training."""
     logs = logs or TrainingLogs()
     gaps = []
     for label, row, jobs in _trained_settings(sweep, rows, labels):
+        published = (paper.lookup(row.config) if paper is not None else None) or {}
         for stage in SEGMENTATION_STAGES:
             for head in GAP_HEADS:
                 key = f"{stage}/{head}/mIoU"
                 if key not in row.trainings.mean:
                     continue
+                paper_train = published.get(TRAIN_MIOU)
+                fused = stage == "seg3dto2d" and FACETS["fusion_train"](row.config) == head
+                paper_a = paper_train.mean / 100.0 if paper_train is not None and fused else None
                 val = [job.metrics.mean[key] for job in jobs]
                 evaluated = [logs.train_split(_log_folder(job.path, stage)).get(key) for job in jobs]
                 if all(value is not None for value in evaluated):
-                    gaps.append(Comparison.of(label, (stage, head), evaluated, val, TRAIN_SPLIT))
+                    gaps.append(Comparison.of(label, (stage, head), evaluated, val, TRAIN_SPLIT, paper_a))
                     continue
                 curves = [logs(_log_folder(job.path, stage)).get(f"train/{key}") for job in jobs]
                 if all(curves):
                     gaps.append(Comparison.of(label, (stage, head), [_last_epoch(c) for c in curves], val,
-                                              TRAINING_BATCHES))
+                                              TRAINING_BATCHES, paper_a))
     return gaps
 
 
@@ -173,11 +181,15 @@ def gaps_markdown(gaps: Sequence[Comparison]) -> str:
     """The gaps as a Markdown table ('' when there are none)."""
     if not gaps:
         return ""
+    published = any(g.paper_a is not None for g in gaps)  # Table 2's sweeps: the paper's train mIoU beside
     lines = ["**2D mIoU, train vs evaluation (Table 2's gap), mean ± std over trainings**", "",
-             "| setting | stage | head | trainings | train mIoU | measured on | evaluation mIoU | gap |",
-             "|:---|:---|:---|---:|---:|:---|---:|---:|"]
-    lines += [f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {percent_mean_std(g.a)} | {g.a_source} | "
-              f"{percent_mean_std(g.b)} | {percent_mean_std(g.difference)} |" for g in gaps]
+             "| setting | stage | head | trainings | train mIoU | measured on | evaluation mIoU | gap |"
+             + (" paper train mIoU |" if published else ""),
+             "|:---|:---|:---|---:|---:|:---|---:|---:|" + ("---:|" if published else "")]
+    for g in gaps:
+        paper = ("" if not published else f" {'-' if g.paper_a is None else f'{100 * g.paper_a:.2f}'} |")
+        lines.append(f"| {g.label} | {' | '.join(g.subject)} | {g.trainings} | {percent_mean_std(g.a)} | "
+                     f"{g.a_source} | {percent_mean_std(g.b)} | {percent_mean_std(g.difference)} |{paper}")
     return "\n".join(lines) + "\n"
 
 

@@ -95,7 +95,8 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                   "trainings": {"mean": row.trainings.mean, "std": row.trainings.std} if row.trainings else None}
                  for label, row in zip(table.rows, rows)],
         "train_val_gaps": [{"setting": g.label, "stage": g.subject[0], "head": g.subject[1], "trainings": g.trainings,
-                            "train": g.a, "train_source": g.a_source, "val": g.b, "gap": g.difference}
+                            "train": g.a, "train_source": g.a_source, "val": g.b, "gap": g.difference,
+                            "paper_train": g.paper_a}
                            for g in gaps],
         "refinement": [{"setting": r.label, "metric": r.subject[0], "trainings": r.trainings, "proposer": r.b,
                         "refiner": r.a, "gain": r.difference} for r in refinements],
@@ -147,7 +148,7 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
         details.append("- overrides of every row: " + " ".join(f"`{k}={v}`" for k, v in common))
     markdown = table.to_markdown() + "\n" + "\n".join(details) + "\n"
     logs = TrainingLogs()   # each job's CSV read once, for the sections and the curves
-    gaps = train_val_gaps(sweep, rows, table.rows, logs)
+    gaps = train_val_gaps(sweep, rows, table.rows, logs, paper)
     refinements = refinement_gains(sweep, rows, table.rows, logs)
     per_class = per_class_ap(rows, table.rows, paper)
     for section in (gaps_markdown(gaps), refinements_markdown(refinements), per_class_markdown(per_class)):
