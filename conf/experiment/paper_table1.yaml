@@ -3,7 +3,8 @@
 # Three trainings: 2d3d_x3 trains exactly as 2d3d2d3d, so it is that job's variant 2d3d_x3
 # (2 passes on the same weights: (2D->3D) x 3) - rows/table1/2d3d2d3d.yaml.
 # On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
-#   mtc-train -m experiment=paper_table1            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=paper_table1   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/paper
   - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)

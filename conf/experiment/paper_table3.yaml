@@ -1,7 +1,8 @@
 # @package _global_
 # Table 3: VoteNet's short and long schedule vs the two-stage 3d3d - rows/table3_paper/.
 # On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
-#   mtc-train -m experiment=paper_table3            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=paper_table3   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/paper
   - _self_

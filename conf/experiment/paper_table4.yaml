@@ -4,7 +4,8 @@
 # same n is drawn per proposal for the 3D-to-2D fusion map (Eq. 1, also 512 in training): the paper's
 # 2D mIoU moves with the points too. (3d3d has no fusion map; the second key is unused there.)
 # On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
-#   mtc-train -m experiment=paper_table4            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=paper_table4   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/paper
   - _self_

@@ -4,7 +4,8 @@
 # Deviation: the paper trains the cascade on ResNet18 paint and swaps the Painter at inference;
 # here each job trains its cascade on its own Painter's paint (README.md, "Table 8").
 # On real SUN RGB-D with the paper's settings (base/paper.yaml; give data.root=PATH).
-#   mtc-train -m experiment=paper_table8            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=paper_table8   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/paper
   - base/inference_2048       # evaluated with 2048 points per RoI and proposal (512 in training)

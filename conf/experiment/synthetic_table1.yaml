@@ -3,7 +3,8 @@
 # Three trainings: 2d3d_x3 trains exactly as 2d3d2d3d, so it is that job's variant 2d3d_x3
 # (2 passes on the same weights: (2D->3D) x 3) - rows/table1/2d3d2d3d.yaml.
 # On the synthetic rooms, on a CPU (base/synthetic.yaml).
-#   mtc-train -m experiment=synthetic_table1            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=synthetic_table1   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/synthetic
   - _self_

@@ -3,7 +3,8 @@
 # training fusion (none = 3d3d, dl3_features, dl3, aux); each job's base evaluation is its first
 # test fusion and the variant dl3+aux the second, on the same weights - rows/table2/.
 # On the synthetic rooms, on a CPU (base/synthetic.yaml).
-#   mtc-train -m experiment=synthetic_table2            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=synthetic_table2   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/synthetic
   - _self_

@@ -4,7 +4,8 @@
 # evaluated on the same weights with the paper's 512, 1024, 2048 and 4096 points per RoI and per
 # proposal of the fusion map (Eq. 1). (3d3d has no fusion map; the second key is unused there.)
 # On the synthetic rooms, on a CPU (base/synthetic.yaml).
-#   mtc-train -m experiment=synthetic_table4            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=synthetic_table4   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/synthetic
   - _self_

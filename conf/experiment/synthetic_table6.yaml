@@ -2,7 +2,8 @@
 # Table 6: recursion. Two trainings: 3d2d3d, and the painted 2d3d2d3d evaluated with 1 pass and, as
 # its variants 2d3d2d3d2d3d / 2d3d2d3d2d3d2d3d, 2 and 3 recursive passes - rows/table6/.
 # On the synthetic rooms, on a CPU (base/synthetic.yaml).
-#   mtc-train -m experiment=synthetic_table6            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=synthetic_table6   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/synthetic
   - _self_

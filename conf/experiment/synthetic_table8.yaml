@@ -4,7 +4,8 @@
 # Deviation: the paper trains the cascade on ResNet18 paint and swaps the Painter at inference;
 # here each job trains its cascade on its own Painter's paint (README.md, "Table 8").
 # On the synthetic rooms, on a CPU (base/synthetic.yaml).
-#   mtc-train -m experiment=synthetic_table8            (protocol=paper: x 5 training seeds)
+#   mtc-train -m experiment=synthetic_table8   (one training per row, 3 evaluations;
+#   add protocol=paper for the paper's 5 trainings x 5 evaluations)
 defaults:
   - base/synthetic
   - override /cascade: 2d3d2d3d
