@@ -16,7 +16,9 @@ first); only the matched rows get paper numbers.
 
 Tables with paper columns: 1 (cascades), 2 (2D-to-3D fusion), 3 (VoteNet schedules vs 3d3d),
 4 (points per RoI), 5 (3D-to-2D fusion on/off), 6 (recursions), 8 (first-2D backbone, incl. the
-2D-only mIoU). Table 7 (speed) is not a sweep result and is not matched. Values are in percent as
+2D-only mIoU: the supplement's "larger initial 2D backbones" table, the seventh table of the paper's
+source, named table8 as paper_results.yaml names it). The per-class tables are matched by
+:mod:`mtc.report.per_class`. Values are in percent as
 published; "best" is the best of 5 trainings, "mean" the average of all 25 evaluations (the
 ablations publish only the latter, §4.2).
 """
