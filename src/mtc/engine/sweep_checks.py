@@ -20,6 +20,7 @@ basic sweeper cannot expand (an interval, another sweeper's syntax) is checked b
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -151,26 +152,44 @@ class ResourceSweeps(Callback):
     counts than the one request the launcher makes for all of them."""
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
-        hydra = config.hydra
-        launcher = hydra.launcher.get("_target_")
+        launcher = config.hydra.launcher.get("_target_")
         if launcher != SLURM_LAUNCHER:
             return
+        plan = SweepPlan.of(config)
+        if plan.jobs is None:
+            problem = resource_sweep_problem(launcher, plan.swept)
+        else:
+            problem = mismatched_job_problem(config, plan.jobs, plan.swept, plan.loader, numbered=plan.numbered)
+        refuse(problem)
+
+
+@dataclass(frozen=True)
+class SweepPlan:
+    """What a multirun is about to run: every job's overrides (None: not a list of values, which the
+    sweeper expands as it draws), the swept keys, Hydra's config loader, and whether the jobs' numbers
+    are Hydra's (shuffle(...) orders the jobs anew in each expansion)."""
+
+    jobs: list[list[str]] | None
+    swept: list[str]
+    loader: Any
+    numbered: bool
+
+    @classmethod
+    def of(cls, config) -> SweepPlan:
         from hydra.core.global_hydra import GlobalHydra
 
         loader = GlobalHydra.instance().config_loader()
-        command_line, params = list(hydra.overrides.task), hydra.sweeper.get("params")
-        swept = swept_keys(command_line, params)
-        jobs = sweep_jobs(command_line, params, loader)
-        if jobs is None:
-            problem = resource_sweep_problem(launcher, swept)
-        else:
-            # shuffle(...) orders the jobs anew in each expansion: Hydra's job numbers are not these.
-            shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
-            problem = mismatched_job_problem(config, jobs, swept, loader, numbered=not shuffled)
-        if problem:
-            # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
-            print(f"mtc-train: error: {problem}", file=sys.stderr)
-            raise SystemExit(2)
+        command_line, params = list(config.hydra.overrides.task), config.hydra.sweeper.get("params")
+        shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
+        return cls(sweep_jobs(command_line, params, loader), swept_keys(command_line, params), loader, not shuffled)
+
+
+def refuse(problem: str | None) -> None:
+    """Stop the multirun with ``problem`` (exit 2), if there is one. Hydra turns a callback's
+    exception into a warning and goes on: only an exit stops the sweep."""
+    if problem:
+        print(f"mtc-train: error: {problem}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 # A seed changes no setting's validity: jobs that differ only in it are checked once.
@@ -221,18 +240,6 @@ class SweepPreflight(Callback):
     (:func:`job_settings_problem`); a job's files (``<stage>.ckpt``, the data) are its own to check."""
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
-        from hydra.core.global_hydra import GlobalHydra
-
-        loader = GlobalHydra.instance().config_loader()
-        hydra = config.hydra
-        command_line, params = list(hydra.overrides.task), hydra.sweeper.get("params")
-        jobs = sweep_jobs(command_line, params, loader)
-        if jobs is None:  # not a list of values: the sweeper composes each job as it draws it
-            return
-        shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
-        problem = job_settings_problem(config, jobs, swept_keys(command_line, params), loader,
-                                       numbered=not shuffled)
-        if problem:
-            # Hydra turns a callback's exception into a warning and goes on: only an exit stops the sweep.
-            print(f"mtc-train: error: {problem}", file=sys.stderr)
-            raise SystemExit(2)
+        plan = SweepPlan.of(config)
+        if plan.jobs is not None:  # else the sweeper composes each job as it draws it
+            refuse(job_settings_problem(config, plan.jobs, plan.swept, plan.loader, numbered=plan.numbered))
