@@ -265,6 +265,27 @@ def test_by_default_each_stage_is_drawn_from_its_best_f1_score(tiny_cascade):
                                                                                      "iou_threshold": 0.25}
 
 
+def test_the_figures_draw_each_stage_from_its_operating_points_score(tiny_cascade, monkeypatch):
+    """The untrained cascade has no operating point of its own (no true positive), so points are
+    handed in: the proposer's boxes are drawn from its point's score, the refiner's from the default."""
+    import json
+
+    import mtc.engine.figures as figures
+    from mtc.evaluation.operating_point import OperatingPoint
+
+    tmp_path, _, model, datamodule, _, _ = tiny_cascade
+    drawn = []
+    scene_figure = figures.scene_figure
+    monkeypatch.setattr(figures, "scene_figure", lambda outputs, index, scene, thresholds: drawn.append(thresholds)
+                        or scene_figure(outputs, index, scene, thresholds))
+    point = OperatingPoint(score=0.37, precision=0.5, recall=0.25, f1=1 / 3, detections=8, iou_threshold=0.25)
+    folder = tmp_path / "figures_given_points"
+    figures.write_cascade_figures(model, datamodule, folder, num_scenes=1, device="cpu", ply=False,
+                                  operating_points={"proposer": point, "refiner": None})
+    assert drawn == [{"proposer": 0.37, "refiner": figures.DEFAULT_SCORE_THRESHOLD}]
+    assert json.loads((folder / "operating_points.json").read_text())["proposer"]["score"] == 0.37
+
+
 def test_mtc_eval_writes_the_figures_and_refuses_bad_viz_keys(tiny_cascade, capsys, request):
     from mtc.cli.eval import main
 

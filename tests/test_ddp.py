@@ -372,10 +372,13 @@ def test_a_fit_gives_back_the_cpu_threads_lightning_split_between_its_processes(
     monkeypatch.setattr("lightning_fabric.utilities.distributed._num_cpus_available", lambda: 4)
     before = torch.get_num_threads()
     try:
+        # Not the 1 that the launcher sets (make test's workers run on one thread each): else giving
+        # the threads back and leaving them split look the same.
+        torch.set_num_threads(3)
         with cpu_threads_kept():
             _set_num_threads_if_needed(num_processes=4)  # what the launcher does at fit time
             assert torch.get_num_threads() == 1 and os.environ["OMP_NUM_THREADS"] == "1"
-        assert torch.get_num_threads() == before and "OMP_NUM_THREADS" not in os.environ
+        assert torch.get_num_threads() == 3 and "OMP_NUM_THREADS" not in os.environ
         monkeypatch.setenv("OMP_NUM_THREADS", "3")  # the user's own setting is kept as it was
         with cpu_threads_kept():
             os.environ["OMP_NUM_THREADS"] = "1"

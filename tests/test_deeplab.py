@@ -155,10 +155,15 @@ def test_training_step_reaches_every_part_and_dropout_only_acts_in_training():
                  "low_level.0.weight", "decoder.1.1.0.weight", "dl3_classifier.1.weight", "aux_classifier.1.weight"):
         grad = dict(network.named_parameters())[name].grad
         assert grad is not None and grad.abs().sum() > 0, name
+    with torch.no_grad():  # in training, dropout draws anew each pass (batch statistics are the same)
+        first, second = network(image), network(image)
+    for logits in (DL3_LOGITS, AUX_LOGITS):
+        assert not torch.allclose(first[logits], second[logits]), logits
     network.eval()
     with torch.no_grad():
         first, second = network(image), network(image)
-    torch.testing.assert_close(first[DL3_LOGITS], second[DL3_LOGITS], rtol=0, atol=0)
+    for logits in (DL3_LOGITS, AUX_LOGITS):
+        torch.testing.assert_close(first[logits], second[logits], rtol=0, atol=0)
 
 
 def test_bad_images_are_rejected_with_the_channel_count():

@@ -244,14 +244,26 @@ def test_a_waiting_rank_gives_up_when_rank_zeros_heartbeat_stops(tmp_path, monke
     with pytest.raises(RuntimeError, match="gave no sign"):
         paint_on_rank_zero(cache, ["new"], None)
     other.join()
-    # A rank 0 that keeps beating is waited for past the timeout, until its marker.
-    alive = threading.Thread(target=beating, args=(ours, 16))  # 0.8 s of beats
+    # A rank 0 that keeps beating is waited for past the timeout, until its marker: it beats until
+    # the marker is there, written after 0.7 s (> the 0.3 s timeout), and 11 channels come only from it.
+    painted = threading.Event()
+
+    def beating_until_painted():
+        count = 0
+        while not painted.is_set():
+            heartbeat_path(cache).write_text(json.dumps({"launch": ours, "beat": count}))
+            count += 1
+            time.sleep(0.05)
+
+    def write_marker():
+        (cache / PAINTED_MARKER).write_text(json.dumps({"painters": ["new"], "launch": ours, "channels": 11}))
+        painted.set()
+
+    alive = threading.Thread(target=beating_until_painted)
     alive.start()
     cache.mkdir()
-    threading.Timer(0.7, lambda: (cache / PAINTED_MARKER).write_text(
-        json.dumps({"painters": ["new"], "launch": ours, "channels": 11}))).start()
-    started = time.monotonic()
-    assert paint_on_rank_zero(cache, ["new"], None) == 11 and time.monotonic() - started > 0.6
+    threading.Timer(0.7, write_marker).start()
+    assert paint_on_rank_zero(cache, ["new"], None) == 11
     alive.join()
 
     # Rank 0 beats while it paints, beside the cache it removes and refills, and clears up after.

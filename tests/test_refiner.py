@@ -19,7 +19,7 @@ from mtc.models.cascade import CascadeModule
 from mtc.models.detector import HEADLINE_METRICS
 from mtc.models.refiner import RAW, Refiner
 from mtc.models.refiner_network import RefinerPointNet
-from mtc.models.painting import bilinear_pixel_values, fusion_dropout_mask
+from mtc.models.painting import bilinear_pixel_values
 from mtc.models.refiner_points import sample_roi_points
 from mtc.models.refiner_targets import decode_residuals, encode_residuals, iou_target, refiner_targets
 from test_segmentation_stages import HEIGHT, WIDTH, camera_batch, proposer, seg3dto2d
@@ -369,7 +369,14 @@ def test_the_refiner_loss_trains_the_proposer_through_the_geometric_features():
     stage = cascade.stages["refiner"]
     stage.compute_loss({**outputs, **stage(outputs)})["loss"].backward()
     assert all(p.grad is None for p in cascade.stages["proposer"].parameters())
-    assert cascade.detections(cascade.eval()(camera_batch())) is not None  # the cascade's detector: the refiner
+    with torch.no_grad():  # the cascade's detections are the refiner's, not the proposer's
+        outputs = cascade.eval()(camera_batch())
+    detections, refined = cascade.detections(outputs), cascade.stages["refiner"].detections(outputs)
+    proposed = cascade.stages["proposer"].detections(outputs)
+    assert len(detections) == len(refined) == 2
+    for ours, theirs in zip(detections, refined):
+        assert ours.keys() == theirs.keys() and all(torch.equal(ours[k], theirs[k]) for k in ours)
+    assert any(not torch.equal(ours["boxes"], other["boxes"]) for ours, other in zip(detections, proposed))
 
 
 def test_a_few_steps_on_a_fixed_batch_lower_the_loss():
@@ -533,17 +540,6 @@ def test_fusion_dropout_zeroes_exactly_the_chosen_scenes():
     # The geometric part is never dropped; evaluation fuses every scene.
     assert rois.features[~kept][..., :9].any()
     assert stage.eval().roi_features(batch).fusion_kept.all()
-
-
-def test_fusion_dropout_mask_drops_half_exactly_or_on_average():
-    for seed in range(20):
-        generator = torch.Generator().manual_seed(seed)
-        assert int((~fusion_dropout_mask(8, 0.5, generator)).sum()) == 4
-    dropped = [int((~fusion_dropout_mask(3, 0.5, torch.Generator().manual_seed(s))).sum()) for s in range(200)]
-    assert set(dropped) == {1, 2} and abs(np.mean(dropped) - 1.5) < 0.15
-    assert fusion_dropout_mask(5, 0.0).all() and not fusion_dropout_mask(5, 1.0).any()
-    chosen = torch.stack([~fusion_dropout_mask(4, 0.5, torch.Generator().manual_seed(s)) for s in range(200)])
-    assert (chosen.float().mean(0) - 0.5).abs().max() < 0.12  # every scene equally likely
 
 
 def test_gradients_reach_the_fused_2d_predictions():

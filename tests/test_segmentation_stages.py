@@ -236,6 +236,15 @@ def test_cascade_total_loss_is_the_sum_of_the_stage_losses_and_groups_decay_by_m
     assert {"proposal_boxes", "seg3dto2d_dl3_logits"} <= set(outputs)
     losses = cascade.compute_losses(outputs)
     assert set(losses) == {"proposer", "seg3dto2d"}
+    # The step's total, which the optimiser minimises: every stage's loss, not the first one's alone.
+    seen = {}
+    compute_losses = cascade.compute_losses
+    cascade.compute_losses = lambda outputs: seen.setdefault("losses", compute_losses(outputs))
+    cascade.log_dict = lambda *args, **kwargs: None   # no Trainer to log to
+    _, total = cascade._step(camera_batch(), "val")
+    stage_losses = [stage["loss"].item() for stage in seen["losses"].values()]
+    assert len(stage_losses) == 2 and min(stage_losses) > 0
+    assert total.item() == pytest.approx(sum(stage_losses), rel=1e-6)
     groups = {g["name"]: g for g in cascade.configure_optimizers().param_groups}
     assert groups["3d"]["weight_decay"] == 0.01 and groups["2d"]["weight_decay"] == 1e-4
     n3d = sum(p.numel() for p in cascade.stages["proposer"].parameters())

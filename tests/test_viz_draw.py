@@ -37,7 +37,7 @@ def test_a_box_is_drawn_inside_the_rectangle_of_its_projected_corners():
 def test_boxes_far_off_the_image_or_around_the_camera_draw_without_overflow():
     """Coordinates of 1e6 m boxes overflowed cv2.line's fixed-point ints ("Can't parse 'pt1'")."""
     around_the_camera = [0.0, 0.0, 0.0, 1e6, 1e6, 1e6, 0.3]
-    assert drawn([around_the_camera]).sum() >= 0      # no error; its edges may or may not cross the view
+    drawn([around_the_camera])   # the check is that it draws without an error: its edges may or may not cross the view
     far_aside = [1e5, 3.0, 0.0, 1.0, 1.0, 1.0, 0.0]
     assert not drawn([far_aside]).any()
     long_across = [0.0, 5.0, 0.0, 1e6, 0.5, 0.5, 0.0]   # spans the view from far left to far right
