@@ -289,16 +289,25 @@ def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained
 
 
 def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path):
-    from mtc.engine.build import ConfigError
+    from mtc.engine.build import ConfigError, build_trainer
     from mtc.engine.train import check_resume_checkpoint, fresh_start_warning
 
     cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
     assert check_resume_checkpoint(cfg) is None
-    assert "holds no last.ckpt, so the run starts from scratch" in fresh_start_warning(cfg)
+    warning = fresh_start_warning(cfg, build_trainer(cfg))
+    assert warning == (f"ckpt_path=last: {tmp_path / 'run' / 'checkpoints'} holds no last.ckpt, so this run's "
+                       f"training starts from scratch (resume a run with hydra.run.dir=<its folder>)")
     (tmp_path / "run" / "painter" / "checkpoints").mkdir(parents=True)  # a killed painted cascade's Painter
     (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").write_bytes(b"")
     assert check_resume_checkpoint(cfg) is None  # the cascade resumes nothing; its Painter run resumes
-    assert fresh_start_warning(cfg) is None
+    assert fresh_start_warning(cfg, build_trainer(cfg)) == warning  # ... and the cascade's training starts afresh
+    # Where Lightning looks: the checkpoint callbacks' folders, wherever they are configured.
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "last.ckpt").write_bytes(b"")
+    moved = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last", f"callbacks.model_checkpoint.dirpath={elsewhere}",
+                                     f"callbacks.step_checkpoint.dirpath={elsewhere}"])
+    assert fresh_start_warning(moved, build_trainer(moved)) is None
     (tmp_path / "run" / "checkpoints").mkdir()
     for name in ("last-v1.ckpt", "last.ckpt"):  # Lightning's pick: the newest
         (tmp_path / "run" / "checkpoints" / name).write_bytes(b"")

@@ -18,7 +18,9 @@ import copy
 import json
 import logging
 import os
+import re
 import time
+import warnings
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -73,7 +75,6 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     cfg = with_absolute_paths(cfg)
     variants = check_variants(cfg)
     resumed = check_resume_checkpoint(cfg)
-    fresh_start = fresh_start_warning(cfg)  # before a Painter run writes its last.ckpt
     check_evaluation(cfg)
     if resumed is not None:
         stored = stored_config(resumed)
@@ -85,8 +86,6 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
-    if fresh_start:  # under the configuration's print, where it is read (above it, it scrolled away)
-        log.warning(fresh_start)
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -99,12 +98,15 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
+    fresh_start = fresh_start_warning(cfg, trainer)
+    if fresh_start:  # under the configuration's print, where it is read (above it, it scrolled away)
+        log.warning(fresh_start)
+        hush_lightning_fresh_start_advice()
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
         with cpu_threads_kept():
-            # A fresh start is one: Lightning's own words for it would advise ModelCheckpoint(save_last=True).
-            trainer.fit(model, datamodule=datamodule, ckpt_path=None if fresh_start else cfg.get("ckpt_path"))
+            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
         save_final_last_checkpoint(trainer)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
@@ -175,15 +177,26 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
         return
 
 
-def fresh_start_warning(cfg: DictConfig) -> str | None:
-    """What to say of ``ckpt_path=last`` on a run folder without a ``last.ckpt``: Lightning then
-    quietly starts from scratch. A warning, not an error: SLURM's requeue idiom passes
-    ``ckpt_path=last`` to a job's first start too."""
-    run_dir = Path(cfg.paths.output_dir)
-    if str(cfg.get("ckpt_path")) != "last" or any(run_dir.rglob("last*.ckpt")):
-        return None  # rglob: the cascade's, or a Painter's of a painted cascade
-    return (f"ckpt_path=last: {run_dir} holds no last.ckpt, so the run starts from scratch (resume a run "
-            f"with hydra.run.dir=<its folder>)")
+def fresh_start_warning(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
+    """What to say of ``ckpt_path=last`` where Lightning finds no ``last*.ckpt`` -- in the folders
+    of the trainer's checkpoint callbacks, where it looks -- and so quietly starts from scratch. A
+    warning, not an error: SLURM's requeue idiom passes ``ckpt_path=last`` to a job's first start
+    too. (A painted cascade's Painter run, which resumes on its own, has its own folder.)"""
+    if str(cfg.get("ckpt_path")) != "last":
+        return None
+    folders = sorted({str(callback.dirpath) for callback in trainer.checkpoint_callbacks
+                      if getattr(callback, "dirpath", None)})
+    if not folders or any(any(Path(folder).glob("last*.ckpt")) for folder in folders):
+        return None  # no folder known before the fit: Lightning's own warning stands
+    return (f"ckpt_path=last: {', '.join(folders)} holds no last.ckpt, so this run's training starts from "
+            f"scratch (resume a run with hydra.run.dir=<its folder>)")
+
+
+def hush_lightning_fresh_start_advice() -> None:
+    """Lightning's words for the fresh start that :func:`fresh_start_warning` has just said advise
+    ``ModelCheckpoint(..., save_last=True)``, which every mtc run has; filtered by its exact text."""
+    warnings.filterwarnings("ignore", message=re.escape('.fit(ckpt_path="last") is set, but there is no last '
+                                                        'checkpoint available.'))
 
 
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
