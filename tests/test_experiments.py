@@ -316,6 +316,10 @@ def test_bad_variants_are_refused_before_training(tmp_path):
     with open_dict(cfg):
         del cfg.eval.variants["drop"]
     assert check_variants(cfg) == {"points": ["refiner.eval_points_per_roi=64"]}
+    with open_dict(cfg):  # a value the stage refuses names the variant, not the run's own key
+        cfg.eval.variants = {"none": ["refiner.eval_points_per_roi=0"]}
+    with pytest.raises(ConfigError, match=r"^eval.variants.none: refiner: Refiner: eval_points_per_roi must be"):
+        check_variants(cfg)
 
 
 def test_job_status_records_success_and_failure(tmp_path):

@@ -429,7 +429,10 @@ def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
     if variants:  # the trained weights must fit each variant's network, or it fails after the training
         shapes = weight_shapes(cfg)
         for name, overrides in variants.items():
-            variant = weight_shapes(config_from_checkpoint({"mtc_config": stored}, overrides))
+            try:  # a constructor's refusal of a variant's value (refiner.eval_points_per_roi=0)
+                variant = weight_shapes(config_from_checkpoint({"mtc_config": stored}, overrides))
+            except ConfigError as error:
+                raise ConfigError(f"eval.variants.{name}: {error}") from error
             changed = sorted(key for key in shapes.keys() | variant.keys() if shapes.get(key) != variant.get(key))
             if changed:
                 raise ConfigError(f"eval.variants.{name}: {overrides} change the network's shape "
