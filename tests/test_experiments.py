@@ -534,23 +534,44 @@ def test_a_job_whose_settings_a_run_refuses_stops_the_sweep_before_any_job_runs(
 
 
 def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monkeypatch):
-    """Jobs that differ only in their seed are checked once; a job's checkpoint is not read (an
-    earlier job may write it); a job that does not compose is left to Hydra's sweeper."""
+    """Jobs that differ only in their seed are checked once, each as its launcher will run it (its
+    ${hydra:...} settings resolved); a job's checkpoint is not read (an earlier job may write it); a
+    painted cascade's Painter run is checked too; a job that does not compose is left to Hydra's sweeper;
+    jobs submitted elsewhere are not judged by this machine's open3d."""
     from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
 
     import mtc.engine.train
     from mtc.engine.sweep_checks import job_settings_problem
 
     checked = []
-    monkeypatch.setattr(mtc.engine.train, "check_settings", lambda cfg: checked.append((cfg.seed, cfg.proposer.ckpt)))
+    check_settings = mtc.engine.train.check_settings
+
+    def recorded(cfg, on_this_machine=True):
+        checked.append((cfg.seed, cfg.proposer.ckpt, cfg.table.row, on_this_machine))
+        check_settings(cfg, on_this_machine)
+
+    monkeypatch.setattr(mtc.engine.train, "check_settings", recorded)
     monkeypatch.setenv("MTC_ROOT", str(tmp_path))
-    jobs = [["cascade=3d", f"seed={seed}", f"proposer.ckpt={ckpt}"] for ckpt in ("a.ckpt", "b.ckpt") for seed in (0, 1)]
+    missing = str(tmp_path / "written_by_an_earlier_job.ckpt")
+    jobs = [["cascade=3d", f"seed={seed}", f"proposer.ckpt={ckpt}", "+table.row=${hydra:job.num}"]
+            for ckpt in (missing, "null") for seed in (0, 1)]
     with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
         config = compose("train", overrides=["cascade=3d"], return_hydra_config=True)
         loader = GlobalHydra.instance().config_loader()
+        before = HydraConfig.instance().cfg
         assert job_settings_problem(config, jobs, ["seed", "proposer.ckpt"], loader) is None
-        assert checked == [(0, "a.ckpt"), (0, "b.ckpt")]
+        assert checked == [(0, missing, "0", True), (0, None, "2", True)]  # the row: each job's own number
+        assert HydraConfig.instance().cfg is before  # given back as it was
         assert job_settings_problem(config, [["cascade=nonesuch"]], ["cascade"], loader) is None
+        painted = [["cascade=2d3d2d3d", "+painter_run.data.num_points=-5"]]
+        assert job_settings_problem(config, painted, [], loader) == (
+            "job 0 of the sweep: data: num_points must be >= 1, got -5")
+        with open_dict(config):
+            config.hydra.launcher._target_ = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+        checked.clear()
+        assert job_settings_problem(config, jobs[:1], ["seed"], loader) is None
+        assert checked == [(0, missing, "0", False)]
     assert not (tmp_path / "outputs").exists()
 
 

@@ -32,6 +32,7 @@ from .job_status import expand_sweep
 # The settings that the SLURM launcher's request is made of, and the groups that set them.
 RESOURCE_KEYS = ("trainer.devices", "trainer.num_nodes", "trainer")
 SLURM_LAUNCHER = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
+BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"   # the jobs run here, one by one
 
 
 def swept_keys(command_line: list[str], sweeper_params: dict | None) -> list[str]:
@@ -177,9 +178,13 @@ class SweepPlan:
     @classmethod
     def of(cls, config) -> SweepPlan:
         from hydra.core.global_hydra import GlobalHydra
+        from omegaconf import OmegaConf
 
         loader = GlobalHydra.instance().config_loader()
-        command_line, params = list(config.hydra.overrides.task), config.hydra.sweeper.get("params")
+        # Unresolved, as the sweeper reads them: an override may hold ${...} for the job to resolve.
+        command_line = OmegaConf.to_container(config.hydra.overrides.task, resolve=False)
+        params = config.hydra.sweeper.get("params")
+        params = None if params is None else OmegaConf.to_container(params, resolve=False)
         shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
         return cls(sweep_jobs(command_line, params, loader), swept_keys(command_line, params), loader, not shuffled)
 
@@ -203,13 +208,19 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     job does not compose (Hydra's sweeper composes every job before it launches one, and refuses
     that one in its own words). Such a job used to fail only when its turn came, after the jobs
     before it had trained."""
+    import copy
+
+    from hydra.core.hydra_config import HydraConfig
     from hydra.errors import HydraException
-    from omegaconf import open_dict
+    from omegaconf import OmegaConf, open_dict, read_write
     from omegaconf.errors import OmegaConfBaseException
 
     from ..data.errors import DataError
     from .build import ConfigError
     from .train import check_settings
+
+    # Submitted jobs run on other machines: what this one has installed (open3d) is not theirs.
+    on_this_machine = config.hydra.launcher.get("_target_") == BASIC_LAUNCHER
 
     checked: set[tuple[str, ...]] = set()
     for number, overrides in enumerate(jobs):
@@ -219,19 +230,33 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
         checked.add(kind)
         varied = [override for override in overrides if override_key(override) in swept]
         which = f"job {number} of the sweep" if numbered else "a job of the sweep"
-        job_name = f"{which} ({' '.join(varied)})"
+        job_name = f"{which} ({' '.join(varied)})" if varied else which
         try:
             job_config = loader.load_sweep_config(config, list(overrides))
-            with open_dict(job_config):  # the job's folder as the launcher names it; its task sees no hydra node
-                job_config.hydra.job.num = number
-                job_config.paths.output_dir = str(Path(config.hydra.sweep.dir) / str(job_config.hydra.sweep.subdir))
-                del job_config["hydra"]
         except (HydraException, OmegaConfBaseException):
             return None  # the sweeper composes every job before launching any, and refuses this one itself
+        # The job as the launcher and hydra.core.utils.run_job make it: numbered, its folder set, Hydra's
+        # configuration the job's (for ${hydra:...} in its settings), its task without the hydra node.
+        hydra_config = HydraConfig.instance()
+        previous = hydra_config.cfg
         try:
-            check_settings(job_config)
+            with open_dict(job_config):
+                job_config.hydra.job.id = number
+                job_config.hydra.job.num = number
+            hydra_config.set_config(job_config)
+            output_dir = Path(str(OmegaConf.select(job_config, "hydra.sweep.dir"))) / str(
+                OmegaConf.select(job_config, "hydra.sweep.subdir"))
+            with read_write(job_config.hydra.runtime), open_dict(job_config.hydra.runtime):
+                job_config.hydra.runtime.output_dir = str(output_dir.absolute())
+            hydra_config.set_config(job_config)
+            task = copy.deepcopy(job_config)
+            with read_write(task), open_dict(task):
+                del task["hydra"]
+            check_settings(task, on_this_machine)
         except (ConfigError, DataError, ValueError) as error:
             return f"{job_name}: {error}"
+        finally:
+            hydra_config.cfg = previous
     return None
 
 

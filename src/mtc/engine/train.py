@@ -38,7 +38,8 @@ from .figures import cascade_painter, figure_writer_problem, write_cascade_figur
 from .job_status import job_status
 from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
-from .pointpainting import needs_painting, paint_of_resumed_run, prepare_painted_data, with_painted_channels
+from .pointpainting import (CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN, cross_fit_folds, needs_painting,
+                            paint_of_resumed_run, painter_run_config, prepare_painted_data, with_painted_channels)
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
@@ -83,6 +84,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         cfg = paint_of_resumed_run(cfg, stored, resumed)
     if needs_painting(cfg):
         check_cascade_builds(cfg)
+        for painter_run in painter_run_configs(cfg):  # a fold's Painter trains after the first Painter
+            check_settings(painter_run)
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
@@ -271,15 +274,17 @@ def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
                           "with the checkpoint's values, or start a new run from its weights (<stage>.ckpt=PATH)")
 
 
-def check_evaluation(cfg: DictConfig) -> None:
-    """Before anything is trained: the evaluation's and the figures' settings, and open3d where the
-    figures' PLY needs it (not every machine has it)."""
+def check_evaluation(cfg: DictConfig, on_this_machine: bool = True) -> None:
+    """Before anything is trained: the evaluation's and the figures' settings, and (``on_this_machine``:
+    the run is on this machine, not submitted to another) open3d where the figures' PLY needs it
+    (not every machine has it)."""
     try:
         check_evaluation_settings(cfg)
     except ValueError as error:
         raise ConfigError(str(error)) from error
     viz = cfg.get("viz") or {}
-    problem = cfg.get("evaluate", True) and figure_writer_problem(viz.get("num_scenes", 0), viz.get("ply", True))
+    problem = (on_this_machine and cfg.get("evaluate", True)
+               and figure_writer_problem(viz.get("num_scenes", 0), viz.get("ply", True)))
     if problem:
         raise ConfigError(problem)
 
@@ -306,15 +311,35 @@ def with_stand_in_paint(cfg: DictConfig) -> DictConfig:
     return preview
 
 
-def check_settings(cfg: DictConfig) -> None:
+def check_settings(cfg: DictConfig, on_this_machine: bool = True) -> None:
     """What a run checks of its settings before it trains, short of reading a file: the variants, the
-    evaluation and figures, and every constructor of the data module and the stages. A sweep runs it
-    on each job before launching any (:class:`mtc.engine.sweep_checks.SweepPreflight`); ConfigError,
-    or the constructor's ValueError."""
+    evaluation and figures, every constructor of the data module and the stages, and the same of a
+    painted cascade's Painter runs. A sweep runs it on each job before launching any
+    (:class:`mtc.engine.sweep_checks.SweepPreflight`; ``on_this_machine=False`` where the jobs run
+    elsewhere, so that this machine's open3d is not asked); ConfigError, or the constructor's ValueError."""
     cfg = with_absolute_paths(cfg)
     check_variants(cfg)
-    check_evaluation(cfg)
+    check_evaluation(cfg, on_this_machine)
     check_cascade_builds(cfg)
+    if needs_painting(cfg):
+        for painter_run in painter_run_configs(cfg):
+            check_settings(painter_run, on_this_machine)
+
+
+def painter_run_configs(cfg: DictConfig) -> list[DictConfig]:
+    """The configurations of the Painter runs a painted cascade trains before its own fit (what
+    :func:`train_painter` is given): the Painter's, unless ``painter.ckpt`` names one, and with
+    ``painter.cross_fit_folds`` the first fold's (the folds differ only in the fold left out)."""
+    output_dir = Path(cfg.paths.output_dir)
+    runs = [] if cfg.painter.get("ckpt") else [painter_run_config(cfg, output_dir / PAINTER_RUN)]
+    folds = cross_fit_folds(cfg)
+    if folds:
+        runs.append(painter_run_config(cfg, output_dir / CROSS_FIT_RUNS / f"{FOLD_RUN_PREFIX}0",
+                                       held_out_fold={"index": 0, "folds": folds}))
+    for run in runs:
+        with open_dict(run):
+            run.eval.variants = {}  # as train_painter: the cascade's variants are not its Painter's
+    return runs
 
 
 def check_training_batch_size(cfg: DictConfig, model) -> None:
