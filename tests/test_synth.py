@@ -587,7 +587,7 @@ def test_mtc_data_synth_reuse_and_its_errors(tmp_path, capsys):
     assert capsys.readouterr().err == f"mtc-data synth: error: OUT {tmp_path}/afile/data: {tmp_path}/afile is not a folder\n"
 
 
-def test_mtc_data_names_an_output_folder_it_cannot_write(tmp_path, sunrgbd_mini, capsys):
+def test_mtc_data_names_an_output_folder_it_cannot_write(tmp_path, sunrgbd_mini, capsys, monkeypatch):
     """Every mtc-data command that writes refuses a file in the way before any work, naming the
     option: "[Errno 20] Not a directory: '.../points/000001.source.json'" (cache) and "[Errno 17]
     File exists: '...'" (preview) named neither."""
@@ -601,6 +601,17 @@ def test_mtc_data_names_an_output_folder_it_cannot_write(tmp_path, sunrgbd_mini,
         assert main(argv) == 2, argv
         assert capsys.readouterr().err == f"mtc-data {argv[0]}: error: {what}: {afile} is not a folder\n"
     assert afile.read_text() == "x"
+    # A folder that is there is not judged: a complete dataset in a read-only place is reused, not written.
+    import mtc.cli.data
+
+    data = tmp_path / "data"
+    size = ["--height", str(H), "--width", str(W)]
+    assert main(["synth", str(data), "--train", "1", "--val", "1", "--reuse", *size]) == 0
+    monkeypatch.setattr(mtc.cli.data, "unwritable_folder_problem", lambda folder: f"{folder} is not writable")
+    assert main(["synth", str(data), "--train", "1", "--val", "1", "--reuse", *size]) == 0
+    assert f"{data}: reused" in capsys.readouterr().out
+    assert main(["synth", str(tmp_path / "new"), "--train", "1", "--val", "1", *size]) == 2
+    assert "is not writable" in capsys.readouterr().err
 
 
 def test_generate_dataset_refuses_a_file_as_output(tmp_path):

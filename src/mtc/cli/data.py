@@ -29,8 +29,11 @@ def _positive(text: str) -> int:
 
 
 def _check_writable(what: str, folder: Path) -> None:
-    """ValueError naming ``what`` where ``folder`` could not be created and written: before any
-    work, and in words (``[Errno 20] Not a directory: '.../points/000001.source.json'`` after it)."""
+    """ValueError naming ``what`` where ``folder`` could not be created: before any work, and in
+    words (``[Errno 20] Not a directory: '.../points/000001.source.json'`` after it). A folder that
+    exists passes: a complete cache or dataset in a read-only place is read, not written."""
+    if folder.is_dir():
+        return
     problem = unwritable_folder_problem(folder)
     if problem:
         raise ValueError(f"{what} {folder}: {problem}")
@@ -102,7 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "cache":
             from ..data.tools import cache_dataset
 
-            _check_writable("--cache-dir" if args.cache_dir else "the cache folder", args.cache_dir or args.root / "mtc_cache")
+            if args.cache_dir or args.root.is_dir():  # a root that is not there is named by the cache itself
+                _check_writable("--cache-dir" if args.cache_dir else "the cache folder", args.cache_dir or args.root / "mtc_cache")
             return cache_dataset(args.root, args.cache_dir, args.label_version, args.workers, args.force)
         if args.command == "check":
             from ..data.tools import check_dataset
