@@ -566,7 +566,8 @@ def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monk
         assert job_settings_problem(config, [["cascade=nonesuch"]], ["cascade"], loader) is None
         painted = [["cascade=2d3d2d3d", "+painter_run.data.num_points=-5"]]
         assert job_settings_problem(config, painted, [], loader) == (
-            "job 0 of the sweep: data: num_points must be >= 1, got -5")
+            "job 0 of the sweep: the Painter's run (the cascade's settings with painter_run's over them): data: "
+            "num_points must be >= 1, got -5")
         with open_dict(config):
             config.hydra.launcher._target_ = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
         checked.clear()

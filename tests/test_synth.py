@@ -612,6 +612,9 @@ def test_mtc_data_names_an_output_folder_it_cannot_write(tmp_path, sunrgbd_mini,
     assert f"{data}: reused" in capsys.readouterr().out
     assert main(["synth", str(tmp_path / "new"), "--train", "1", "--val", "1", *size]) == 2
     assert "is not writable" in capsys.readouterr().err
+    # A command that writes whatever is there is judged even in a folder that exists.
+    assert main(["preview", str(sunrgbd_mini), "1", "--out", str(tmp_path / "scene.png")]) == 2
+    assert capsys.readouterr().err == f"mtc-data preview: error: --out's folder {tmp_path}: {tmp_path} is not writable\n"
 
 
 def test_generate_dataset_refuses_a_file_as_output(tmp_path):

@@ -289,25 +289,32 @@ def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained
 
 
 def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path):
-    from mtc.engine.build import ConfigError, build_trainer
+    from mtc.engine.build import ConfigError
+    from mtc.engine.pointpainting import painter_run_config
     from mtc.engine.train import check_resume_checkpoint, fresh_start_warning
 
     cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
     assert check_resume_checkpoint(cfg) is None
-    warning = fresh_start_warning(cfg, build_trainer(cfg))
+    warning = fresh_start_warning(cfg)
     assert warning == (f"ckpt_path=last: {tmp_path / 'run' / 'checkpoints'} holds no last.ckpt, so this run's "
                        f"training starts from scratch (resume a run with hydra.run.dir=<its folder>)")
     (tmp_path / "run" / "painter" / "checkpoints").mkdir(parents=True)  # a killed painted cascade's Painter
     (tmp_path / "run" / "painter" / "checkpoints" / "last.ckpt").write_bytes(b"")
     assert check_resume_checkpoint(cfg) is None  # the cascade resumes nothing; its Painter run resumes
-    assert fresh_start_warning(cfg, build_trainer(cfg)) == warning  # ... and the cascade's training starts afresh
-    # Where Lightning looks: the checkpoint callbacks' folders, wherever they are configured.
+    assert fresh_start_warning(cfg) == warning  # ... and the cascade's training starts afresh
+    # Where Lightning looks: the checkpoint callbacks' folders, wherever they are configured; the
+    # resume's checks read the checkpoint found there, and a Painter run keeps folders of its own.
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
-    (elsewhere / "last.ckpt").write_bytes(b"")
     moved = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last", f"callbacks.model_checkpoint.dirpath={elsewhere}",
                                      f"callbacks.step_checkpoint.dirpath={elsewhere}"])
-    assert fresh_start_warning(moved, build_trainer(moved)) is None
+    assert str(elsewhere) in fresh_start_warning(moved)
+    (elsewhere / "last.ckpt").write_bytes(b"")
+    assert fresh_start_warning(moved) is None and check_resume_checkpoint(moved) == elsewhere / "last.ckpt"
+    painter_run = painter_run_config(moved, tmp_path / "run" / "painter")
+    assert painter_run.callbacks.model_checkpoint.dirpath == str(tmp_path / "run" / "painter" / "checkpoints")
+    # Without a checkpoint callback Lightning's own warning stands: it is the one that fits.
+    assert fresh_start_warning(compose_train(tmp_path, ["cascade=3d", "ckpt_path=last", "callbacks=none"])) is None
     (tmp_path / "run" / "checkpoints").mkdir()
     for name in ("last-v1.ckpt", "last.ckpt"):  # Lightning's pick: the newest
         (tmp_path / "run" / "checkpoints" / name).write_bytes(b"")

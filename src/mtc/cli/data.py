@@ -28,11 +28,13 @@ def _positive(text: str) -> int:
     return value
 
 
-def _check_writable(what: str, folder: Path) -> None:
-    """ValueError naming ``what`` where ``folder`` could not be created: before any work, and in
-    words (``[Errno 20] Not a directory: '.../points/000001.source.json'`` after it). A folder that
-    exists passes: a complete cache or dataset in a read-only place is read, not written."""
-    if folder.is_dir():
+def _check_writable(what: str, folder: Path, may_only_read: bool = False) -> None:
+    """ValueError naming ``what`` where ``folder`` could not be created and written: before any
+    work, and in words (``[Errno 20] Not a directory: '.../points/000001.source.json'`` after it).
+    ``may_only_read``: the command may find everything there already (``synth --reuse``, ``cache``
+    without ``--force``), so an existing folder passes, read-only or not; what it then writes, if
+    anything, says its own error."""
+    if may_only_read and folder.is_dir():
         return
     problem = unwritable_folder_problem(folder)
     if problem:
@@ -106,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
             from ..data.tools import cache_dataset
 
             if args.cache_dir or args.root.is_dir():  # a root that is not there is named by the cache itself
-                _check_writable("--cache-dir" if args.cache_dir else "the cache folder", args.cache_dir or args.root / "mtc_cache")
+                _check_writable("--cache-dir" if args.cache_dir else "the cache folder",
+                                args.cache_dir or args.root / "mtc_cache", may_only_read=not args.force)
             return cache_dataset(args.root, args.cache_dir, args.label_version, args.workers, args.force)
         if args.command == "check":
             from ..data.tools import check_dataset
@@ -122,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
             from ..data.synth import generate_dataset
             from ..data.synth.writer import ensure_dataset
 
-            _check_writable("OUT", args.out)
+            _check_writable("OUT", args.out, may_only_read=args.reuse)
             if args.reuse and args.overwrite:
                 raise ValueError("--reuse and --overwrite exclude each other")
             for option, count in (("--train", args.train), ("--val", args.val)):

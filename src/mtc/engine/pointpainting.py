@@ -145,6 +145,12 @@ def painter_run_config(cfg: DictConfig, output_dir: Path, held_out_fold: dict | 
         sub.ckpt_path = None
         sub.painter.ckpt = None   # a fold's Painter must not start from one that saw its held-out scenes
         sub.painter_run = {}
+        for callback in (sub.get("callbacks") or {}).values():
+            # Its own checkpoints, where trained_painter reads them: a cascade's dirpath set to a
+            # folder of its own would otherwise take the Painter's last.ckpt too.
+            if isinstance(callback, DictConfig) and str(callback.get("_target_", "")).endswith("ModelCheckpoint") \
+                    and callback.get("dirpath"):
+                callback.dirpath = str(output_dir / "checkpoints")
         try:
             sub.merge_with(replaced)
         except (ValidationError, KeyError) as error:

@@ -32,7 +32,9 @@ from .job_status import expand_sweep
 # The settings that the SLURM launcher's request is made of, and the groups that set them.
 RESOURCE_KEYS = ("trainer.devices", "trainer.num_nodes", "trainer")
 SLURM_LAUNCHER = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
-BASIC_LAUNCHER = "hydra._internal.core_plugins.basic_launcher.BasicLauncher"   # the jobs run here, one by one
+# The launchers whose jobs run on this machine: Hydra's basic one (one by one) and submitit's local one.
+LOCAL_LAUNCHERS = ("hydra._internal.core_plugins.basic_launcher.BasicLauncher",
+                   "hydra_plugins.hydra_submitit_launcher.submitit_launcher.LocalLauncher")
 
 
 def swept_keys(command_line: list[str], sweeper_params: dict | None) -> list[str]:
@@ -179,12 +181,17 @@ class SweepPlan:
     def of(cls, config) -> SweepPlan:
         from hydra.core.global_hydra import GlobalHydra
         from omegaconf import OmegaConf
+        from omegaconf.errors import OmegaConfBaseException
 
         loader = GlobalHydra.instance().config_loader()
-        # Unresolved, as the sweeper reads them: an override may hold ${...} for the job to resolve.
+        # As the sweeper reads them: the command line unresolved (an override may hold ${...} for the
+        # job to resolve), the params resolved (Hydra instantiates the sweeper from them).
         command_line = OmegaConf.to_container(config.hydra.overrides.task, resolve=False)
-        params = config.hydra.sweeper.get("params")
-        params = None if params is None else OmegaConf.to_container(params, resolve=False)
+        try:
+            params = config.hydra.sweeper.get("params")
+            params = None if params is None else OmegaConf.to_container(params, resolve=True)
+        except OmegaConfBaseException:  # the sweeper cannot resolve them either, and says so
+            return cls(None, swept_keys(command_line, None), loader, True)
         shuffled = any("shuffle(" in str(item) for item in [*command_line, *(params or {}).values()])
         return cls(sweep_jobs(command_line, params, loader), swept_keys(command_line, params), loader, not shuffled)
 
@@ -220,7 +227,7 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     from .train import check_settings
 
     # Submitted jobs run on other machines: what this one has installed (open3d) is not theirs.
-    on_this_machine = config.hydra.launcher.get("_target_") == BASIC_LAUNCHER
+    on_this_machine = config.hydra.launcher.get("_target_") in LOCAL_LAUNCHERS
 
     checked: set[tuple[str, ...]] = set()
     for number, overrides in enumerate(jobs):

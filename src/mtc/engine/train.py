@@ -18,9 +18,7 @@ import copy
 import json
 import logging
 import os
-import re
 import time
-import warnings
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -101,15 +99,15 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
-    fresh_start = fresh_start_warning(cfg, trainer)
-    if fresh_start:  # under the configuration's print, where it is read (above it, it scrolled away)
+    fresh_start = fresh_start_warning(cfg)
+    if fresh_start and trainer.is_global_zero:  # under the configuration's print (above it, it scrolled away)
         log.warning(fresh_start)
-        hush_lightning_fresh_start_advice()
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
         with cpu_threads_kept():
-            trainer.fit(model, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+            # A fresh start is one (Lightning's own words for it advise ModelCheckpoint(save_last=True)).
+            trainer.fit(model, datamodule=datamodule, ckpt_path=None if fresh_start else cfg.get("ckpt_path"))
         save_final_last_checkpoint(trainer)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # Rank 0 evaluates alone: the metrics' sync must not wait for ranks that have returned,
@@ -180,39 +178,55 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
         return
 
 
-def fresh_start_warning(cfg: DictConfig, trainer: pl.Trainer) -> str | None:
-    """What to say of ``ckpt_path=last`` where Lightning finds no ``last*.ckpt`` -- in the folders
-    of the trainer's checkpoint callbacks, where it looks -- and so quietly starts from scratch. A
-    warning, not an error: SLURM's requeue idiom passes ``ckpt_path=last`` to a job's first start
-    too. (A painted cascade's Painter run, which resumes on its own, has its own folder.)"""
-    if str(cfg.get("ckpt_path")) != "last":
+def checkpoint_folders(cfg: DictConfig) -> list[Path] | None:
+    """The folders of the configured checkpoint callbacks, where Lightning's ``ckpt_path=last`` looks
+    for a ``last*.ckpt``; None where one is not a local folder known before the fit (no ``dirpath``:
+    Lightning picks it at setup; a URL), and [] without a checkpoint callback."""
+    folders = set()
+    for callback in (cfg.get("callbacks") or {}).values():
+        if not isinstance(callback, DictConfig) or not str(callback.get("_target_", "")).endswith("ModelCheckpoint"):
+            continue
+        dirpath = callback.get("dirpath")
+        if not dirpath or "://" in str(dirpath):
+            return None
+        folders.add(Path(str(dirpath)))
+    return sorted(folders)
+
+
+def newest_last_checkpoint(cfg: DictConfig) -> Path | None:
+    """What ``ckpt_path=last`` resumes from, as Lightning picks it: the newest ``last*.ckpt`` of the
+    checkpoint folders (the run's ``checkpoints/`` where they are not known)."""
+    folders = checkpoint_folders(cfg)
+    if folders is None:
+        folders = [Path(cfg.paths.output_dir) / "checkpoints"]
+    candidates = [path for folder in folders for path in folder.glob("last*.ckpt")]
+    return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
+
+
+def fresh_start_warning(cfg: DictConfig) -> str | None:
+    """What to say of ``ckpt_path=last`` where the checkpoint folders hold no ``last*.ckpt``:
+    Lightning would start from scratch, in words that advise ``ModelCheckpoint(save_last=True)``
+    (which every mtc run has). A warning, not an error: SLURM's requeue idiom passes
+    ``ckpt_path=last`` to a job's first start too. None where Lightning finds one, or where the
+    folders are not known before the fit (its own warning then stands). A painted cascade's Painter
+    run has folders of its own."""
+    folders = checkpoint_folders(cfg)
+    if str(cfg.get("ckpt_path")) != "last" or not folders or newest_last_checkpoint(cfg) is not None:
         return None
-    folders = sorted({str(callback.dirpath) for callback in trainer.checkpoint_callbacks
-                      if getattr(callback, "dirpath", None)})
-    if not folders or any(any(Path(folder).glob("last*.ckpt")) for folder in folders):
-        return None  # no folder known before the fit: Lightning's own warning stands
-    return (f"ckpt_path=last: {', '.join(folders)} holds no last.ckpt, so this run's training starts from "
-            f"scratch (resume a run with hydra.run.dir=<its folder>)")
-
-
-def hush_lightning_fresh_start_advice() -> None:
-    """Lightning's words for the fresh start that :func:`fresh_start_warning` has just said advise
-    ``ModelCheckpoint(..., save_last=True)``, which every mtc run has; filtered by its exact text."""
-    warnings.filterwarnings("ignore", message=re.escape('.fit(ckpt_path="last") is set, but there is no last '
-                                                        'checkpoint available.'))
+    return (f"ckpt_path=last: {', '.join(map(str, folders))} holds no last.ckpt, so this run's training starts "
+            f"from scratch (resume a run with hydra.run.dir=<its folder>)")
 
 
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
     """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (the run folder's
     newest ``last*.ckpt``; where there is none, :func:`fresh_start_warning` says so), or a name Lightning resolves itself (``hpc``, ``registry...``). Returns the file the
-    fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the run's checkpoints folder,
-    Lightning's pick -- or None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
+    fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the checkpoint folders,
+    Lightning's pick (:func:`newest_last_checkpoint`) -- or None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
         return None
     if str(ckpt_path) == "last":
-        candidates = list((Path(cfg.paths.output_dir) / "checkpoints").glob("last*.ckpt"))
-        return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
+        return newest_last_checkpoint(cfg)
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
                           "hydra.run.dir=<run folder> resumes a run)")
@@ -323,7 +337,11 @@ def check_settings(cfg: DictConfig, on_this_machine: bool = True) -> None:
     check_cascade_builds(cfg)
     if needs_painting(cfg):
         for painter_run in painter_run_configs(cfg):
-            check_settings(painter_run, on_this_machine)
+            try:
+                check_settings(painter_run, on_this_machine)
+            except ValueError as error:  # ConfigError too: the Painter's run, not the cascade's own keys
+                raise ConfigError(f"the Painter's run (the cascade's settings with painter_run's over them): "
+                                  f"{error}") from error
 
 
 def painter_run_configs(cfg: DictConfig) -> list[DictConfig]:
