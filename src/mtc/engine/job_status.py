@@ -126,7 +126,8 @@ class SweepFailures(Callback):
         # its chained traceback under the jobs' output; a compact one is printed as one line (the
         # traceback is in the job's status.json; with the basic launcher HYDRA_FULL_ERROR=1 still
         # shows the chain, while a submitit job's exception comes back pickled, without its cause).
-        where = f" (its traceback: {Path(output_dir) / STATUS_FILE})" if (Path(output_dir) / STATUS_FILE).is_file() else ""
+        status_file = Path(output_dir) / STATUS_FILE
+        where = f" (its traceback: {status_file})" if status_file.is_file() else ""
         compact = SweepJobFailed(f"mtc-train: the sweep's job #{entry['job']} failed: {entry['error']}{where}; "
                                  f"every failed job is listed in {path}")
         compact.__cause__ = error

@@ -5,9 +5,9 @@ training (:func:`mtc.engine.train.check_settings`), so that a value a constructo
 stops the sweep at its start, not after jobs 0-6 have trained. Files are not read: a job's
 checkpoint or data may be written by the jobs before it.
 
-:class:`ResourceSweeps`: Hydra composes the launcher's settings once, from the configuration without the sweep's overrides,
-and hydra-submitit-launcher submits every job of a sweep as one SLURM array of one shape. So
-``conf/hydra/launcher/slurm.yaml``'s ``gpus_per_node: ${trainer.devices}`` and
+:class:`ResourceSweeps`: Hydra composes the launcher's settings once, from the configuration
+without the sweep's overrides, and hydra-submitit-launcher submits every job of a sweep as one SLURM
+array of one shape. So ``conf/hydra/launcher/slurm.yaml``'s ``gpus_per_node: ${trainer.devices}`` and
 ``nodes: ${trainer.num_nodes}`` take the values of the unswept configuration for every job: a sweep
 ``trainer.devices=1,4`` asked SLURM for one GPU for both jobs, and the 4-GPU job failed once it had
 queued and started, when Lightning found one task where it expected four. This callback composes

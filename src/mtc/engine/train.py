@@ -82,8 +82,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         cfg = paint_of_resumed_run(cfg, stored, resumed)
     if needs_painting(cfg):
         check_cascade_builds(cfg)
-        for painter_run in painter_run_configs(cfg):  # a fold's Painter trains after the first Painter
-            check_settings(painter_run)
+        check_painter_runs(cfg)  # a fold's Painter trains after the first Painter
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
@@ -218,10 +217,11 @@ def fresh_start_warning(cfg: DictConfig) -> str | None:
 
 
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
-    """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (the run folder's
-    newest ``last*.ckpt``; where there is none, :func:`fresh_start_warning` says so), or a name Lightning resolves itself (``hpc``, ``registry...``). Returns the file the
-    fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the checkpoint folders,
-    Lightning's pick (:func:`newest_last_checkpoint`) -- or None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
+    """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (where there is no
+    ``last*.ckpt``, :func:`fresh_start_warning` says so), or a name Lightning resolves itself
+    (``hpc``, ``registry...``). Returns the file the fit resumes from -- for ``last`` the newest
+    ``last*.ckpt`` of the checkpoint folders, Lightning's pick (:func:`newest_last_checkpoint`) -- or
+    None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
     ckpt_path = cfg.get("ckpt_path")
     if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
         return None
@@ -336,12 +336,17 @@ def check_settings(cfg: DictConfig, on_this_machine: bool = True) -> None:
     check_evaluation(cfg, on_this_machine)
     check_cascade_builds(cfg)
     if needs_painting(cfg):
-        for painter_run in painter_run_configs(cfg):
-            try:
-                check_settings(painter_run, on_this_machine)
-            except ValueError as error:  # ConfigError too: the Painter's run, not the cascade's own keys
-                raise ConfigError(f"the Painter's run (the cascade's settings with painter_run's over them): "
-                                  f"{error}") from error
+        check_painter_runs(cfg, on_this_machine)
+
+
+def check_painter_runs(cfg: DictConfig, on_this_machine: bool = True) -> None:
+    """:func:`check_settings` of a painted cascade's Painter runs; a refusal is named as theirs."""
+    for painter_run in painter_run_configs(cfg):
+        try:
+            check_settings(painter_run, on_this_machine)
+        except ValueError as error:  # ConfigError too: the Painter's run, not the cascade's own keys
+            raise ConfigError(f"the Painter's run (the cascade's settings with painter_run's over them): "
+                              f"{error}") from error
 
 
 def painter_run_configs(cfg: DictConfig) -> list[DictConfig]:

@@ -342,7 +342,8 @@ class ProposalFusion(nn.Module):
         return 0 if self.mode == "drop" else fusion_channels(num_classes)
 
     def extra_repr(self) -> str:
-        evaluation = "" if self.eval_points_per_proposal is None else f", eval_points_per_proposal={self.eval_points_per_proposal}"
+        evaluation = ("" if self.eval_points_per_proposal is None
+                      else f", eval_points_per_proposal={self.eval_points_per_proposal}")
         return (f"points_per_proposal={self.points_per_proposal}{evaluation}, mode={self.mode!r}, "
                 f"sampling={self.sampling!r}")
 
