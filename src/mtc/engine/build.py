@@ -199,6 +199,13 @@ def build_datamodule(cfg: DictConfig):
     return _instantiate("data", cfg.data)
 
 
+def checkpoint_callback_configs(cfg: DictConfig) -> list[DictConfig]:
+    """The configured checkpoint callbacks (a ``ModelCheckpoint`` ``_target_``), before any is built:
+    where a run's checkpoints go, and where ``ckpt_path=last`` looks."""
+    return [callback for callback in (cfg.get("callbacks") or {}).values()
+            if isinstance(callback, DictConfig) and str(callback.get("_target_", "")).endswith("ModelCheckpoint")]
+
+
 def build_callbacks(cfg: DictConfig) -> list:
     return [_instantiate(f"callbacks.{name}", c) for name, c in (cfg.get("callbacks") or {}).items()
             if c is not None and "_target_" in c]

@@ -135,7 +135,7 @@ def painter_run_config(cfg: DictConfig, output_dir: Path, held_out_fold: dict | 
     """The configuration of the Painter's own run: the same data, recipe and trainer, cascade ``2d``,
     then ``painter_run``'s keys over it (type-checked as any override; a :class:`ConfigError` names
     the key). ``held_out_fold``: ``{index, folds}``, a cross-fitting Painter's ``data.held_out_fold``."""
-    from .build import ConfigError
+    from .build import ConfigError, checkpoint_callback_configs
 
     sub = copy.deepcopy(cfg)  # interpolations kept: the checkpoint and log folders follow paths.output_dir
     replaced = cfg.get("painter_run") or {}
@@ -145,11 +145,10 @@ def painter_run_config(cfg: DictConfig, output_dir: Path, held_out_fold: dict | 
         sub.ckpt_path = None
         sub.painter.ckpt = None   # a fold's Painter must not start from one that saw its held-out scenes
         sub.painter_run = {}
-        for callback in (sub.get("callbacks") or {}).values():
+        for callback in checkpoint_callback_configs(sub):
             # Its own checkpoints, where trained_painter reads them: a cascade's dirpath set to a
             # folder of its own would otherwise take the Painter's last.ckpt too.
-            if isinstance(callback, DictConfig) and str(callback.get("_target_", "")).endswith("ModelCheckpoint") \
-                    and callback.get("dirpath"):
+            if callback.get("dirpath"):
                 callback.dirpath = str(output_dir / "checkpoints")
         try:
             sub.merge_with(replaced)

@@ -105,6 +105,14 @@ def value_keys(config, swept: list[str], groups: set[str]) -> set[str]:
     return {key for key in swept if sets_a_value(key)}
 
 
+def job_name(number: int, overrides: list[str], swept: list[str], numbered: bool = True) -> str:
+    """How a refusal names a job: its number as Hydra gives it (unless shuffle(...) orders the jobs
+    anew) and its swept overrides, ``job 2 of the sweep (data.num_points=-5 seed=0)``."""
+    varied = [override for override in overrides if override_key(override) in swept]
+    which = f"job {number} of the sweep" if numbered else "a job of the sweep"
+    return f"{which} ({' '.join(varied)})" if varied else which
+
+
 def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], loader,
                            numbered: bool = True) -> str | None:
     """The first job (0-based, as Hydra numbers them) whose node or device count differs from the
@@ -127,9 +135,7 @@ def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], load
         kind = tuple(override for override in overrides if override_key(override) not in values)
         if kind in composed:
             continue
-        varied = [override for override in overrides if override_key(override) in swept]
-        which = f"job {number} of the sweep" if numbered else "a job of the sweep"
-        job_name = f"{which} ({' '.join(varied)})"
+        name = job_name(number, overrides, swept, numbered)
         try:
             job_config = loader.load_sweep_config(config, list(overrides))
         except HydraException:
@@ -137,7 +143,7 @@ def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], load
         try:
             job = resources(job_config)
         except OmegaConfBaseException as error:
-            return (f"{job_name}: its trainer.num_nodes / trainer.devices do not resolve "
+            return (f"{name}: its trainer.num_nodes / trainer.devices do not resolve "
                     f"({str(error).splitlines()[0]}), so it cannot be checked against the SLURM request")
         if not _interpolated_resources(job_config):
             composed.add(kind)
@@ -145,7 +151,7 @@ def mismatched_job_problem(config, jobs: list[list[str]], swept: list[str], load
             def said(resources_of: dict) -> str:
                 return " ".join(f"{key}={value}" for key, value in resources_of.items())
 
-            return (f"{job_name} runs on {said(job)}, but with hydra/launcher=slurm every job asks for "
+            return (f"{name} runs on {said(job)}, but with hydra/launcher=slurm every job asks for "
                     f"{said(requested)}: {_ONE_REQUEST}")
     return None
 
@@ -235,9 +241,7 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
         if kind in checked:
             continue
         checked.add(kind)
-        varied = [override for override in overrides if override_key(override) in swept]
-        which = f"job {number} of the sweep" if numbered else "a job of the sweep"
-        job_name = f"{which} ({' '.join(varied)})" if varied else which
+        name = job_name(number, overrides, swept, numbered)
         try:
             job_config = loader.load_sweep_config(config, list(overrides))
         except (HydraException, OmegaConfBaseException):
@@ -261,7 +265,7 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
                 del task["hydra"]
             check_settings(task, on_this_machine)
         except (ConfigError, DataError, ValueError) as error:
-            return f"{job_name}: {error}"
+            return f"{name}: {error}"
         finally:
             hydra_config.cfg = previous
     return None

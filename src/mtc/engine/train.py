@@ -29,7 +29,8 @@ from ..cli.values import override_key
 from ..data.classes import NUM_SEG_CLASSES
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
-from .build import INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer
+from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer,
+                    checkpoint_callback_configs)
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights, read_checkpoint
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
@@ -182,9 +183,7 @@ def checkpoint_folders(cfg: DictConfig) -> list[Path] | None:
     for a ``last*.ckpt``; None where one is not a local folder known before the fit (no ``dirpath``:
     Lightning picks it at setup; a URL), and [] without a checkpoint callback."""
     folders = set()
-    for callback in (cfg.get("callbacks") or {}).values():
-        if not isinstance(callback, DictConfig) or not str(callback.get("_target_", "")).endswith("ModelCheckpoint"):
-            continue
+    for callback in checkpoint_callback_configs(cfg):
         dirpath = callback.get("dirpath")
         if not dirpath or "://" in str(dirpath):
             return None
