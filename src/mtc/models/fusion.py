@@ -321,10 +321,10 @@ class ProposalFusion(nn.Module):
         if sampling not in FUSION_SAMPLINGS:
             raise ValueError(f"fusion sampling must be one of {FUSION_SAMPLINGS}, got {sampling!r}")
         self.sampling = sampling
-        for name, value in (("points_per_proposal", points_per_proposal),
-                            ("eval_points_per_proposal", eval_points_per_proposal)):
-            if value is None and name == "eval_points_per_proposal":
-                continue
+        counts = {"points_per_proposal": points_per_proposal}
+        if eval_points_per_proposal is not None:  # None: the training's n
+            counts["eval_points_per_proposal"] = eval_points_per_proposal
+        for name, value in counts.items():
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.points_per_proposal = points_per_proposal
