@@ -211,7 +211,8 @@ def test_ground_truth_painting_script_paints_the_one_hot_masks(mixed_root, tmp_p
         np.testing.assert_array_equal(stored, stored_maps(reference)[scene], err_msg=scene)
     assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0"]) == 1
     assert "reference/meta.json: the cache was painted by" in capsys.readouterr().err
-    assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0", "--overwrite"]) == 0
+    with pytest.warns(UserWarning, match="removed its 6 maps, repainting"):  # --overwrite says what it replaced
+        assert script.main([str(mixed_root), "--out", str(reference), "--workers", "0", "--overwrite"]) == 0
     assert "train: 4 written" in capsys.readouterr().out
     # The masks follow the labels, which the per-map digests do not cover: a relabelled scene's
     # folder is refused, not kept with its old masks ("0 written, 6 skipped" before).

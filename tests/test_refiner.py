@@ -339,7 +339,7 @@ def test_a_batch_without_any_gt_box_trains_and_validates_the_whole_3d2d3d_cascad
     losses = cascade.compute_losses(cascade.train()(batch))
     assert set(losses) == {"proposer", "seg3dto2d", "refiner"}
     assert all(torch.isfinite(value).all() for stage in losses.values() for value in stage.values())
-    assert float(losses["proposer"]["box"]) == 0.0 and float(losses["refiner"]["loss_box"]) == 0.0
+    assert float(losses["proposer"]["box"].detach()) == 0.0 and float(losses["refiner"]["loss_box"].detach()) == 0.0
     sum(stage["loss"] for stage in losses.values()).backward()
     grads = [p.grad for p in cascade.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
