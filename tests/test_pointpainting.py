@@ -8,6 +8,7 @@ import json
 import os
 import shutil
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -76,8 +77,13 @@ def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
     train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=1"]))
     painter = last_checkpoint(tmp_path / "run" / "painter")
     before = digest(painter)
-    train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", "ckpt_path=last"]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", "ckpt_path=last"]))
     assert digest(painter) == before
+    # Resuming in place is what the checkpoint folder is kept for: Lightning's "Checkpoint directory
+    # ... exists and is not empty" is muted for that fit (mtc.engine.train.resume_in_place_quiet).
+    assert not [w for w in caught if "exists and is not empty" in str(w.message)]
     assert json.loads((tmp_path / "run" / "status.json").read_text())["status"] == "completed"
 
 

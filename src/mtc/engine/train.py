@@ -19,6 +19,7 @@ import json
 import logging
 import os
 import time
+import warnings
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -105,7 +106,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
-        with cpu_threads_kept():
+        with cpu_threads_kept(), resume_in_place_quiet(cfg, resumed):
             # A fresh start is one (Lightning's own words for it advise ModelCheckpoint(save_last=True)).
             trainer.fit(model, datamodule=datamodule, ckpt_path=None if fresh_start else cfg.get("ckpt_path"))
         save_final_last_checkpoint(trainer)
@@ -213,6 +214,21 @@ def fresh_start_warning(cfg: DictConfig) -> str | None:
         return None
     return (f"ckpt_path=last: {', '.join(map(str, folders))} holds no last.ckpt, so this run's training starts "
             f"from scratch (resume a run with hydra.run.dir=<its folder>)")
+
+
+@contextlib.contextmanager
+def resume_in_place_quiet(cfg: DictConfig, resumed: Path | None):
+    """Lightning warns at every fit whose checkpoint folder is not empty. A resume from a checkpoint
+    of that very folder (``ckpt_path=last``, or its file named) is what the folder is kept for, so
+    there, and only for this fit, the warning is muted; a resume from elsewhere into a folder of
+    other checkpoints keeps it."""
+    folders = checkpoint_folders(cfg) or [Path(cfg.paths.output_dir) / "checkpoints"]
+    if resumed is None or resumed.resolve().parent not in {folder.resolve() for folder in folders}:
+        yield
+        return
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
+        yield
 
 
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
