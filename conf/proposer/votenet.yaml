@@ -48,6 +48,6 @@ postprocess:
   per_class_nms: true
   per_class_proposal: true
   score_threshold: 0.05
-  min_points_in_box: 5
+  min_points_in_box: 5            # a box holding fewer input points is dropped (VoteNet; MMDetection3D: 6)
 fusion_dropout: 0.5              # painted points only: the paint of half of each training batch's scenes is zeroed
 ckpt: null                      # start from the proposer of an mtc checkpoint (e.g. a trained `cascade=3d` run)

@@ -18,7 +18,7 @@ postprocess:                    # NMS + per-class expansion of the refined boxes
   per_class_nms: true
   per_class_proposal: true
   score_threshold: 0.05         # on refined_confidence (see score_mode)
-  min_points_in_box: 5
+  min_points_in_box: 5            # a box holding fewer input points is dropped (VoteNet; MMDetection3D: 6)
 points_per_roi: 512             # points drawn per proposal in training (with replacement when fewer)
 eval_points_per_roi: 512        # ... in evaluation (Table 4: 512 | 1024 | 2048 | 4096)
 enlarge_ratio: 1.2              # RoI sizes = proposal sizes x ratio + 2 x margin

@@ -2,7 +2,8 @@
 
 VoteNet (``nms_3d_faster_samecls`` in ``utils/nms.py``, called by ``parse_predictions`` with
 ``nms_iou=0.25``, ``use_old_type_nms=False``, ``cls_nms=True``) and MMDetection3D
-(``aligned_3d_nms`` in VoteHead) both do the same thing:
+(``aligned_3d_nms`` in VoteHead) both do the same thing (the empty-box filter before it differs by
+one point: :mod:`mtc.models.postprocess`):
 
 * the boxes compared are the **axis-aligned extents of the rotated corners**
   (:func:`~mtc.geometry.boxes_to_axis_aligned`), not the rotated boxes;
