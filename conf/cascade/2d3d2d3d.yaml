@@ -1,5 +1,5 @@
 # @package _global_
-# The full MTC-RCNN (Table 3, "Ours (2D->3D->2D->3D)"): points painted with the Painter's predictions
+# The full MTC-RCNN (Table 1, "Ours (2D->3D->2D->3D)"): points painted with the Painter's predictions
 # (PointPainting, §3.5) -> proposals -> Seg3Dto2D -> the Refiner fused with its predictions. Without
 # a painter cache (data.painter_cache_dir) mtc-train trains the Painter first (or takes painter.ckpt=PATH),
 # paints the train and val splits, then trains this cascade on the painted points.
