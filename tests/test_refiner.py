@@ -328,6 +328,38 @@ def test_loss_is_finite_and_the_box_term_vanishes_without_gt():
     assert float(losses["loss_box"].detach()) == 0.0 and torch.isfinite(losses["loss"])
 
 
+def test_the_fusion_and_the_refiner_draw_their_evaluation_points_independently(monkeypatch):
+    """Both begin with sampling_priorities of the scene's N points. Seeded alike (eval_sampling_seed
+    0 each), they drew the same permutation, so the Refiner's RoI points were the very points the
+    fusion map had written for each proposal, a coupling training's one global stream never has."""
+    import mtc.models.fusion as fusion_module
+    import mtc.models.refiner_points as refiner_points_module
+
+    drawn: dict[str, list[torch.Tensor]] = {"fusion": [], "refiner": []}
+
+    def recording(name, draw):
+        def recorded(*args, **kwargs):
+            drawn[name].append(draw(*args, **kwargs))
+            return drawn[name][-1]
+        return recorded
+
+    monkeypatch.setattr(fusion_module, "sampling_priorities", recording("fusion", fusion_module.sampling_priorities))
+    monkeypatch.setattr(refiner_points_module, "sampling_priorities",
+                        recording("refiner", refiner_points_module.sampling_priorities))
+    torch.manual_seed(5)
+    stages = {"proposer": proposer(), "seg3dto2d": seg3dto2d(), "refiner": refiner(SEG)}
+    assert stages["seg3dto2d"].eval_sampling_seed == stages["refiner"].eval_sampling_seed == 0
+    cascade = CascadeModule(stages).eval()
+    batch = camera_batch()
+    with torch.no_grad():
+        cascade(batch)
+        cascade(batch)
+    fusion, roi = drawn["fusion"], drawn["refiner"]
+    assert len(fusion) == len(roi) == 2  # one draw each per forward pass
+    assert torch.equal(fusion[0], fusion[1]) and torch.equal(roi[0], roi[1])  # an evaluation is reproducible
+    assert fusion[0].shape == roi[0].shape and not torch.equal(fusion[0], roi[0])
+
+
 def test_a_batch_without_any_gt_box_trains_and_validates_the_whole_3d2d3d_cascade():
     """M = 0 (no scene of the batch holds one of the 10 classes: collate pads to no box at all)
     through every stage's loss, the backward pass and every stage's validation metrics."""

@@ -10,7 +10,7 @@ from mtc.data.classes import NUM_CLASSES, NUM_SEG_CLASSES, SEG_IGNORE
 from mtc.geometry import depth_to_pixel
 from mtc.models.cascade import CascadeModule
 from mtc.models.deeplab import build_deeplabv3plus
-from mtc.models.fusion import ProposalFusion, fusion_feature_map
+from mtc.models.fusion import ProposalFusion, evaluation_generator, fusion_feature_map
 from mtc.models.painter import Painter
 from mtc.models.postprocess import ProposalPostprocess
 from mtc.models.proposer import Proposer
@@ -182,7 +182,7 @@ def test_seg3dto2d_input_is_rgbd_and_the_fusion_map_of_eq1():
     got = stage.network_input(batch)
     expected = fusion_feature_map(batch["points"], batch["point_pixels"], None, batch["proposal_boxes"],
                                   batch["proposal_class_probs"], batch["proposal_objectness"], (HEIGHT, WIDTH), 64,
-                                  torch.Generator().manual_seed(0))
+                                  evaluation_generator(0, "seg3dto2d.fusion"))  # eval_sampling_seed 0
     assert got.shape == (2, FUSED_CHANNELS, HEIGHT, WIDTH)
     torch.testing.assert_close(got[:, :4], batch["image"], rtol=0, atol=0)
     torch.testing.assert_close(got[:, 4:], expected, rtol=0, atol=0)

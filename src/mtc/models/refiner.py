@@ -63,7 +63,9 @@ RoI has a target: negatives are background); ``L_iou`` binary cross-entropy agai
 over the RoIs. Targets: :func:`mtc.models.refiner_targets.refiner_targets` (3D IoU matching).
 
 Sampling is random: in training from torch's global generator, in evaluation from a generator seeded
-with ``eval_sampling_seed`` at every forward pass (an evaluation is reproducible, as Seg3Dto2D's).
+with ``eval_sampling_seed`` at every forward pass (an evaluation is reproducible, as Seg3Dto2D's;
+the two seed streams of their own, :func:`mtc.models.fusion.evaluation_generator`, so the RoI points
+are not the ones the fusion map wrote, which training's one global stream never makes them).
 """
 
 from __future__ import annotations
@@ -82,6 +84,7 @@ from .detector import DetectionStage
 from .proposer import PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS
 from .painting import bilinear_pixel_values, fusion_dropout_mask, nearest_pixel_values
 from .refiner_network import RefinerPointNet
+from .fusion import evaluation_generator
 from .refiner_points import sample_roi_points
 from .refiner_targets import decode_residuals, refiner_targets
 from .segmenter import PROBABILITY_SOURCES, head_probabilities, segmentation_keys
@@ -289,7 +292,7 @@ class Refiner(DetectionStage):
     def _generator(self, generator: torch.Generator | None) -> torch.Generator | None:
         if generator is not None or self.training:
             return generator
-        return torch.Generator().manual_seed(self.eval_sampling_seed)
+        return evaluation_generator(self.eval_sampling_seed, "refiner")
 
     def roi_features(self, batch: dict, generator: torch.Generator | None = None) -> RoIFeatures:
         """The PointNet input of every proposal (steps 1-3 of the module doc).
