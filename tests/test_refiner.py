@@ -22,6 +22,7 @@ from mtc.models.refiner_network import RefinerPointNet
 from mtc.models.painting import bilinear_pixel_values
 from mtc.models.refiner_points import sample_roi_points
 from mtc.models.refiner_targets import decode_residuals, encode_residuals, iou_target, refiner_targets
+from mtc.models.stage import RECURSION_PASS, evaluation_generator
 from test_segmentation_stages import HEIGHT, WIDTH, camera_batch, proposer, seg3dto2d
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -358,6 +359,12 @@ def test_the_fusion_and_the_refiner_draw_their_evaluation_points_independently(m
     assert len(fusion) == len(roi) == 2  # one draw each per forward pass
     assert torch.equal(fusion[0], fusion[1]) and torch.equal(roi[0], roi[1])  # an evaluation is reproducible
     assert fusion[0].shape == roi[0].shape and not torch.equal(fusion[0], roi[0])
+    # A recursive pass (cascade_pass k) draws afresh, as the same seed alone would not.
+    with torch.no_grad():
+        cascade.run_stages({**batch, RECURSION_PASS: 1})
+    assert not torch.equal(fusion[2], fusion[0]) and not torch.equal(roi[2], roi[0])
+    draws = [torch.randperm(50, generator=evaluation_generator(0, "refiner", {RECURSION_PASS: k})) for k in (0, 0, 1)]
+    assert torch.equal(draws[0], draws[1]) and not torch.equal(draws[0], draws[2])
 
 
 def test_a_batch_without_any_gt_box_trains_and_validates_the_whole_3d2d3d_cascade():

@@ -10,11 +10,12 @@ from mtc.data.classes import NUM_CLASSES, NUM_SEG_CLASSES, SEG_IGNORE
 from mtc.geometry import depth_to_pixel
 from mtc.models.cascade import CascadeModule
 from mtc.models.deeplab import build_deeplabv3plus
-from mtc.models.fusion import ProposalFusion, evaluation_generator, fusion_feature_map
+from mtc.models.fusion import ProposalFusion, fusion_feature_map
 from mtc.models.painter import Painter
 from mtc.models.postprocess import ProposalPostprocess
 from mtc.models.proposer import Proposer
 from mtc.models.seg3dto2d import Seg3Dto2D
+from mtc.models.stage import evaluation_generator
 from mtc.evaluation import confusion_matrix
 from mtc.models.segmenter import (PROBABILITY_SOURCES, SegmentationLoss, every_head_probabilities,
                                   head_probabilities, segmentation_keys)

@@ -580,6 +580,7 @@ def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades
     from mtc.engine.checkpoint import load_model
     from mtc.models.cascade import ENSEMBLE_CANDIDATES
     from mtc.models.painting import paint_points
+    from mtc.models.stage import RECURSION_PASS
 
     tmp_path, _ = trained_cascades["2d3d2d3d"]
     checkpoint = tmp_path / "run" / "checkpoints" / "last.ckpt"
@@ -590,13 +591,15 @@ def test_recursion_repaints_the_points_and_ensembles_every_pass(trained_cascades
     datamodule = build_datamodule(cfg)
     datamodule.setup("validate")
     batch = next(iter(datamodule.val_dataloader()))
-    seen = []
+    seen, passes = [], []
     model.stages["proposer"].register_forward_pre_hook(lambda module, args: seen.append(args[0][keys.POINTS]))
+    model.stages["refiner"].register_forward_pre_hook(lambda module, args: passes.append(args[0].get(RECURSION_PASS)))
     with torch.no_grad():
         first = model.run_stages(batch)
         seen.clear()
         outputs = model(batch)
     assert len(seen) == 2
+    assert passes[-2:] == [None, 1]  # the second pass's draws come from streams of their own
     torch.testing.assert_close(seen[0], batch[keys.POINTS])  # pass 1: the painter cache's paint
     probabilities = model.stages["seg3dto2d"].probabilities(first, "dl3+aux")
     torch.testing.assert_close(seen[1], paint_points(batch[keys.POINTS], batch[keys.POINT_PIXELS], probabilities))

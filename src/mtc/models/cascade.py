@@ -18,7 +18,9 @@ the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
 ``repaint_from`` (Seg3Dto2D) repaints the points with its class probabilities (head
 ``repaint_head``, :func:`mtc.models.painting.paint_points`), and the same stages run again on the
-repainted points. The detections are the ensemble of every pass's final candidates: all passes'
+repainted points (the batch of pass k > 1 carries ``cascade_pass = k - 1``, so the stages' seeded
+evaluation draws differ from pass to pass: :func:`mtc.models.stage.evaluation_generator`). The
+detections are the ensemble of every pass's final candidates: all passes'
 scored boxes go through the last 3D stage's post-processing (per-class NMS) together. Training
 always runs one pass -- the paper trains the cascade once and applies it recursively -- so a
 checkpoint evaluates at any depth: ``mtc-eval CKPT cascade.recursions=2``. It needs painted
@@ -45,7 +47,7 @@ from ..data import batch as keys
 from .detector import DetectionStage
 from .painting import paint_points
 from .segmenter import PROBABILITY_SOURCES, SegmentationStage
-from .stage import DEFAULT_WEIGHT_DECAY, Stage, batch_size, configure_modality_optimizers
+from .stage import DEFAULT_WEIGHT_DECAY, RECURSION_PASS, Stage, batch_size, configure_modality_optimizers
 
 # Added by a recursive forward: (boxes, scores, class probabilities) of every pass, concatenated over K.
 ENSEMBLE_CANDIDATES = "cascade_candidates"
@@ -127,14 +129,15 @@ class CascadeModule(pl.LightningModule):
             return outputs
         detector = self._detector()[1]
         candidates = [detector.candidates(outputs)]
-        for _ in range(passes - 1):
+        for recursion in range(1, passes):
             probabilities = self.stages[self.repaint_from].probabilities(outputs, self.repaint_head)
             repainted = paint_points(batch[keys.POINTS], batch[keys.POINT_PIXELS], probabilities)
             if repainted.shape != batch[keys.POINTS].shape:
                 raise ValueError(f"cascade.recursions repaints points of {batch[keys.POINTS].shape[-1]} channels with "
                                  f"{probabilities.shape[1]} probabilities: the recursion needs points painted with the "
                                  "same classes (a cascade with a painter, e.g. 2d3d2d3d)")
-            outputs = self.run_stages({**batch, keys.POINTS: repainted})
+            # The pass number gives the stages' evaluation draws a stream of their own each pass.
+            outputs = self.run_stages({**batch, keys.POINTS: repainted, RECURSION_PASS: recursion})
             candidates.append(detector.candidates(outputs))
         outputs[ENSEMBLE_CANDIDATES] = tuple(torch.cat(parts, 1) for parts in zip(*candidates))
         return outputs

@@ -54,11 +54,9 @@ loop (which stops at a point's first proposal) with the scenes in parallel.
 from __future__ import annotations
 
 import functools
-import zlib
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -85,19 +83,6 @@ class FusionSelection(NamedTuple):
 def fusion_channels(num_classes: int) -> int:
     """Channels of the fusion map: C class probabilities + the 9 geometric features."""
     return num_classes + GEOMETRIC_FEATURE_DIM
-
-
-def evaluation_generator(seed: int, stream: str) -> torch.Generator:
-    """A CPU generator for one module's evaluation-mode draws, seeded from ``(seed, stream)``.
-
-    Seg3Dto2D's fusion and the Refiner both begin with :func:`sampling_priorities` of the same
-    (B, N) points. Seeded alike, the Refiner's RoI points were the very points the fusion map had
-    written for each proposal, a coupling training (one global stream, two successive draws) never
-    has. A stream name per module keeps their draws apart for any ``eval_sampling_seed``.
-    """
-    entropy = [int(seed) & 0xFFFFFFFFFFFFFFFF, zlib.crc32(stream.encode())]
-    state = np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0]
-    return torch.Generator().manual_seed(int(state >> np.uint64(1)))
 
 
 def sampling_priorities(batch_size: int, num_points: int, generator: torch.Generator | None = None,

@@ -64,8 +64,8 @@ over the RoIs. Targets: :func:`mtc.models.refiner_targets.refiner_targets` (3D I
 
 Sampling is random: in training from torch's global generator, in evaluation from a generator seeded
 with ``eval_sampling_seed`` at every forward pass (an evaluation is reproducible, as Seg3Dto2D's;
-the two seed streams of their own, :func:`mtc.models.fusion.evaluation_generator`, so the RoI points
-are not the ones the fusion map wrote, which training's one global stream never makes them).
+each a stream of its own per recursive pass, :func:`mtc.models.stage.evaluation_generator`, so the
+RoI points are not the ones the fusion map wrote, which training's one global stream never makes them).
 """
 
 from __future__ import annotations
@@ -84,10 +84,10 @@ from .detector import DetectionStage
 from .proposer import PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS
 from .painting import bilinear_pixel_values, fusion_dropout_mask, nearest_pixel_values
 from .refiner_network import RefinerPointNet
-from .fusion import evaluation_generator
 from .refiner_points import sample_roi_points
 from .refiner_targets import decode_residuals, refiner_targets
 from .segmenter import PROBABILITY_SOURCES, head_probabilities, segmentation_keys
+from .stage import evaluation_generator
 
 REFINED_BOXES = "refined_boxes"
 REFINED_CLASS_PROBS = "refined_class_probs"
@@ -289,10 +289,10 @@ class Refiner(DetectionStage):
                              f"{tuple(logits.shape)}: set refiner.num_seg_classes")
         return nearest_pixel_values(head_probabilities(logits, batch[stage_keys.aux_logits], source), pixels)
 
-    def _generator(self, generator: torch.Generator | None) -> torch.Generator | None:
+    def _generator(self, generator: torch.Generator | None, batch: dict) -> torch.Generator | None:
         if generator is not None or self.training:
             return generator
-        return evaluation_generator(self.eval_sampling_seed, "refiner")
+        return evaluation_generator(self.eval_sampling_seed, "refiner", batch)
 
     def roi_features(self, batch: dict, generator: torch.Generator | None = None) -> RoIFeatures:
         """The PointNet input of every proposal (steps 1-3 of the module doc).
@@ -300,7 +300,7 @@ class Refiner(DetectionStage):
         ``generator`` overrides the random source (default: global in training, seeded in evaluation).
         """
         self._check_inputs(batch)
-        generator = self._generator(generator)
+        generator = self._generator(generator, batch)
         points = batch[keys.POINTS][..., keys.POINT_XYZ]
         proposals = batch[PROPOSAL_BOXES]
         rois = enlarge_boxes(proposals.detach(), self.enlarge_ratio, self.enlarge_margin)

@@ -14,7 +14,8 @@ RGB-D channels to a network built with ``in_channels: 4``.
 Which points are drawn per proposal is random: in training from torch's global generator (seeded by
 Lightning's ``seed_everything``), in evaluation from a generator seeded with ``eval_sampling_seed``
 at every forward pass, so an evaluation gives the same maps every time it is run on the same batches
-(a stream of its own, not the Refiner's: :func:`mtc.models.fusion.evaluation_generator`).
+(a stream of its own, not the Refiner's, and another in each recursive pass:
+:func:`mtc.models.stage.evaluation_generator`).
 
 Keys added: ``seg3dto2d_dl3_logits``, ``seg3dto2d_aux_logits``, ``seg3dto2d_dl3_features``
 (:mod:`mtc.models.segmenter`).
@@ -26,10 +27,11 @@ import torch
 
 from ..data import batch as keys
 from ..data.classes import NUM_CLASSES
-from .fusion import ProposalFusion, evaluation_generator
+from .fusion import ProposalFusion
 from .painter import RGBD_CHANNELS
 from .proposer import PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS
 from .segmenter import SegmentationStage
+from .stage import evaluation_generator
 
 PROPOSAL_KEYS = (PROPOSAL_BOXES, PROPOSAL_CLASS_PROBS, PROPOSAL_OBJECTNESS)
 
@@ -71,7 +73,7 @@ class Seg3Dto2D(SegmentationStage):
         if batch[PROPOSAL_CLASS_PROBS].shape[-1] != self.num_object_classes:
             raise ValueError(f"Seg3Dto2D expects proposals with {self.num_object_classes} class probabilities, got "
                              f"{batch[PROPOSAL_CLASS_PROBS].shape[-1]}")
-        generator = None if self.training else evaluation_generator(self.eval_sampling_seed, "seg3dto2d.fusion")
+        generator = None if self.training else evaluation_generator(self.eval_sampling_seed, "seg3dto2d.fusion", batch)
         return self.fusion.forward_batch(batch, batch, generator).to(image.dtype)
 
     def network_input(self, batch: dict) -> torch.Tensor:

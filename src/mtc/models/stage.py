@@ -16,13 +16,34 @@ checkpoints stay ``torch.load(weights_only=True)``-safe.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Iterable
 
+import numpy as np
 import pytorch_lightning as pl
 import torch
 from torch import nn
 
 DEFAULT_WEIGHT_DECAY = {"3d": 0.01, "2d": 1e-4}
+
+# Added by CascadeModule to the batch of each evaluation-only recursive pass: 1, 2, ... (absent: 0).
+RECURSION_PASS = "cascade_pass"
+
+
+def evaluation_generator(seed: int, stream: str, batch: dict | None = None) -> torch.Generator:
+    """A CPU generator for one module's evaluation-mode draws, seeded from ``seed``, the module's
+    ``stream`` name and the batch's recursive pass (:data:`RECURSION_PASS`).
+
+    Seg3Dto2D's fusion and the Refiner both begin with a permutation of the same N points
+    (:func:`mtc.models.fusion.sampling_priorities`). Seeded alike, the Refiner's RoI points were the
+    very points the fusion map had written for each proposal, and every recursive pass drew the
+    first pass's points again: couplings that training, whose draws follow one another on one
+    global stream, never has.
+    """
+    recursion = int(batch.get(RECURSION_PASS, 0)) if batch is not None else 0
+    entropy = [int(seed) & 0xFFFFFFFFFFFFFFFF, zlib.crc32(stream.encode()), recursion]
+    state = np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0]
+    return torch.Generator().manual_seed(int(state >> np.uint64(1)))
 
 
 def batch_size(batch: dict) -> int:
