@@ -35,6 +35,6 @@ box_weight: 1.0                 # Eq. 4: box_weight L_box + cls_weight L_cls + i
 cls_weight: 1.0
 iou_weight: 1.0
 smooth_l1_beta: 1.0             # Eq. 5's smooth-L1 transition point
-eval_sampling_seed: 0           # seeds the point draws of every evaluation forward pass
+eval_sampling_seed: 0           # seeds the point draws of every evaluation forward pass (a stream apart from the fusion's)
 eval_chunk_points: 262144       # evaluation runs the PointNet over chunks of at most this many RoI points (RoIs x points per RoI): bounds its memory
 ckpt: null                      # start from the refiner of an mtc checkpoint
