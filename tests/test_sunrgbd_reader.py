@@ -154,6 +154,16 @@ def test_image_size_disagreeing_with_calibration(writable_mini):
     _expect(SUNRGBDReader(writable_mini), "000002", "image/000002.jpg", "image size disagrees with the calibration")
 
 
+def test_points_behind_the_camera_name_the_calibration(writable_mini):
+    """Rtilt turned upside down puts every point behind the camera: the calib file is named, not the image."""
+    path = writable_mini / "calib" / "000003.txt"
+    rtilt, k = path.read_text().splitlines()[:2]
+    flipped = " ".join(f"{-float(v):g}" for v in rtilt.split())
+    path.write_text(f"{flipped}\n{k}\n")
+    _expect(SUNRGBDReader(writable_mini), "000003", "calib/000003.txt",
+            "depth points lie behind the camera: calibration and depth file disagree")
+
+
 def test_an_exif_orientation_tag_does_not_turn_the_image_away_from_its_points(writable_mini):
     """MATLAB's imread (the points' colours) and mtc-data convert ignore the tag; decoding with it
     rotated the image 180 degrees under the points without a word (orientation 3)."""

@@ -402,7 +402,7 @@ class SUNRGBDReader:
         calib, calib_sha1 = self.read_calib_and_digest(scene_id)
         labels = self.read_labels(scene_id)
         height, width = image.shape[:2]
-        image_path = self.image_path(scene_id)
+        image_path, calib_path = self.image_path(scene_id), self.calib_path(scene_id)
         cached = (self.cache.load_maps(scene_id, self.label_version,
                                        self.maps_key(scene_id, labels, depth_sha1, calib_sha1))
                   if with_maps and self.use_cache else None)
@@ -415,9 +415,9 @@ class SUNRGBDReader:
                                 self.cache.maps_path(scene_id, self.label_version))
             # The cache saves the full projection; a strided subset still proves that image,
             # calibration and points belong together.
-            project_to_image(points[::CACHED_CHECK_STRIDE], calib, height, width, scene_id, image_path)
+            project_to_image(points[::CACHED_CHECK_STRIDE], calib, height, width, scene_id, image_path, calib_path)
         else:
-            pixels, depth = project_to_image(points, calib, height, width, scene_id, image_path)
+            pixels, depth = project_to_image(points, calib, height, width, scene_id, image_path, calib_path)
             if with_maps:
                 seg_gt = seg_gt_from_boxes(points, pixels, labels.boxes, labels.labels, height, width)
                 depth_image = rasterize_depth(pixels, depth, height, width)
@@ -429,16 +429,18 @@ class SUNRGBDReader:
 
 
 def project_to_image(points: np.ndarray, calib: Calibration, height: int, width: int,
-                     scene_id: str | None = None, image_path: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
+                     scene_id: str | None = None, image_path: Path | None = None,
+                     calib_path: Path | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Integer pixels and camera depth of depth points, checking that they agree with the image size.
 
-    A point behind the camera or outside the image by more than PROJECTION_TOLERANCE_PX means the
-    image, the calibration and the depth file do not belong together.
+    A point behind the camera (the error names ``calib_path``) or outside the image by more than
+    PROJECTION_TOLERANCE_PX (``image_path``) means the image, the calibration and the depth file do
+    not belong together.
     """
     uv, depth = calib.depth_to_pixel(points[:, :3])
     if (depth <= 0).any():
         raise DataError(f"{int((depth <= 0).sum())} depth points lie behind the camera: calibration "
-                        "and depth file disagree", scene_id, image_path)
+                        "and depth file disagree", scene_id, calib_path)
     # Column by column: numpy's axis-0 reduction of an (N, 2) array is ~10x slower.
     low = np.array([uv[:, 0].min(), uv[:, 1].min()])
     high = np.array([uv[:, 0].max(), uv[:, 1].max()])
