@@ -35,6 +35,10 @@ SEQUENCES = {
     "000003": ("SUNRGBD/xtion/sun3ddata/mtc_fixture_room/0000003", "0000003", "//"),
     "000004": ("SUNRGBD/kv2/align_kv2/2014-12-18_16-07-51_260595134347_rgbf000097-resize", "0000097", "/"),
 }
+# The real v2 metadata's scene 2 goes on past the bed and the night stand of its label file: its
+# third 3D object is a lamp, its third 2D box a pillow (VoteNet issues #117, #144), where MATLAB's
+# assert ends the file. The objects after it are made up: 3D classes, 2D classes.
+UNLABELLED_OBJECTS = {"000002": (["lamp", "pillow", "night_stand"], ["pillow", "lamp", "night_stand"])}
 # camera (x right, y down, z forward) -> tilted depth (x right, y forward, z up)
 CAMERA_TO_TILTED = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
 
@@ -115,11 +119,17 @@ def build_release(mini: Path, root: Path) -> Path:
                  "valid": np.array([[1]], dtype=np.uint8)}
         labels = parse_labels(mini / "label" / f"{scene_id}.txt")
         labels_v1 = parse_labels(mini / "label_v1" / f"{scene_id}.txt")
+        objects, boxes_2d = labels, labels
+        if scene_id in UNLABELLED_OBJECTS:  # the objects past the first 2D / 3D class mismatch
+            extra_3d, extra_2d = UNLABELLED_OBJECTS[scene_id]
+            values = labels[0][1]
+            objects = labels + [(name, values) for name in extra_3d]
+            boxes_2d = labels + [(name, values) for name in extra_2d]
         meta3d.append({**scene, "groundtruth3DBB": struct_array(
-            objects_3d(labels, sequence, v1=False),
+            objects_3d(objects, sequence, v1=False),
             ["basis", "coeffs", "centroid", "classname", "sequenceName", "orientation", "label"])})
         boxes = [{"objid": np.array([[k + 1]], np.uint16), "gtBb2D": box_2d(values[:4]), "classname": name,
-                  "has3dbox": np.array([[1]], np.uint8)} for k, (name, values) in enumerate(labels)]
+                  "has3dbox": np.array([[1]], np.uint8)} for k, (name, values) in enumerate(boxes_2d)]
         # 2D-only objects follow the 3D ones in the real 2D meta; the scripts never read them.
         boxes.append({"objid": np.array([[len(boxes) + 1]], np.uint16), "gtBb2D": np.array([[5.5, 6, 7, 8]]),
                       "classname": "picture", "has3dbox": np.array([[0]], np.uint8)})
@@ -182,6 +192,9 @@ def test_labels_calib_images_and_splits_are_the_matlab_files_byte_for_byte(conve
         assert (out / name).read_bytes() == (sunrgbd_mini / name).read_bytes()
     assert summary.train == ["000001", "000002"] and summary.val == ["000003", "000004"]
     assert summary.unassigned == []
+    # Scene 2's label file ends where the MATLAB's does (checked byte for byte above), and says why.
+    assert summary.labels_ended_early == {"000002": "2D box 3 is a 'pillow' but 3D object 3 a 'lamp'"}
+    assert summary.labels_v1_ended_early == {}
 
 
 @pytest.mark.parametrize("scene_id", list(SEQUENCES))
@@ -250,6 +263,17 @@ def test_a_missing_scene_folder_is_named_and_the_cli_exits_2(release, tmp_path, 
     assert_nothing_half_written(tmp_path / "out")
 
 
+def test_the_cli_counts_the_label_files_that_end_early(release, tmp_path, capsys):
+    from mtc.cli.data import main
+
+    assert main(["convert", str(release), str(tmp_path / "out"), "--workers", "1"]) == 0
+    printed = " ".join(capsys.readouterr().out.split())  # rich wraps at the console's width
+    assert ("label/: 1 of 4 files end before their scene's last 3D object, where extract_rgbd_data_v2.m's do (the "
+            "files every SUN RGB-D benchmark uses), e.g. 000002 (2D box 3 is a 'pillow' but 3D object 3 a 'lamp')"
+            ) in printed
+    assert "label_v1/:" not in printed
+
+
 def test_an_interrupted_write_leaves_no_partial_file_and_the_rerun_finishes(release, tmp_path, monkeypatch):
     out, real_savemat, calls = tmp_path / "out", scipy.io.savemat, []
 
@@ -288,22 +312,30 @@ def test_label_lines_follow_the_scripts_fprintf_and_check_the_2d_meta(tmp_path):
     obj = _scene(classname="chair", centroid=np.array([1.5, -2.0, 0.25]), coeffs=np.array([-0.5, 0.25, 1.0]),
                  orientation=np.array([0.0, -1.0, 0.0]))
     box = _scene(classname="chair", gtBb2D=np.array([12.0, 3.25, 100.0, 7e-5]))
-    text = official_meta.label_lines(_scene(groundtruth3DBB=obj), tmp_path / "3d", _scene(groundtruth2DBB=box),
-                                     tmp_path / "2d", "000007", check_classnames=True)
+    line = ("chair 12 3.250000e+00 100 7.000000e-05 1.500000 -2.000000 0.250000 0.500000 0.250000 "
+            "1.000000 0.000000 -1.000000\n")
+
+    def lines(objects, boxes, check_classnames=True):
+        return official_meta.label_lines(_scene(groundtruth3DBB=objects), tmp_path / "3d",
+                                         _scene(groundtruth2DBB=boxes), tmp_path / "2d", "000007",
+                                         check_classnames=check_classnames)
+
     # %d of a non-integer is %e in MATLAB; coeffs are abs()'d; the third orientation value is dropped.
-    assert text == ("chair 12 3.250000e+00 100 7.000000e-05 1.500000 -2.000000 0.250000 0.500000 0.250000 "
-                    "1.000000 0.000000 -1.000000\n")
-    empty = official_meta.label_lines(_scene(groundtruth3DBB=np.empty((0, 0))), tmp_path / "3d",
-                                      _scene(groundtruth2DBB=np.empty((0, 0))), tmp_path / "2d", "000007",
-                                      check_classnames=True)
-    assert empty == ""
-    with pytest.raises(DataError, match="scene 000007: .*2d: 2D box 1 is a 'table' but 3D object 1 a 'chair'"):
-        official_meta.label_lines(_scene(groundtruth3DBB=obj), tmp_path / "3d",
-                                  _scene(groundtruth2DBB=_scene(classname="table", gtBb2D=box.gtBb2D)),
-                                  tmp_path / "2d", "000007", check_classnames=True)
-    with pytest.raises(DataError, match="groundtruth2DBB has 0 boxes for the 1 objects"):
-        official_meta.label_lines(_scene(groundtruth3DBB=obj), tmp_path / "3d", _scene(groundtruth2DBB=np.empty(0)),
-                                  tmp_path / "2d", "000007", check_classnames=True)
+    assert lines(obj, box) == official_meta.LabelLines(line)
+    assert lines(np.empty((0, 0)), np.empty((0, 0))) == official_meta.LabelLines("")
+    # The scripts' try ends the file at the first object without its 2D box, or (v2) of another class.
+    table = _scene(classname="table", gtBb2D=box.gtBb2D)
+    assert lines(np.array([obj, obj, obj]), np.array([box, table, box])) == official_meta.LabelLines(
+        line, "2D box 2 is a 'table' but 3D object 2 a 'chair'")
+    assert lines(np.array([obj, obj]), np.array([box, table]), check_classnames=False) == \
+        official_meta.LabelLines(line * 2)  # v1 has no assert
+    assert lines(np.array([obj, obj]), box) == official_meta.LabelLines(
+        line, "3D object 2 (a 'chair') has no 2D box: groundtruth2DBB has 1")
+    assert lines(obj, np.empty(0)).text == ""
+    # A malformed field is not MATLAB's skip: the release has none.
+    with pytest.raises(DataError, match="scene 000007: .*3d: .*centroid of 3D object 1"):
+        lines(_scene(classname="chair", centroid=np.array([1.0]), coeffs=obj.coeffs, orientation=obj.orientation),
+              box)
 
 
 def test_one_object_structs_survive_squeeze_me(tmp_path):
@@ -315,7 +347,7 @@ def test_one_object_structs_survive_squeeze_me(tmp_path):
                             "groundtruth2DBB": struct_array([obj], list(obj))}], ["groundtruth3DBB", "groundtruth2DBB"])
     scipy.io.savemat(path, {"SUNRGBDMeta": scenes})
     [scene] = official_meta._load_structs(path, "SUNRGBDMeta")
-    assert official_meta.label_lines(scene, path, scene, path, "000001", check_classnames=True) == \
+    assert official_meta.label_lines(scene, path, scene, path, "000001", check_classnames=True).text == \
         "bed 1 2 3 4 1.000000 2.000000 3.000000 1.000000 1.000000 1.000000 1.000000 0.000000\n"
 
 

@@ -154,6 +154,9 @@ class ConversionSummary:
     train: list[str] = field(default_factory=list)
     val: list[str] = field(default_factory=list)
     unassigned: list[str] = field(default_factory=list)    # in neither list of allsplit.mat
+    # scene -> why its label/ (label_v1/) file ends before its last 3D object, as the scripts' do
+    labels_ended_early: dict[str, str] = field(default_factory=dict)
+    labels_v1_ended_early: dict[str, str] = field(default_factory=dict)
 
 
 def convert_release(release: str | Path, out: str | Path, workers: int | None = None, force: bool = False,
@@ -188,6 +191,8 @@ def convert_release(release: str | Path, out: str | Path, workers: int | None = 
         atomic_write_text(out / f"{split}_data_idx.txt", "".join(f"{int(i)}\n" for i in ids))
         setattr(summary, split, ids)
     summary.unassigned = [r.scene_id for r in records if r.split is None]
+    summary.labels_ended_early = {r.scene_id: r.label_ended_early for r in records if r.label_ended_early}
+    summary.labels_v1_ended_early = {r.scene_id: r.label_v1_ended_early for r in records if r.label_v1_ended_early}
     return summary
 
 
@@ -226,5 +231,13 @@ def run_conversion(release: str | Path, out: str | Path, workers: int | None = N
     if summary.unassigned:
         console.print(f"[yellow]{len(summary.unassigned)} scenes are in neither list of allsplit.mat[/yellow] "
                       f"(converted, in no split file), e.g. {', '.join(summary.unassigned[:5])}", highlight=False)
+    for folder, script, ended in (("label", "extract_rgbd_data_v2.m", summary.labels_ended_early),
+                                  ("label_v1", "extract_rgbd_data_v1.m", summary.labels_v1_ended_early)):
+        if ended:
+            examples = "; ".join(f"{scene} ({why})" for scene, why in list(ended.items())[:3])
+            scenes = len(summary.train) + len(summary.val) + len(summary.unassigned)
+            console.print(f"{folder}/: {len(ended)} of {scenes} files end before their scene's last 3D object, "
+                          f"where {script}'s do (the files every SUN RGB-D benchmark uses), e.g. {examples}",
+                          highlight=False)
     console.print(f"next: mtc-data cache {out} && mtc-data check {out}", highlight=False)
     return 0

@@ -31,15 +31,21 @@ What each step ports:
   meta's; the v1 meta's own), printed with ``'%s %d %d %d %d %f %f %f %f %f %f %f %f\\n'`` of
   classname, gtBb2D(1:4), centroid(1:3), abs(coeffs(1:3)), orientation(1:2). MATLAB's ``%d`` prints
   a non-integer with ``%e`` (``5.725418e+02``): :func:`matlab_d`. v2 asserts that the 2D and the 3D
-  classname agree.
+  classname agree. The loop runs inside ``try ... catch end``: at the first object whose 2D box is
+  missing (an index error) or, in v2, of another class (the assert) the scene's file ends, keeping
+  the lines printed before it. The official metadata has such scenes -- scene 2's third 3D object is
+  a lamp and its third 2D box a pillow (VoteNet issues #117, #144), and the standard
+  ``label/000002.txt`` holds just the bed and the night stand before it -- so the files every
+  SUN RGB-D benchmark trains and evaluates on end there, and so do ours
+  (:attr:`LabelLines.ended_early` says where and why; ``mtc-data convert`` counts them).
 * Split (``extract_split.m``): a scene is in train if its depth file's grandparent folder is one of
   ``alltrain`` (else val if in ``alltest``, else in neither), both with the server prefix dropped.
   MATLAB compares the strings as they are; public readers of these files strip a trailing ``/`` from
   some split entries and split some depth paths at ``//``, so we compare normalised paths (``//``
   collapsed, no trailing ``/``), which matches every scene MATLAB matches.
 
-Where MATLAB's ``try ... catch end`` silently skips a scene (a missing file, a 2D box missing or of
-another class), we stop with a :class:`DataError` naming the scene and the file.
+Where MATLAB's ``try ... catch end`` silently skips the rest of a scene for anything else (a missing
+file, an unreadable one), we stop with a :class:`DataError` naming the scene and the file.
 """
 
 from __future__ import annotations
@@ -73,6 +79,16 @@ class SceneRecord:
     label_text: str           # label/%06d.txt (v2)
     label_v1_text: str        # label_v1/%06d.txt
     split: str | None         # "train", "val" or None (in neither list of allsplit.mat)
+    label_ended_early: str | None = None     # why label/ stops before the last 3D object (LabelLines)
+    label_v1_ended_early: str | None = None  # ... label_v1/
+
+
+@dataclass(frozen=True)
+class LabelLines:
+    """One scene's label file, and why it ends before the scene's last 3D object (None: it does not)."""
+
+    text: str
+    ended_early: str | None = None
 
 
 def load_release(root: str | Path) -> list[SceneRecord]:
@@ -105,6 +121,8 @@ def _scene(root: Path, index: int, scene3d, scene2d, scene_v1, train: set[str], 
         if _folder(name) != _folder(sequence):
             raise DataError(f"sequenceName {name!r} is not {META_3D}'s {sequence!r}: the metadata files list the "
                             "scenes in different orders", scene_id, path)
+    label = label_lines(scene3d, meta3d, scene2d, root / META_2D, scene_id, check_classnames=True)
+    label_v1 = label_lines(scene_v1, root / META_V1, scene_v1, root / META_V1, scene_id, check_classnames=False)
     depth_meta = text("depthpath")
     # extract_split.m: fileparts twice -> the scene folder of the depth file.
     folder = _folder(posixpath.dirname(posixpath.dirname(_strip_server(depth_meta, scene_id, meta3d))))
@@ -114,22 +132,21 @@ def _scene(root: Path, index: int, scene3d, scene2d, scene_v1, train: set[str], 
         depth_path=release_path(root, depth_meta, scene_id, meta3d),
         Rtilt=_matrix(_field(scene3d, "Rtilt", scene_id, meta3d), "Rtilt", scene_id, meta3d),
         K=_matrix(_field(scene3d, "K", scene_id, meta3d), "K", scene_id, meta3d),
-        label_text=label_lines(scene3d, meta3d, scene2d, root / META_2D, scene_id, check_classnames=True),
-        label_v1_text=label_lines(scene_v1, root / META_V1, scene_v1, root / META_V1, scene_id,
-                                  check_classnames=False),
+        label_text=label.text, label_v1_text=label_v1.text,
         split="train" if folder in train else "val" if folder in val else None,
+        label_ended_early=label.ended_early, label_v1_ended_early=label_v1.ended_early,
     )
 
 
 # -- label lines ---------------------------------------------------------------------------------
-def label_lines(scene3d, path_3d: Path, scene2d, path_2d: Path, scene_id: str, *, check_classnames: bool) -> str:
+def label_lines(scene3d, path_3d: Path, scene2d, path_2d: Path, scene_id: str, *,
+                check_classnames: bool) -> LabelLines:
     """The label file of one scene: one line per object of ``scene3d.groundtruth3DBB`` with the 2D box
-    of the same index in ``scene2d.groundtruth2DBB`` (the scripts' fprintf)."""
+    of the same index in ``scene2d.groundtruth2DBB`` (the scripts' fprintf), up to the first object
+    whose 2D box is missing or (``check_classnames``, v2) of another class, where the scripts' loop
+    leaves its ``try`` (module doc). A malformed field is a DataError: the release has none."""
     objects = _structs(_field(scene3d, "groundtruth3DBB", scene_id, path_3d))
-    boxes_2d = _structs(_field(scene2d, "groundtruth2DBB", scene_id, path_2d))
-    if len(boxes_2d) < len(objects):
-        raise DataError(f"groundtruth2DBB has {len(boxes_2d)} boxes for the {len(objects)} objects of "
-                        "groundtruth3DBB", scene_id, path_2d)
+    boxes_2d = _structs(_field(scene2d, "groundtruth2DBB", scene_id, path_2d)) if objects else []
 
     def value(struct, name: str, what: str, path: Path, size: int | None = None):
         raw = _field(struct, name, scene_id, path, what)
@@ -138,19 +155,24 @@ def label_lines(scene3d, path_3d: Path, scene2d, path_2d: Path, scene_id: str, *
         return _vector(raw, size, f"{name} of {what}", scene_id, path)
 
     lines = []
-    for j, (obj, box) in enumerate(zip(objects, boxes_2d), 1):
+    for j, obj in enumerate(objects, 1):
         what_3d, what_2d = f"3D object {j}", f"2D box {j}"
+        # The 3D fields first, as the scripts read them before the 2D box.
         classname = value(obj, "classname", what_3d, path_3d)
-        if check_classnames and (other := value(box, "classname", what_2d, path_2d)) != classname:
-            raise DataError(f"{what_2d} is a {other!r} but {what_3d} a {classname!r}", scene_id, path_2d)
-        box2d = value(box, "gtBb2D", what_2d, path_2d, 4)
         centroid = value(obj, "centroid", what_3d, path_3d, 3)
         coeffs = np.abs(value(obj, "coeffs", what_3d, path_3d, 3))
         orientation = value(obj, "orientation", what_3d, path_3d, 2)
+        if j > len(boxes_2d):
+            return LabelLines("".join(lines), f"{what_3d} (a {classname!r}) has no 2D box: groundtruth2DBB has "
+                                              f"{len(boxes_2d)}")
+        box = boxes_2d[j - 1]
+        box2d = value(box, "gtBb2D", what_2d, path_2d, 4)
+        if check_classnames and (other := value(box, "classname", what_2d, path_2d)) != classname:
+            return LabelLines("".join(lines), f"{what_2d} is a {other!r} but {what_3d} a {classname!r}")
         fields = [classname, *map(matlab_d, box2d[:4]), *map(matlab_f, centroid[:3]), *map(matlab_f, coeffs[:3]),
                   *map(matlab_f, orientation[:2])]
         lines.append(" ".join(fields) + "\n")
-    return "".join(lines)
+    return LabelLines("".join(lines))
 
 
 def matlab_d(value) -> str:
