@@ -178,14 +178,17 @@ def furthest_point_sample(xyz: torch.Tensor, num_samples: int, backend: FPSBacke
     in the reference. Indices come in selection order. Once every distinct point is picked all
     minima are 0 and index 0 repeats, as in the reference.
 
-    Ties: here the lowest index wins (``torch.argmax``'s rule). The CUDA kernel's block
-    reduction instead prefers the lowest *thread slot* ``k % T``, then the lowest ``k``, where
-    ``T`` is the largest power of two <= N, capped at 512 (VoteNet) or 1024 (MMCV). The rules
-    agree unless the tied points fall in different rows of stride ``T`` with the higher index in
-    the lower slot -- impossible when N is a power of two up to the cap -- and when every minimum
-    is 0 (both repeat index 0). Exact ties need exactly equal float distances (symmetric grids);
-    on scanned clouds they are rare. VoteNet's kernel also skips points within ~3 cm of the
-    origin (``mag <= 1e-3``); MMCV removed that and so does this function.
+    Ties: here the lowest index wins (``torch.argmax``'s rule). The CUDA kernel's differs. Each of
+    its ``T`` threads (``T`` the largest power of two <= N, capped at 512 in VoteNet, 1024 in
+    MMCV) keeps the lowest tied index ``k`` of its slot ``k % T``; the block reduction then has
+    slot ``t`` absorb slot ``t + s`` for ``s = T/2, ..., 1``, keeping its own on a tie, so the
+    slot whose bit-reversed number is lowest wins (slot 0, then the even slots before the odd
+    ones). The two rules pick different points when tied points lie in different slots (N = 4,
+    points 1 and 2 tied: the kernel picks 2, this function 1); they agree when every minimum is 0
+    (both repeat index 0). Exact ties need exactly equal float distances (symmetric grids): a
+    review found none on a 20k-point cloud quantised to 1 mm (2048 samples). VoteNet's kernel also
+    skips points within ~3 cm of the origin (``mag <= 1e-3``); MMCV removed that and so does this
+    function.
 
     ``num_samples`` may be 0 .. N. Not differentiable (indices).
     """
