@@ -264,3 +264,20 @@ def test_the_configs_fps_backend_reaches_every_sampling_call(monkeypatch):
         assert backends == ["torch"] * 5, training
     with pytest.raises(ValueError, match="fps_backend must be one of"):
         PointNet2Backbone(fps_backend="graph")
+
+
+def test_nearest_distances_are_exact_and_keep_their_gradient_at_millimetres():
+    """VoteNet's nn_distance sums squared differences. torch.cdist's |a|^2 + |b|^2 - 2ab route (25+
+    points) was off by up to 2.7x at millimetres in a 6 m room and clamped 6 of 64 to 0, gradient-free."""
+    from mtc.models.votenet_loss import nearest
+
+    generator = torch.Generator().manual_seed(0)
+    b = torch.rand(2, 40, 3, generator=generator) * 6 - 3
+    a = (b[:, :32] + 1e-3 * torch.randn(2, 32, 3, generator=generator)).requires_grad_(True)
+    a_to_b, index, b_to_a = nearest(a, b)
+    exact = ((a.detach().double()[:, :, None] - b.double()[:, None]) ** 2).sum(-1)
+    torch.testing.assert_close(a_to_b.double(), exact.min(-1).values, rtol=1e-6, atol=0)
+    assert torch.equal(index, exact.min(-1).indices)
+    torch.testing.assert_close(b_to_a.double(), exact.min(1).values, rtol=1e-6, atol=0)
+    a_to_b.sum().backward()
+    assert (a.grad.abs().sum(-1) > 0).all()  # every near-coincident pair still pulls

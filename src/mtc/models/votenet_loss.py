@@ -39,8 +39,12 @@ def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 def nearest(a: torch.Tensor, b: torch.Tensor, b_valid: torch.Tensor | None = None):
     """For (B, N, 3) ``a`` and (B, M, 3) ``b``: squared distance and index of the nearest ``b`` to
-    each ``a``, and squared distance from each ``b`` to the nearest ``a``."""
-    distance = torch.cdist(a, b).square()  # (B, N, M)
+    each ``a``, and squared distance from each ``b`` to the nearest ``a``.
+
+    Summed squared differences, as VoteNet's ``nn_distance``: ``torch.cdist`` takes the
+    ``|a|^2 + |b|^2 - 2ab`` route for 25+ points, off by ~5 % at millimetres in a room-sized scene
+    and clamped to 0 (no gradient) for the closest pairs."""
+    distance = (a[:, :, None, :] - b[:, None, :, :]).square().sum(-1)  # (B, N, M)
     if b_valid is not None:
         distance = distance.masked_fill(~b_valid[:, None, :], float("inf"))
     a_to_b, index = distance.min(-1)
