@@ -192,13 +192,16 @@ def checkpoint_folders(cfg: DictConfig) -> list[Path] | None:
     return sorted(folders)
 
 
+def resume_folders(cfg: DictConfig) -> list[Path]:
+    """The checkpoint folders, or the run's ``checkpoints/`` where they are not known before the fit."""
+    folders = checkpoint_folders(cfg)
+    return [Path(cfg.paths.output_dir) / "checkpoints"] if folders is None else folders
+
+
 def newest_last_checkpoint(cfg: DictConfig) -> Path | None:
     """What ``ckpt_path=last`` resumes from, as Lightning picks it: the newest ``last*.ckpt`` of the
-    checkpoint folders (the run's ``checkpoints/`` where they are not known)."""
-    folders = checkpoint_folders(cfg)
-    if folders is None:
-        folders = [Path(cfg.paths.output_dir) / "checkpoints"]
-    candidates = [path for folder in folders for path in folder.glob("last*.ckpt")]
+    checkpoint folders (:func:`resume_folders`)."""
+    candidates = [path for folder in resume_folders(cfg) for path in folder.glob("last*.ckpt")]
     return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
 
 
@@ -222,8 +225,7 @@ def resume_in_place_quiet(cfg: DictConfig, resumed: Path | None):
     of that very folder (``ckpt_path=last``, or its file named) is what the folder is kept for, so
     there, and only for this fit, the warning is muted; a resume from elsewhere into a folder of
     other checkpoints keeps it."""
-    folders = checkpoint_folders(cfg) or [Path(cfg.paths.output_dir) / "checkpoints"]
-    if resumed is None or resumed.resolve().parent not in {folder.resolve() for folder in folders}:
+    if resumed is None or resumed.resolve().parent not in {folder.resolve() for folder in resume_folders(cfg)}:
         yield
         return
     with warnings.catch_warnings():

@@ -2,8 +2,9 @@
 
 Per scene: drop proposals with fewer than ``min_points_in_box`` input points inside (VoteNet's
 ``remove_empty_box``: 5 keeps a box of 5 points; MMDetection3D's VoteHead keeps only boxes of more
-than 5, which is ``min_points_in_box=6`` here), run 3D NMS (per predicted class, on the axis-aligned extent, IoU 0.25), keep
-proposals whose objectness exceeds ``score_threshold``, and -- with ``per_class_proposal`` -- emit
+than 5, which is ``min_points_in_box=6`` here), run 3D NMS (per predicted class, on the
+axis-aligned extent, IoU 0.25), keep proposals whose objectness exceeds ``score_threshold``, and --
+with ``per_class_proposal`` -- emit
 each kept box once for every class with score ``objectness x class probability``; otherwise once,
 for its most likely class, with score ``objectness``.
 """
