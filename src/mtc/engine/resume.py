@@ -36,6 +36,7 @@ from pytorch_lightning.callbacks import Callback
 from pytorch_lightning.utilities import rank_zero_warn
 
 from ..data.dataset import distributed_world
+from ..seeding import stream_seed
 
 
 def collect_rng_state() -> dict[str, Any]:
@@ -65,18 +66,12 @@ def restore_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["torch_cuda"])
 
 
-def rank_stream_seed(seed: int, rank: int, *salt: int) -> int:
-    """The 63-bit seed of rank ``rank``'s training stream in a run seeded with ``seed``."""
-    entropy = [int(seed) & 0xFFFFFFFFFFFFFFFF, int(rank), *(int(value) for value in salt)]
-    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> 1)
-
-
 def seed_rank_stream(seed: int, rank: int, *salt: int) -> None:
     """Reseeds torch (every device), numpy and Python's global generators for ``rank``'s stream."""
-    stream_seed = rank_stream_seed(seed, rank, *salt)
-    torch.manual_seed(stream_seed)
-    np.random.seed(stream_seed & 0xFFFFFFFF)
-    random.seed(stream_seed)
+    rank_seed = stream_seed(seed, rank, *salt)
+    torch.manual_seed(rank_seed)
+    np.random.seed(rank_seed & 0xFFFFFFFF)
+    random.seed(rank_seed)
 
 
 class RNGState(Callback):

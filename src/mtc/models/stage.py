@@ -19,10 +19,11 @@ from __future__ import annotations
 import zlib
 from collections.abc import Iterable
 
-import numpy as np
 import pytorch_lightning as pl
 import torch
 from torch import nn
+
+from ..seeding import stream_seed
 
 DEFAULT_WEIGHT_DECAY = {"3d": 0.01, "2d": 1e-4}
 
@@ -41,9 +42,7 @@ def evaluation_generator(seed: int, stream: str, batch: dict | None = None) -> t
     global stream, never has.
     """
     recursion = int(batch.get(RECURSION_PASS, 0)) if batch is not None else 0
-    entropy = [int(seed) & 0xFFFFFFFFFFFFFFFF, zlib.crc32(stream.encode()), recursion]
-    state = np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0]
-    return torch.Generator().manual_seed(int(state >> np.uint64(1)))
+    return torch.Generator().manual_seed(stream_seed(seed, zlib.crc32(stream.encode()), recursion))
 
 
 def batch_size(batch: dict) -> int:
