@@ -576,6 +576,38 @@ def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monk
     assert not (tmp_path / "outputs").exists()
 
 
+def test_jobs_that_would_share_a_run_folder_stop_the_sweep(tmp_path, monkeypatch):
+    """``paths.output_dir=<folder>`` (or a fixed ``hydra.sweep.subdir``) on a sweep's command line made
+    every job train into that one folder, each over the checkpoints of the job before it."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from mtc.engine.sweep_checks import job_settings_problem
+
+    monkeypatch.setenv("MTC_ROOT", str(tmp_path))
+    shared = tmp_path / "out"
+    advice = ("each job of a sweep needs a run folder of its own (leave paths.output_dir and hydra.sweep.subdir "
+              "out, and every job writes into hydra.sweep.dir/<its number>)")
+    with initialize_config_module(config_module="mtc.conf", version_base="1.3"):
+        config = compose("train", overrides=["cascade=3d"], return_hydra_config=True)
+        loader = GlobalHydra.instance().config_loader()
+
+        def jobs(*each):
+            return [["cascade=3d", f"seed={seed}", *each] for seed in (0, 1)]
+
+        assert job_settings_problem(config, jobs(f"paths.output_dir={shared}"), ["seed"], loader) == (
+            f"job 1 of the sweep (seed=1) writes into {shared}, as job 0 of the sweep (seed=0) does: {advice}")
+        rows = [[f"+experiment/rows/table1@_global_={row}", f"paths.output_dir={shared}"] for row in ("3d3d", "3d2d3d")]
+        assert job_settings_problem(config, rows, ["experiment/rows/table1"], loader).startswith(
+            f"job 1 of the sweep (+experiment/rows/table1@_global_=3d2d3d) writes into {shared}, as job 0 of the "
+            "sweep (+experiment/rows/table1@_global_=3d3d) does")  # the rows named, not just numbered
+        fixed_subdir = job_settings_problem(config, jobs("hydra.sweep.subdir=x"), ["seed"], loader)
+        assert fixed_subdir.startswith("job 1 of the sweep (seed=1) writes into ") and "/x, as job 0" in fixed_subdir
+        # a folder per job: Hydra's numbered ones, or the user's own that follow a swept key
+        assert job_settings_problem(config, jobs(), ["seed"], loader) is None
+        assert job_settings_problem(config, jobs(f"paths.output_dir={shared}/" + "${seed}"), ["seed"], loader) is None
+    assert not shared.exists() and not (tmp_path / "outputs").exists()
+
+
 def test_sweep_jobs_are_expanded_as_the_basic_sweeper_does():
     from mtc.engine.sweep_checks import sweep_jobs
 

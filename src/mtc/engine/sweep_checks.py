@@ -2,8 +2,8 @@
 
 :class:`SweepPreflight`: every job's settings, checked as the job itself would check them before
 training (:func:`mtc.engine.train.check_settings`), so that a value a constructor refuses in job 7
-stops the sweep at its start, not after jobs 0-6 have trained. Files are not read: a job's
-checkpoint or data may be written by the jobs before it.
+stops the sweep at its start, not after jobs 0-6 have trained; and no two jobs may share a run
+folder. Files are not read: a job's checkpoint or data may be written by the jobs before it.
 
 :class:`ResourceSweeps`: Hydra composes the launcher's settings once, from the configuration
 without the sweep's overrides, and hydra-submitit-launcher submits every job of a sweep as one SLURM
@@ -19,6 +19,7 @@ basic sweeper cannot expand (an interval, another sweeper's syntax) is checked b
 
 from __future__ import annotations
 
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -108,7 +109,8 @@ def value_keys(config, swept: list[str], groups: set[str]) -> set[str]:
 def job_name(number: int, overrides: list[str], swept: list[str], numbered: bool = True) -> str:
     """How a refusal names a job: its number as Hydra gives it (unless shuffle(...) orders the jobs
     anew) and its swept overrides, ``job 2 of the sweep (data.num_points=-5 seed=0)``."""
-    varied = [override for override in overrides if override_key(override) in swept]
+    # A package is not part of the swept key: +experiment/rows/table1@_global_=3d2d3d sweeps experiment/rows/table1.
+    varied = [override for override in overrides if override_key(override).partition("@")[0] in swept]
     which = f"job {number} of the sweep" if numbered else "a job of the sweep"
     return f"{which} ({' '.join(varied)})" if varied else which
 
@@ -217,10 +219,11 @@ UNCHECKED_KEYS = ("seed",)
 def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader, numbered: bool = True) -> str | None:
     """The first job (0-based, as Hydra numbers them) whose settings a run's own checks refuse
     before it trains (:func:`mtc.engine.train.check_settings`: ``data.num_points=-5``,
-    ``proposer.postprocess.nms_iou=1.5``), in words naming the job; None when none would, or when a
-    job does not compose (Hydra's sweeper composes every job before it launches one, and refuses
-    that one in its own words). Such a job used to fail only when its turn came, after the jobs
-    before it had trained."""
+    ``proposer.postprocess.nms_iou=1.5``), or that writes into the run folder of a job before it
+    (:func:`shared_folder_problem`), in words naming the job; None when none would, or when a job
+    does not compose (Hydra's sweeper composes every job before it launches one, and refuses that
+    one in its own words). Such a job used to fail only when its turn came, after the jobs before it
+    had trained."""
     import copy
 
     from hydra.core.hydra_config import HydraConfig
@@ -235,23 +238,27 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     # Submitted jobs run on other machines: what this one has installed (open3d) is not theirs.
     on_this_machine = config.hydra.launcher.get("_target_") in LOCAL_LAUNCHERS
 
-    checked: set[tuple[str, ...]] = set()
+    composed: dict[tuple[str, ...], Any] = {}  # a job of each kind, composed once
+    folders: dict[str, str] = {}  # run folder -> the job that writes into it
     for number, overrides in enumerate(jobs):
         kind = tuple(override for override in overrides if override_key(override) not in UNCHECKED_KEYS)
-        if kind in checked:
-            continue
-        checked.add(kind)
         name = job_name(number, overrides, swept, numbered)
-        try:
-            job_config = loader.load_sweep_config(config, list(overrides))
-        except (HydraException, OmegaConfBaseException):
-            return None  # the sweeper composes every job before launching any, and refuses this one itself
+        first_of_its_kind = kind not in composed
+        if first_of_its_kind:
+            try:
+                composed[kind] = loader.load_sweep_config(config, list(overrides))
+            except (HydraException, OmegaConfBaseException):
+                return None  # the sweeper composes every job before launching any, and refuses this one itself
+        job_config = copy.deepcopy(composed[kind])
         # The job as the launcher and hydra.core.utils.run_job make it: numbered, its folder set, Hydra's
         # configuration the job's (for ${hydra:...} in its settings), its task without the hydra node.
         hydra_config = HydraConfig.instance()
         previous = hydra_config.cfg
         try:
             with open_dict(job_config):
+                for override in overrides:  # a seed-only sibling of the composed job: its own seed
+                    if override_key(override) in UNCHECKED_KEYS:
+                        OmegaConf.update(job_config, override_key(override), parse_value(override))
                 job_config.hydra.job.id = number
                 job_config.hydra.job.num = number
             hydra_config.set_config(job_config)
@@ -263,7 +270,11 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
             task = copy.deepcopy(job_config)
             with read_write(task), open_dict(task):
                 del task["hydra"]
-            check_settings(task, on_this_machine)
+            problem = shared_folder_problem(task, name, folders)
+            if problem:
+                return problem
+            if first_of_its_kind:
+                check_settings(task, on_this_machine)
         except (ConfigError, DataError, ValueError) as error:
             return f"{name}: {error}"
         finally:
@@ -271,9 +282,40 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     return None
 
 
+def parse_value(override: str):
+    """The value of a one-value override (``seed=3`` -> 3), as Hydra parses it."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    return OverridesParser.create().parse_override(override).value()
+
+
+def shared_folder_problem(task, name: str, folders: dict[str, str]) -> str | None:
+    """Why the job ``name`` may not write into its run folder (None: it may), recording the folder in
+    ``folders`` ({folder: the job writing into it}). Jobs sharing one folder -- a fixed
+    ``paths.output_dir=...`` or ``hydra.sweep.subdir=...`` on a sweep's command line -- each trained
+    over the checkpoints of the job before, and the sweep kept the last job's results only."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        folder = OmegaConf.select(task, "paths.output_dir", default=None, throw_on_resolution_failure=True)
+    except OmegaConfBaseException:
+        return None  # the job cannot resolve it either, and says so when it starts
+    if folder is None:
+        return None
+    folder = os.path.normpath(os.path.abspath(str(folder)))
+    if folder in folders:
+        return (f"{name} writes into {folder}, as {folders[folder]} does: each job of a sweep needs a run folder of "
+                "its own (leave paths.output_dir and hydra.sweep.subdir out, and every job writes into "
+                "hydra.sweep.dir/<its number>)")
+    folders[folder] = name
+    return None
+
+
 class SweepPreflight(Callback):
     """Refuses, before any job is launched, a multirun one of whose jobs would fail on its settings
-    (:func:`job_settings_problem`); a job's files (``<stage>.ckpt``, the data) are its own to check."""
+    or write into another job's run folder (:func:`job_settings_problem`); a job's files
+    (``<stage>.ckpt``, the data) are its own to check."""
 
     def on_multirun_start(self, config, **kwargs: Any) -> None:
         plan = SweepPlan.of(config)
