@@ -204,11 +204,15 @@ def test_under_ddp_only_rank_zero_paints_and_the_others_wait_for_its_marker(tmp_
     assert not painted
     monkeypatch.setenv("SLURM_JOB_ID", "77")
     monkeypatch.setenv("SLURM_STEP_ID", "0")
-    assert launch_id(0) == launch_id(3) == "slurm 77.0"
+    monkeypatch.delenv("SLURM_RESTART_COUNT", raising=False)
+    assert launch_id(0) == launch_id(3) == "slurm 77.0 restart 0"
+    monkeypatch.setenv("SLURM_RESTART_COUNT", "1")  # a requeued job keeps its id: its failed marker is not ours
+    assert launch_id(0) == launch_id(3) == "slurm 77.0 restart 1"
     monkeypatch.delenv("SLURM_JOB_ID")
 
     shutil.rmtree(cache)
     monkeypatch.setattr(pointpainting, "global_rank", lambda: 0)
+    assert launch_id(0) == f"pid {os.getpid()}"
     assert paint_on_rank_zero(cache, ["new"], paint_cache) == 11 and painted == [True]
     assert json.loads((cache / PAINTED_MARKER).read_text()) == {"painters": ["new"], "launch": launch_id(0),
                                                                  "channels": 11}
@@ -219,6 +223,25 @@ def test_under_ddp_only_rank_zero_paints_and_the_others_wait_for_its_marker(tmp_
     with pytest.raises(OSError):
         paint_on_rank_zero(cache, ["newer"], failing)
     assert json.loads((cache / PAINTED_MARKER).read_text())["failed"] == "OSError: disk full"
+
+
+def test_a_torchrun_launch_is_told_from_the_earlier_ones(monkeypatch, caplog):
+    """Static rendezvous gives every torchrun launch the run id "none", and an elastic restart keeps
+    its run's id: a failed launch's marker stopped the next launch's waiting ranks at once."""
+    from mtc.engine.pointpainting import launch_id
+
+    monkeypatch.delenv("SLURM_JOB_ID", raising=False)
+    monkeypatch.setenv("TORCHELASTIC_RUN_ID", "3f2a")
+    monkeypatch.setenv("TORCHELASTIC_RESTART_COUNT", "2")
+    assert launch_id(0) == launch_id(5) == "torchrun 3f2a restart 2"
+    monkeypatch.setenv("TORCHELASTIC_RUN_ID", "none")
+    monkeypatch.setenv("WORLD_SIZE", "4")
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "4")  # one node: the ranks are the children of one agent
+    assert launch_id(0) == launch_id(3) == f"torchrun agent {os.getppid()} restart 2"
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")  # two nodes, two agents: nothing tells the launches apart
+    with caplog.at_level("WARNING", logger="mtc.engine.pointpainting"):
+        assert launch_id(0) == launch_id(3) == "torchrun none restart 2"
+    assert "pass --rdzv-id" in caplog.text
 
 
 def test_a_waiting_rank_gives_up_when_rank_zeros_heartbeat_stops(tmp_path, monkeypatch):

@@ -248,13 +248,27 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
 
 def launch_id(rank: int) -> str:
     """What every process of this launch shares, and no earlier launch did: a marker of an earlier
-    painting of the same Painters (one that failed, say) is not this one's. torchrun's run id,
-    SLURM's job and step, or under Lightning's own launcher rank 0's process id (its children's
-    parent)."""
-    if os.environ.get("TORCHELASTIC_RUN_ID"):
-        return f"torchrun {os.environ['TORCHELASTIC_RUN_ID']}"
+    painting of the same Painters (one that failed, say) is not this one's.
+
+    * torchrun: its run id and restart count (an elastic restart is a launch of its own). Static
+      rendezvous gives every launch the run id ``none`` (torchrun's default ``--rdzv-id``): on one
+      node the ranks are then told by their parent, torchrun's agent; across nodes nothing tells
+      the launches apart, which a warning says (pass ``--rdzv-id``).
+    * SLURM: the job, the step and the requeue count (a requeued job keeps its id).
+    * Lightning's own launcher: rank 0's process id (its children's parent).
+    """
+    run_id = os.environ.get("TORCHELASTIC_RUN_ID")
+    if run_id:
+        if run_id == "none":
+            if os.environ.get("LOCAL_WORLD_SIZE") == os.environ.get("WORLD_SIZE"):
+                run_id = f"agent {os.getppid()}"
+            elif rank == 0:
+                log.warning("torchrun without --rdzv-id (static rendezvous): the ranks cannot tell the painting "
+                            "marker of an earlier launch of the same Painters from this one's; pass --rdzv-id=<job id>")
+        return f"torchrun {run_id} restart {os.environ.get('TORCHELASTIC_RESTART_COUNT', '0')}"
     if os.environ.get("SLURM_JOB_ID"):
-        return f"slurm {os.environ['SLURM_JOB_ID']}.{os.environ.get('SLURM_STEP_ID', '')}"
+        return (f"slurm {os.environ['SLURM_JOB_ID']}.{os.environ.get('SLURM_STEP_ID', '')} "
+                f"restart {os.environ.get('SLURM_RESTART_COUNT', '0')}")
     return f"pid {os.getpid() if rank == 0 else os.getppid()}"
 
 
