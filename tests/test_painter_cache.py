@@ -212,6 +212,15 @@ def test_corrupt_files_are_reported(written: Path):
     path.write_bytes(b"")
     with pytest.raises(DataError, match="corrupt"):
         cache.read_map("2", (HEIGHT, WIDTH))
+    # a compressed map whose deflate stream is damaged: zlib.error, naming neither scene nor file
+    compressed = PainterCacheWriter(written / "compressed", 3, compressed=True).write("2", affine_probabilities(HEIGHT, WIDTH))
+    whole = bytearray(compressed.read_bytes())
+    start = whole.index(b"probs.npy") + len("probs.npy") + 200  # inside the member's deflate data
+    whole[start:start + 8] = bytes(byte ^ 0x55 for byte in whole[start:start + 8])
+    compressed.write_bytes(bytes(whole))
+    with pytest.raises(DataError, match=r"scene 000002: .*compressed/.*000002\.npz: painter cache file is corrupt "
+                                        r"\(error: Error -3"):
+        PainterCache(written / "compressed").read_map("2", (HEIGHT, WIDTH))
     np.savez(path, probs=np.zeros((5, 13, 18), np.uint8), image_hw=np.array([HEIGHT, WIDTH]))
     with pytest.raises(DataError, match=r"shape \(5, 13, 18\), expected \(3, h, w\)"):
         cache.read_map("2", (HEIGHT, WIDTH))

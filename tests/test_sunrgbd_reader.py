@@ -182,7 +182,12 @@ def test_an_exif_orientation_tag_does_not_turn_the_image_away_from_its_points(wr
 def test_corrupt_cache_file(writable_mini, capsys):
     assert cache_dataset(writable_mini, workers=1) == 0
     reader = SUNRGBDReader(writable_mini)
+    whole = reader.cache.path("000001").read_bytes()
     reader.cache.path("000001").write_bytes(b"\x93NUMPY broken")
+    _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
+    # a header whose dict lost its brace: numpy's tokenizer raised TokenError, naming neither scene nor file
+    closing = whole.index(b"}")
+    reader.cache.path("000001").write_bytes(whole[:closing] + b" " + whole[closing + 1:])
     _expect(reader, "000001", "mtc_cache/points/000001.npy", "cached point cloud is corrupt")
     # What the errors say to do -- rerun `mtc-data cache` -- repairs each corrupt file, without --force.
     whole = reader.cache.path("000002").read_bytes()

@@ -10,8 +10,18 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+import tokenize
+import zipfile
+import zlib
 from pathlib import Path
 from typing import IO, Iterator
+
+# What np.load of a damaged .npy / .npz raises, besides the file errors: numpy parses the header with
+# tokenize and ast (TokenError, SyntaxError), an .npz is a zip archive (BadZipFile, KeyError of a
+# member, NotImplementedError of a garbled compression method) whose members zlib inflates
+# (zlib.error). 130 of 1152 single-bit flips of an .npy's header escaped (ValueError, OSError, EOFError).
+ARRAY_FILE_ERRORS = (OSError, ValueError, EOFError, KeyError, SyntaxError, NotImplementedError, tokenize.TokenError,
+                     zlib.error, zipfile.BadZipFile)
 
 
 @contextlib.contextmanager

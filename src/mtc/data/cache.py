@@ -24,13 +24,12 @@ import json
 import logging
 import os
 import time
-import zipfile
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write, atomic_write_text
+from ..io import ARRAY_FILE_ERRORS, atomic_write, atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +101,7 @@ class PointCache:
                 if int(content["format"]) != MAPS_FORMAT or str(content["key"]) != key:
                     return None
                 return content["seg_gt"], content["depth"]
-        except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as error:
+        except ARRAY_FILE_ERRORS as error:
             from .errors import DataError
 
             raise DataError(f"cached 2D maps are corrupt ({error}); delete the file or rerun `mtc-data cache`",
@@ -191,7 +190,7 @@ class PointCache:
         path = self.path(scene_id)
         try:
             return np.load(path, allow_pickle=False), (record["sha1"] if record is not None else None)
-        except (ValueError, OSError, EOFError) as error:
+        except ARRAY_FILE_ERRORS as error:
             from .errors import DataError
 
             raise DataError(f"cached point cloud is corrupt ({error}); delete it or rerun `mtc-data cache`",

@@ -41,14 +41,13 @@ then rename). The dequantised values are not renormalised: they sum to 1 within 
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from ..io import atomic_write
+from ..io import ARRAY_FILE_ERRORS, atomic_write
 from .errors import DataError
 from .sunrgbd import PainterInputs, scene_file_name
 
@@ -90,7 +89,7 @@ def _recorded_digests(path: Path) -> dict[str, str] | None:
     try:
         with np.load(path, allow_pickle=False) as content:
             return _stored_digests(content)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, AttributeError):  # AttributeError: not an .npz
+    except (*ARRAY_FILE_ERRORS, AttributeError):  # AttributeError: not an .npz
         return None
 
 
@@ -303,7 +302,7 @@ class PainterCache:
         path = self.path(scene_id)
         if not path.is_file():
             raise DataError("painter cache has no map for this scene (run the Painter stage for it)", scene_id, path)
-        corrupt = (ValueError, OSError, EOFError, zipfile.BadZipFile)
+        corrupt = ARRAY_FILE_ERRORS
         advice = "delete it and rerun the Painter stage"
         try:
             content = np.load(path, allow_pickle=False)

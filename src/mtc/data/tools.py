@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
+from ..io import ARRAY_FILE_ERRORS
 from .cache import ABSENT, COPIED, NO_SOURCE, STALE, STATUS_REASONS, UNRECORDED, USABLE
 from .classes import CLASS_NAMES, SEG_BACKGROUND, SEG_IGNORE
 from .errors import DataError
@@ -86,7 +87,7 @@ def _usable_points_status(reader: SUNRGBDReader, scene_id: str, depth_path: Path
         return None
     try:  # the header parses and the data are all there (a truncated file cannot be mapped), unread
         np.load(reader.cache.path(scene_id), mmap_mode="r", allow_pickle=False)
-    except (OSError, ValueError, EOFError):
+    except ARRAY_FILE_ERRORS:
         return None
     return status
 

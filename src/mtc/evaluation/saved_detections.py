@@ -30,14 +30,13 @@ table's AP from the file alone, bit for bit (the boxes are kept in the float32 t
 
 from __future__ import annotations
 
-import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..io import atomic_write
+from ..io import ARRAY_FILE_ERRORS, atomic_write
 from .detection import MAP_IOU_THRESHOLDS, DetectionResult, _to_numpy, evaluate_detections
 
 __all__ = ["DETECTIONS_FILE", "SavedDetections", "save_detections", "load_detections"]
@@ -155,5 +154,5 @@ def load_detections(path: str | Path) -> SavedDetections:
             return SavedDetections(path=path, scene_ids=scene_ids, class_names=tuple(data["class_names"].tolist()),
                                    seed=None if seed < 0 else seed, split=str(data["split"]), stages=stages,
                                    ground_truth=ground_truth)
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+    except ARRAY_FILE_ERRORS as error:
         raise ValueError(f"{path}: not a readable {DETECTIONS_FILE} ({error})") from None

@@ -24,7 +24,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ..evaluation.detection import PRCurve, threshold_key, voc_ap
-from ..io import atomic_write_bytes
+from ..io import ARRAY_FILE_ERRORS, atomic_write_bytes
 from ..viz.draw import save_png
 from .charts import Series, grid, line_chart
 
@@ -118,7 +118,7 @@ def load_pr_curves(path: Path) -> dict[tuple[str, str], PRCurve]:
                         curves[(key, name)] = PRCurve(data[f"scores/{name}"], data[f"recall@{key}/{name}"],
                                                       data[f"precision@{key}/{name}"])
             return curves
-    except (OSError, ValueError, KeyError) as error:
+    except ARRAY_FILE_ERRORS as error:
         raise ValueError(f"{path}: not a pr_curves.npz file ({error})") from None
 
 
