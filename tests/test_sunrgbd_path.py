@@ -24,7 +24,8 @@ TINY_REAL = [*TINY_PROPOSER, *(o for o in TINY_IMAGES if not o.startswith("data.
              "refiner=pointnet_small", "refiner.points_per_roi=32", "refiner.eval_points_per_roi=32",
              "seg3dto2d.fusion.points_per_proposal=64",
              "painter.network.backbone.pretrained=null", "seg3dto2d.network.backbone.pretrained=null",
-             "trainer.accelerator=cpu", "trainer.max_epochs=2", "trainer.enable_progress_bar=false",
+             "trainer.accelerator=cpu", "trainer.max_epochs=2", "trainer.check_val_every_n_epoch=2",  # validates
+             "trainer.enable_progress_bar=false",
              "trainer.enable_model_summary=false", "logger=none", "eval.seeds=[0,1]", "eval.pictures=1",
              "viz.num_scenes=1"]
 

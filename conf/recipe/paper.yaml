@@ -22,5 +22,10 @@ trainer:
   max_epochs: 240
   gradient_clip_val: 10
   gradient_clip_algorithm: norm
+  # Validation every 10 epochs, as VoteNet's train.py evaluates (the paper does not say): a pass over
+  # SUN RGB-D's 5,050 val scenes costs about an epoch of training (8 min at the 10 scenes/s inference
+  # target against 5.5 at 16 scenes/s training), so validating every epoch would double the 240
+  # epochs' time. 240 and 180 (Table 3) are multiples: the last epoch is validated.
+  check_val_every_n_epoch: 10
 data:
   batch_size: 8
