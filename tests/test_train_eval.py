@@ -243,7 +243,7 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     """Lightning restores the optimiser and the scheduler (milestones, base LRs) from the checkpoint:
     recipe values changed for the resume used to be written to config.yaml and never applied."""
     from mtc.engine.build import ConfigError
-    from mtc.engine.train import check_resumed_recipe, fit_and_evaluate, stored_config
+    from mtc.engine.train import check_resumed_recipe, fit_and_evaluate, read_resumed
 
     tmp_path, _, _ = trained_run
     before = sorted((tmp_path / "run").rglob("*"))
@@ -264,9 +264,20 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     with pytest.raises(ConfigError, match=r"it holds cascade 3d \(stages \['proposer'\]\), not the configured "
                                           r"cascade 3d3d \(stages \['proposer', 'refiner'\]\)"):
         fit_and_evaluate(other)
+    # The same stages with other networks failed inside the fit, after the data was prepared, with
+    # PyTorch's size mismatches.
+    wider = compose_train(tmp_path, TINY + ["ckpt_path=last", "proposer.network.voting.seed_feature_dim=64"])
+    with pytest.raises(ConfigError) as error:
+        fit_and_evaluate(wider)
+    message = str(error.value)
+    assert message.startswith(f"ckpt_path=last: the weights in {checkpoint} do not fit the configured networks (")
+    assert " in the checkpoint, (" in message and ") as configured)" in message
+    assert ("the stage settings that differ: proposer.network.voting.seed_feature_dim=64 (the checkpoint's: "
+            in message)
+    assert "(<stage>.ckpt=PATH)" in message
     # Extending the run with the recipe it trained with passes the check.
     same = compose_train(tmp_path, TINY + ["ckpt_path=last", "trainer.max_epochs=3"])
-    check_resumed_recipe(same, stored_config(checkpoint), checkpoint)
+    check_resumed_recipe(same, read_resumed(checkpoint)[0], checkpoint)
     # Nothing of the run was touched: the check comes before config.yaml is rewritten.
     assert sorted((tmp_path / "run").rglob("*")) == before
     assert [path.stat().st_mtime_ns for path in before] == stamps

@@ -28,6 +28,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..cli.values import override_key
 from ..data.classes import NUM_SEG_CLASSES
+from ..data.errors import first_few
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
 from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer,
@@ -78,10 +79,11 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     resumed = check_resume_checkpoint(cfg)
     check_evaluation(cfg)
     if resumed is not None:
-        stored = stored_config(resumed)
+        stored, stored_shapes = read_resumed(resumed)
         check_resumed_cascade(cfg, stored, resumed)
         check_resumed_recipe(cfg, stored, resumed)
         cfg = paint_of_resumed_run(cfg, stored, resumed)
+        check_resumed_weights(cfg, stored, stored_shapes, resumed)
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         check_painter_runs(cfg)  # a fold's Painter trains after the first Painter
@@ -262,11 +264,15 @@ def check_no_earlier_run(run_dir: Path) -> None:
                           "one, or delete this one)")
 
 
-def stored_config(checkpoint: Path) -> DictConfig:
+def read_resumed(checkpoint: Path) -> tuple[DictConfig, dict[str, tuple[int, ...]]]:
+    """(the stored configuration, ``{name: shape}`` of the weights) of the checkpoint a fit resumes
+    from, read once; ConfigError naming the file where it cannot be read."""
     try:
-        return OmegaConf.create(read_checkpoint(checkpoint)["mtc_config"])
+        content = read_checkpoint(checkpoint)
     except CheckpointError as error:
         raise ConfigError(f"ckpt_path: {error}") from error
+    return (OmegaConf.create(content["mtc_config"]),
+            {name: tuple(value.shape) for name, value in content["state_dict"].items()})
 
 
 def _leaves(node, prefix: str) -> dict[str, object]:
@@ -285,6 +291,40 @@ def check_resumed_cascade(cfg: DictConfig, stored: DictConfig, checkpoint: Path)
                           f"(stages {then}), not the configured cascade {cfg.cascade.get('name', '?')} "
                           f"(stages {now}); resume it with its own cascade, or start the stages from it "
                           f"with <stage>.ckpt=... instead")
+
+
+def check_resumed_weights(cfg: DictConfig, stored: DictConfig, stored_shapes: dict[str, tuple[int, ...]],
+                          checkpoint: Path) -> None:
+    """The same stages with other settings -- ``proposer=votenet`` on the resume of a votenet_small
+    run, a preset left off the command line -- failed inside the fit, after the data and any Painter
+    were prepared, with PyTorch's size mismatches. ConfigError naming a weight that differs and the
+    stage settings that differ, before anything runs."""
+    configured = weight_shapes(cfg)
+    changed = sorted(name for name in configured.keys() | stored_shapes.keys()
+                     if configured.get(name) != stored_shapes.get(name))
+    if not changed:
+        return
+
+    def said(shape) -> str:
+        return "absent" if shape is None else f"({', '.join(map(str, shape))})"
+
+    def leaves(config, group: str) -> dict[str, object]:
+        node = config.get(group)
+        return {} if node is None else _leaves(OmegaConf.to_container(node, resolve=True), group)
+
+    settings = []
+    for group in (name for name in cfg.cascade.stages if name in STAGE_GROUPS):
+        now, then = leaves(cfg, group), leaves(stored, group)
+        settings += [f"{key}={now.get(key)} (the checkpoint's: {then.get(key)})"
+                     for key in sorted(now.keys() | then.keys()) if now.get(key) != then.get(key)]
+    example = changed[0]
+    raise ConfigError(
+        f"ckpt_path={cfg.ckpt_path}: the weights in {checkpoint} do not fit the configured networks "
+        f"({len(changed)} differ, e.g. {example}: {said(stored_shapes.get(example))} in the checkpoint, "
+        f"{said(configured.get(example))} as configured)"
+        + (f"; the stage settings that differ: {first_few(settings, 3, '; ')}" if settings else "")
+        + "; resume with the run's own settings (its config.yaml), or start a new run from its weights "
+          "(<stage>.ckpt=PATH)")
 
 
 def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
