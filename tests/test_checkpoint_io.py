@@ -264,3 +264,18 @@ def test_checked_device_says_why_a_device_cannot_run_here():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="^CUDA is not available here$"):
             checked_device("cuda:0")
+
+
+def test_mtc_eval_evaluates_where_mtc_train_did(monkeypatch):
+    """A trainer=cpu run on a machine with a GPU was evaluated again on CUDA by default, whose
+    kernels sum in other orders than the CPU's: its table was not reproduced."""
+    from omegaconf import OmegaConf
+
+    from mtc.engine.machine import run_evaluation_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    for accelerator, device in (("cpu", "cpu"), ("auto", "cuda"), ("gpu", "cuda")):
+        assert run_evaluation_device(OmegaConf.create({"trainer": {"accelerator": accelerator}})).type == device
+    assert run_evaluation_device(OmegaConf.create({})).type == "cuda"  # Lightning's default: auto
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert run_evaluation_device(OmegaConf.create({"trainer": {"accelerator": "gpu"}})).type == "cpu"

@@ -12,7 +12,8 @@ evaluation itself:
                                test split); train: the training scenes loaded as val is (no
                                augmentation), e.g. for the train side of Table 2's 2D train/test gap
     eval.output_dir=PATH       where the table goes (default: <run folder>/eval_<time>)
-    eval.device=cpu|cuda       default: cuda when available
+    eval.device=cpu|cuda       default: where mtc-train evaluated the run -- the CPU for a
+                               trainer.accelerator=cpu run, else cuda when available
     eval.pictures=N            validation scenes drawn with every 2D head next to the GT (default 4;
                                cascades with 2D stages), in <output_dir>/pictures/
     eval.detections=true|false write the first seed's boxes of every 3D stage and scene, with the
@@ -112,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
-    from ..engine.machine import checked_device
+    from ..engine.machine import checked_device, run_evaluation_device
     from ..engine.report import report_model_evaluation
     quiet_library_notices()
 
@@ -149,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ConfigError) as error:
         print(f"mtc-eval: error: {error}", file=sys.stderr)
         return 2
+    if "eval.device" not in settings:
+        device = run_evaluation_device(cfg)
     absent = overrides_of_absent_stages(cfg, overrides)
     if absent:  # they would leave the table as it was, and the user thinking it measured them
         print(f"mtc-eval: error: {absent_stages_message(cfg, absent)}", file=sys.stderr)

@@ -75,3 +75,14 @@ def checked_device(name: str | None):
         raise ValueError(f"this machine has {torch.cuda.device_count()} CUDA device(s)")
     return device
 
+
+
+def run_evaluation_device(cfg):
+    """Where mtc-train evaluated the run of ``cfg`` after its fit, if that can run here: the CPU for
+    ``trainer.accelerator=cpu``, else cuda when available. mtc-eval's default device, so that it
+    reproduces the run's table: a CPU run on a machine with a GPU was evaluated again on CUDA, whose
+    kernels sum in other orders."""
+    import torch
+
+    accelerator = str((cfg.get("trainer") or {}).get("accelerator", "auto"))
+    return torch.device("cpu") if accelerator == "cpu" else checked_device(None)
