@@ -91,7 +91,7 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     """``ckpt_path=<old run>/checkpoints/last.ckpt`` into a new folder used to train a new Painter and
     resume the Proposer on its paint; it now reads the cache the checkpoint was trained on."""
     from mtc.engine.pointpainting import paint_of_resumed_run
-    from mtc.engine.train import stored_config, train
+    from mtc.engine.train import read_resumed, train
 
     train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=1"]))
     old_run = tmp_path / "run"
@@ -111,7 +111,7 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     moved = tmp_path / "moved"
     cache.rename(moved)
     with pytest.raises(ConfigError, match=f"trained on the points painted in {cache}, which is gone"):
-        paint_of_resumed_run(cfg, stored_config(checkpoint), checkpoint)
+        paint_of_resumed_run(cfg, read_resumed(checkpoint)[0], checkpoint)
 
 
 def test_cross_fit_paints_each_training_scene_with_a_painter_that_never_saw_it(tmp_path):
