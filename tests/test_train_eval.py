@@ -283,6 +283,26 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     assert [path.stat().st_mtime_ns for path in before] == stamps
 
 
+def test_a_resumed_run_leaves_no_file_of_its_earlier_evaluation(trained_run, tmp_path):
+    """The evaluation after a resumed fit wrote over the earlier one's files and left the rest: the
+    training split's table, detections no longer kept, or a dropped variant read as the new weights'."""
+    import shutil
+
+    from mtc.engine.train import train
+
+    earlier, _, _ = trained_run
+    for folder in ("run", "data"):
+        shutil.copytree(earlier / folder, tmp_path / folder)
+    evaluation = tmp_path / "run" / "evaluation"
+    assert (evaluation / "train_split" / "metrics.json").is_file() and (evaluation / "detections.npz").is_file()
+    (evaluation / "variants" / "dropped").mkdir(parents=True)
+    (evaluation / "variants" / "dropped" / "metrics.json").write_text("{}")
+    train(compose_train(tmp_path, [*TINY, "ckpt_path=last", "trainer.max_epochs=3", "eval.detections=false"]))
+    assert (evaluation / "metrics.json").is_file()
+    assert not (evaluation / "train_split").exists() and not (evaluation / "variants").exists()
+    assert not (evaluation / "detections.npz").exists()
+
+
 def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained_run):
     """hydra.run.dir=<a finished run> without ckpt_path trained from scratch into it, replacing its
     last.ckpt, config.yaml and evaluation without a word, its epoch checkpoints left beside."""

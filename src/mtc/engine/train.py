@@ -18,6 +18,7 @@ import copy
 import json
 import logging
 import os
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -472,6 +473,9 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
     if not cfg.get("evaluate", True) or not trainer.is_global_zero:
         return {}
     output_dir = Path(cfg.paths.output_dir)
+    # A resumed fit's evaluation is of new weights: the files of the one before (a variant since
+    # dropped, detections no longer kept, the training split's table) stood beside its own as if of them.
+    shutil.rmtree(output_dir / "evaluation", ignore_errors=True)
     device = trainer.strategy.root_device
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=device,
                             iou_thresholds=cfg.eval.get("iou_thresholds"),
