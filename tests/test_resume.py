@@ -204,3 +204,20 @@ def test_last_checkpoint_holds_the_weights_the_run_ends_with(tmp_path):
     assert checkpoint["state_dict"].keys() == final.keys()
     for key, value in checkpoint["state_dict"].items():
         assert torch.equal(value, final[key]), key
+
+
+def test_a_resume_on_a_machine_with_fewer_gpus_restores_the_streams_it_can(monkeypatch):
+    """A checkpoint holds a CUDA random state per GPU its process saw; set_rng_state_all indexed
+    past this machine's GPUs, an IndexError at the resumed run's first batch."""
+    from mtc.engine import resume
+
+    state = resume.collect_rng_state()
+    state["torch_cuda"] = [torch.full((8,), index, dtype=torch.uint8) for index in range(4)]
+    restored = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    monkeypatch.setattr(torch.cuda, "set_rng_state", lambda value, device: restored.append((device, int(value[0]))))
+    with pytest.warns(UserWarning, match="CUDA random streams of 4 GPUs and this machine has 2: those of GPUs 2-3 "
+                                         "are not restored"):
+        resume.restore_rng_state(state)
+    assert restored == [(0, 0), (1, 1)]

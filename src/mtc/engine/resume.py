@@ -63,7 +63,14 @@ def restore_rng_state(state: dict[str, Any]) -> None:
     python_state = state["python"]
     random.setstate((python_state["version"], tuple(python_state["state"]), python_state["gauss"]))
     if "torch_cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["torch_cuda"])
+        # One state per GPU the saving process saw; a resume on a machine with fewer GPUs restores
+        # those it has (set_rng_state_all indexed past them: an IndexError at the first batch).
+        saved, present = state["torch_cuda"], torch.cuda.device_count()
+        if len(saved) > present:
+            rank_zero_warn(f"the checkpoint holds the CUDA random streams of {len(saved)} GPUs and this machine "
+                           f"has {present}: those of GPUs {present}-{len(saved) - 1} are not restored")
+        for index, device_state in enumerate(saved[:present]):
+            torch.cuda.set_rng_state(device_state, device=index)
 
 
 def seed_rank_stream(seed: int, rank: int, *salt: int) -> None:
