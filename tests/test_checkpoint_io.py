@@ -123,6 +123,13 @@ def test_build_trainer_keeps_the_users_plugins_and_drops_the_bar_when_switched_o
     trainer = build_trainer(cfg, plugins=[TorchCheckpointIO()])
     assert type(trainer.strategy.checkpoint_io) is TorchCheckpointIO
     assert not any(isinstance(c, ProgressBar) for c in trainer.callbacks)
+    # A plugin that does not write checkpoints keeps them atomic (any plugin used to drop AtomicCheckpointIO).
+    with open_dict(cfg):
+        cfg.trainer.plugins = [{"_target_": "pytorch_lightning.plugins.precision.DoublePrecision"}]
+        cfg.trainer.precision = None
+    trainer = build_trainer(cfg)
+    assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+    assert type(trainer.strategy.precision_plugin).__name__ == "DoublePrecision"
 
 
 def test_cpu_ddp_with_sync_batchnorm_is_a_config_error(tmp_path):

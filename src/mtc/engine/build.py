@@ -6,7 +6,7 @@ from pathlib import Path
 
 import torch
 from hydra.utils import instantiate
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from ..cli.values import override_key
 from ..models.cascade import CascadeModule
@@ -32,6 +32,20 @@ def instantiation_reason(error: Exception) -> str:
     while isinstance(error, InstantiationException) and error.__cause__ is not None and str(error.__cause__):
         error = error.__cause__
     return str(error)
+
+
+def with_atomic_checkpoints(plugins) -> list:
+    """The trainer's plugins (None, one, or a list), with :class:`AtomicCheckpointIO` added unless one
+    of them writes the checkpoints itself: a SLURM environment or precision plugin used to drop it,
+    and a kill during a save could leave a truncated last.ckpt."""
+    from pytorch_lightning.plugins.io import CheckpointIO
+
+    from .checkpoint_io import AtomicCheckpointIO
+
+    plugins = [] if plugins is None else list(plugins) if isinstance(plugins, (list, tuple, ListConfig)) else [plugins]
+    if not any(isinstance(plugin, CheckpointIO) for plugin in plugins):
+        plugins.append(AtomicCheckpointIO())
+    return plugins
 
 
 def _instantiate(group: str, node, **kwargs):
@@ -223,7 +237,6 @@ def build_trainer(cfg: DictConfig, **overrides):
     ``fill_uninitialized_memory`` from the configuration's key of that name."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ProgressBar
 
-    from .checkpoint_io import AtomicCheckpointIO
     from .resume import resume_callbacks
 
     trainer_cfg = cfg.trainer
@@ -245,8 +258,8 @@ def build_trainer(cfg: DictConfig, **overrides):
         callbacks = [c for c in callbacks if not isinstance(c, ProgressBar)]
     present = {type(c) for c in callbacks}
     callbacks += [c for c in resume_callbacks() if type(c) not in present]
-    if overrides.get("plugins") is None and trainer_cfg.get("plugins") is None:
-        overrides["plugins"] = [AtomicCheckpointIO()]
+    overrides["plugins"] = with_atomic_checkpoints(
+        overrides["plugins"] if "plugins" in overrides else _instantiate("trainer.plugins", trainer_cfg.get("plugins")))
     trainer = _instantiate("trainer", trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
     # Process-wide, like the deterministic mode Lightning has just set (trainer.deterministic); it acts only there.
     torch.utils.deterministic.fill_uninitialized_memory = bool(cfg.get("fill_uninitialized_memory", True))
