@@ -652,6 +652,9 @@ def test_cli_reports_unusable_checkpoints(tmp_path, capsys):
     torch.save({"state_dict": {}}, foreign)
     assert cli.main([str(foreign)]) == 2
     assert "no stored mtc configuration" in capsys.readouterr().err
+    torch.save({"state_dict": {}, "mtc_config": None}, foreign)  # was OmegaConf's ConfigTypeError, naming no file
+    assert cli.main([str(foreign)]) == 2
+    assert f"{foreign}: its stored mtc configuration is a NoneType, not a mapping" in capsys.readouterr().err
 
 
 def test_cli_parses_settings_and_overrides():

@@ -45,6 +45,9 @@ def read_checkpoint(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: not a Lightning checkpoint (no state_dict)")
     if "mtc_config" not in checkpoint:
         raise CheckpointError(f"{path}: has no stored mtc configuration; it was not written by mtc-train")
+    if not isinstance(checkpoint["mtc_config"], dict):
+        raise CheckpointError(f"{path}: its stored mtc configuration is a {type(checkpoint['mtc_config']).__name__}, "
+                              "not a mapping; it was not written by mtc-train")
     _check_stored_targets(checkpoint["mtc_config"], path)
     return checkpoint
 
