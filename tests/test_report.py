@@ -390,6 +390,27 @@ def test_variants_make_rows_and_match_table_4(tmp_path):
     assert variant.config["refiner"]["eval_points_per_roi"] == 1024
 
 
+def test_a_variant_row_of_fewer_trainings_or_of_two_variants_is_said(tmp_path):
+    """A variant row averaged the jobs that had evaluated it, without a word: with job 0 lacking it,
+    its gain over the base row was measured on other trainings than the base row's."""
+    root = tmp_path / "sweep"
+    for seed, offset in enumerate(OFFSETS[:3]):
+        variants = {} if seed == 0 else {"points_1024": ([f"refiner.eval_points_per_roi={1024 if seed == 1 else 2048}"],
+                                                         detection_runs(0.3, offset))}
+        write_job(root, seed, ["cascade=3d2d3d", f"seed={seed}"], CONFIG_3D2D3D, detection_runs(0.3, offset),
+                  variants=variants)
+    report = make_report(root)
+    variant = report.rows[1]
+    assert variant.jobs == ("1", "2") and variant.jobs_without_variant == ("0",)
+    assert variant.other_variant_overrides == (("refiner.eval_points_per_roi=2048",),)
+    markdown = (report.folder / "report.md").read_text()
+    assert ("- row all jobs · points_1024: job(s) 0 have no evaluation/variants/points_1024/: **its figures are of 2 "
+            "of the setting's 3 trainings**, the base row's of all") in markdown
+    assert ("the jobs evaluated variant points_1024 with **different overrides** (refiner.eval_points_per_roi=1024; "
+            "refiner.eval_points_per_roi=2048)") in markdown
+    assert report.rows[0].jobs_without_variant == () and "row all jobs:" not in markdown
+
+
 def test_the_experiment_name_picks_its_table_and_unknown_settings_get_none():
     painted = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True,
                            "recursions": 2}}

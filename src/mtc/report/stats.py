@@ -53,6 +53,10 @@ class Row:
         segmentation: ``{stage: metric key}`` of each 2D stage's output-head mIoU.
         variant_overrides: the variant's ``key=value`` overrides (empty for no variant).
         trainings: one "run" per training, its mean over its evaluations (seeds are the job names).
+        jobs_without_variant: the jobs of the setting that have no evaluation of this variant (its row
+            then averages other trainings than the base row: said in the report).
+        other_variant_overrides: overrides of a variant of the same name in other jobs than the
+            first that differ from ``variant_overrides`` (one name, two variants: said in the report).
     """
 
     setting: dict[str, str]
@@ -66,6 +70,8 @@ class Row:
     segmentation: dict[str, str] = field(default_factory=dict)
     variant_overrides: tuple[str, ...] = ()
     trainings: RepeatedResult | None = None
+    jobs_without_variant: tuple[str, ...] = ()
+    other_variant_overrides: tuple[tuple[str, ...], ...] = ()
 
 
 def setting_of(job: Job, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
@@ -161,7 +167,7 @@ def _per_training(results: Sequence[tuple[str, RepeatedResult]]) -> RepeatedResu
 
 
 def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, RepeatedResult]],
-         variant_overrides: Sequence[str] = ()) -> Row:
+         variant_overrides: Sequence[str] = (), **variant_problems) -> Row:
     def score(item) -> float:
         _, config, result = item
         key = headline_key(config, result.mean)
@@ -173,7 +179,7 @@ def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, Re
                config=best_config, headline=headline_key(best_config, best.mean),
                all=_pool([(job.name, result) for job, _, result in trainings]), best=best, best_job=best_job.name,
                segmentation=segmentation_keys(best_config, best.mean), variant_overrides=tuple(variant_overrides),
-               trainings=_per_training([(job.name, result) for job, _, result in trainings]))
+               trainings=_per_training([(job.name, result) for job, _, result in trainings]), **variant_problems)
 
 
 def build_rows(sweep: Sweep, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
@@ -190,5 +196,8 @@ def build_rows(sweep: Sweep, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
             trainings = [(job, apply_overrides(job.config, job.variants[name].overrides), job.variants[name].metrics)
                          for job in jobs if name in job.variants]
             overrides = next(job.variants[name].overrides for job in jobs if name in job.variants)
-            rows.append(_row(dict(setting), name, trainings, overrides))
+            others = {tuple(job.variants[name].overrides) for job in jobs if name in job.variants} - {tuple(overrides)}
+            rows.append(_row(dict(setting), name, trainings, overrides,
+                             jobs_without_variant=tuple(job.name for job in jobs if name not in job.variants),
+                             other_variant_overrides=tuple(sorted(others))))
     return rows

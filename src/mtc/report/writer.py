@@ -63,6 +63,23 @@ def _problems(sweep: Sweep) -> list[str]:
     return lines
 
 
+def _variant_problems(rows: Sequence[Row], labels: Sequence[str]) -> list[str]:
+    """A variant row that is not of its base row's trainings, or that is two variants under one name."""
+    lines = []
+    for label, row in zip(labels, rows):
+        if row.jobs_without_variant:
+            total = len(row.jobs) + len(row.jobs_without_variant)
+            lines.append(f"- row {label}: job(s) {', '.join(row.jobs_without_variant)} have no evaluation/variants/"
+                         f"{row.variant}/: **its figures are of {len(row.jobs)} of the setting's {total} trainings**, "
+                         "the base row's of all (mtc-eval CKPT with the variant's overrides evaluates it)")
+        if row.other_variant_overrides:
+            seen = "; ".join(" ".join(overrides) or "none" for overrides in (row.variant_overrides,
+                                                                               *row.other_variant_overrides))
+            lines.append(f"- row {label}: the jobs evaluated variant {row.variant} with **different overrides** "
+                         f"({seen}); its figures mix them")
+    return lines
+
+
 def _csv(table, rows: Sequence[Row]) -> str:
     stream = io.StringIO()
     writer = csv.writer(stream, lineterminator="\n")
@@ -130,6 +147,7 @@ def make_report(path: str | Path, out: str | Path | None = None, ignored_keys: S
     paper = choose_paper_table([(row.config, row.variant) for row in rows], varied_keys(rows),
                                experiment=" ".join(sorted(experiments)) or None)
     table = report_table(rows, paper, title=f"sweep {sweep.path.resolve().name}")
+    problems += _variant_problems(rows, table.rows)
     table.print(console)   # None: a console wide enough for the table
     for line in problems:
         (console or Console()).print(line.replace("**", ""), markup=False)
