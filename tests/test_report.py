@@ -609,12 +609,17 @@ def test_the_engine_writes_pr_curves_next_to_the_tables(tmp_path):
     from mtc.engine.report import write_evaluation_report
 
     curve = PRCurve(np.array([0.9, 0.5]), np.array([0.5, 1.0]), np.array([1.0, 1.0]))
-    runs = summarize_runs([{"mAP": 0.5}, {"mAP": 0.7}])
+    runs = summarize_runs([{"mAP": 0.5, "bathtub/AP@0.25": math.nan}, {"mAP": 0.7, "bathtub/AP@0.25": math.nan}])
     result = EvaluatedResult(seeds=runs.seeds, runs=runs.runs, mean=runs.mean, std=runs.std,
                              curves={("0.25", "bed"): curve, ("0.50", "bed"): curve}, class_names=("bed",),
                              curve_seed=0)
     write_evaluation_report(result, tmp_path, "test")
-    assert json.loads((tmp_path / "metrics.json").read_text())["mean"]["mAP"] == pytest.approx(0.6)
+    # Strict JSON: a class without ground truth is null, not Python's bare NaN (which jq and browsers refuse).
+    metrics = json.loads((tmp_path / "metrics.json").read_text(), parse_constant=lambda name: pytest.fail(name))
+    assert metrics["mean"]["mAP"] == pytest.approx(0.6) and metrics["mean"]["bathtub/AP@0.25"] is None
+    from mtc.report.sweep import read_metrics
+
+    assert math.isnan(read_metrics(tmp_path / "metrics.json").runs[1]["bathtub/AP@0.25"])  # read back as NaN
     assert ("0.50", "bed") in load_pr_curves(tmp_path / "pr_curves.npz")
     assert (tmp_path / "pr_curves.png").stat().st_size > 0
 

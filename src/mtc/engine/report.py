@@ -68,7 +68,7 @@ def write_evaluation_report(result: RepeatedResult, folder: Path, title: str, de
         tables[0].write_json(folder / "table.json")
     if segmentation_rows:
         tables[-1].write_json(folder / "segmentation.json")
-    atomic_write_text(folder / "metrics.json", json.dumps(result.to_dict(), indent=2, sort_keys=True))
+    atomic_write_text(folder / "metrics.json", json.dumps(result.to_dict(), indent=2, sort_keys=True, allow_nan=False))
     curves = getattr(result, "curves", None)
     if curves:
         from ..report.curves import draw_pr_curves, save_pr_curves
@@ -148,7 +148,9 @@ def print_run_summary(output_dir: Path, seconds: float, console: Console | None 
     minutes, rest = divmod(round(seconds), 60)
     lines = [f"[bold]mtc-train finished in {minutes} min {rest:02d} s[/bold]: {output_dir}"]
     metrics = output_dir / "evaluation" / "metrics.json"
-    mean = json.loads(metrics.read_text())["mean"] if metrics.is_file() else {}
+    from ..report.sweep import read_metrics
+
+    mean = read_metrics(metrics).mean if metrics.is_file() else {}
     shown = [key for key in SUMMARY_METRICS if key in mean]
     shown += [key for key in mean if key.endswith("/mIoU") and key.count("/") == 2]  # <stage>/<head>/mIoU
     if shown:

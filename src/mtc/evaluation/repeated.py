@@ -52,9 +52,17 @@ class RepeatedResult:
         return f"{mean:.{decimals}f} ± {std:.{decimals}f}"
 
     def to_dict(self) -> dict:
-        """JSON-ready: ``{"seeds", "ddof", "mean", "std", "runs"}``."""
-        return {"seeds": list(self.seeds), "ddof": self.ddof, "mean": dict(self.mean),
-                "std": dict(self.std), "runs": [dict(run) for run in self.runs]}
+        """Strict-JSON-ready: ``{"seeds", "ddof", "mean", "std", "runs"}``, a NaN (a class without
+        ground truth, the std of one run) as None -- JSON has no NaN, and jq or a browser refuse
+        Python's bare ``NaN`` (:func:`mtc.report.sweep.read_metrics` reads None back as NaN)."""
+        def value(number: float) -> float | None:
+            return None if math.isnan(number) else number
+
+        def values(metrics: Mapping[str, float]) -> dict[str, float | None]:
+            return {key: value(number) for key, number in metrics.items()}
+
+        return {"seeds": list(self.seeds), "ddof": self.ddof, "mean": values(self.mean),
+                "std": values(self.std), "runs": [values(run) for run in self.runs]}
 
 
 def _as_float(value, where: str) -> float:
