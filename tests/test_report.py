@@ -36,6 +36,11 @@ CONFIG_3D2D3D = {"cascade": {"name": "3d2d3d", "stages": ["proposer", "seg3dto2d
                              "fusion_test": "dl3+aux"}}
 
 
+def at_2048(config: dict) -> dict:
+    """``config`` evaluated with Table 1's 2048 points per RoI, as the paper presets evaluate."""
+    return {**config, "refiner": {**config["refiner"], "eval_points_per_roi": 2048}}
+
+
 def detection_runs(base: float, offset: float) -> list[dict]:
     """EVALS evaluations whose mAP is base + offset + 0.001 * evaluation (others derived from it)."""
     runs = []
@@ -72,17 +77,17 @@ def table1_sweep(tmp_path: Path) -> Path:
     """Jobs 0-4: cascade=3d3d seeds 0-4; 5-9: cascade=3d2d3d; 10 failed (OOM); 11 corrupt metrics.json."""
     root = tmp_path / "sweep"
     for seed, offset in enumerate(OFFSETS):
-        write_job(root, seed, ["cascade=3d3d", f"seed={seed}"], CONFIG_3D3D, detection_runs(0.20, offset),
+        write_job(root, seed, ["cascade=3d3d", f"seed={seed}"], at_2048(CONFIG_3D3D), detection_runs(0.20, offset),
                   status={"status": "completed", "error": "", "seconds": 12.5})
     for seed, offset in enumerate(OFFSETS[::-1]):   # here training 3 is the best (offset 0.05)
         runs = detection_runs(0.30, offset)
         for e, run in enumerate(runs):
             run["seg3dto2d/dl3/mIoU"] = 0.40 + offset
             run["seg3dto2d/dl3+aux/mIoU"] = 0.45 + offset + 0.002 * e
-        write_job(root, 5 + seed, ["cascade=3d2d3d", f"seed={seed}"], CONFIG_3D2D3D, runs)
+        write_job(root, 5 + seed, ["cascade=3d2d3d", f"seed={seed}"], at_2048(CONFIG_3D2D3D), runs)
     write_job(root, 10, ["cascade=2d3d2d3d", "seed=0"], status={"status": "failed", "seconds": 3.0,
                                                                  "error": "torch.OutOfMemoryError: CUDA out of memory"})
-    broken = write_job(root, 11, ["cascade=2d3d_x3", "seed=0"], CONFIG_3D3D, detection_runs(0.1, 0.0))
+    broken = write_job(root, 11, ["cascade=2d3d_x3", "seed=0"], at_2048(CONFIG_3D3D), detection_runs(0.1, 0.0))
     (broken / "evaluation" / "metrics.json").write_text('{"seeds": [0, 1], "mean": {')
     return root
 
@@ -280,7 +285,7 @@ def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path, m
     for seed, values in desk.items():
         runs = [{"mAP": 0.1, "AP@0.25": 0.2, "AP@0.50": 0.1, "AP@0.25/desk": value, "AP@0.25/bed": 0.5,
                  "AP@0.50/desk": value / 2, "AP@0.50/bed": 0.25} for value in values]
-        write_job(tmp_path, seed, ["cascade=3d3d", f"seed={seed}"], CONFIG_3D3D, runs)
+        write_job(tmp_path, seed, ["cascade=3d3d", f"seed={seed}"], at_2048(CONFIG_3D3D), runs)
     write_job(tmp_path, 2, ["cascade=3d", "seed=0"], {**CONFIG_3D3D, "cascade": {"name": "3d", "stages": ["proposer"]}},
               [{"mAP": 0.05, "AP@0.25": 0.1, "AP@0.50": 0.05, "AP@0.25/desk": 0.05, "AP@0.25/bed": 0.4}])
     monkeypatch.chdir(tmp_path)   # `mtc-report .`: the title names the folder, not ""
@@ -413,13 +418,24 @@ def test_a_variant_row_of_fewer_trainings_or_of_two_variants_is_said(tmp_path):
 
 def test_the_experiment_name_picks_its_table_and_unknown_settings_get_none():
     painted = {"cascade": {"name": "2d3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"], "painter": True,
-                           "recursions": 2}}
+                           "recursions": 2}, "refiner": {"eval_points_per_roi": 2048}}
     assert choose_paper_table([(painted, None)], ["cascade.recursions"]).section == "table6_recursion"
     one = {**painted, "cascade": {**painted["cascade"], "recursions": 1}}
     assert choose_paper_table([(one, None)]).section == "table1_sota"
     assert choose_paper_table([(one, None)], experiment="table6_recursion_synthetic").section == "table6_recursion"
     assert choose_paper_table([({"cascade": {"name": "mine", "stages": ["proposer"]}}, None)]) is None
     assert {table.section for table in PAPER_TABLES} >= {"table1_sota", "table4_points_per_roi", "table8_first_2d_backbone"}
+    # Matched by its facets, a configuration must be evaluated as the table's figures were: Table 1 with 2048
+    # points per RoI. At the default 512 a 3d2d3d sweep was set beside Table 1's 31.5 mAP, not its own 31.09.
+    plain = {"cascade": {"name": "3d2d3d", "stages": ["proposer", "seg3dto2d", "refiner"]},
+             "refiner": {"eval_points_per_roi": 512, "segmentation_stage": "seg3dto2d", "fusion_train": "aux",
+                         "fusion_test": "dl3+aux"}}
+    assert choose_paper_table([(plain, None)]).lookup(plain)["mAP"].mean == 31.09   # Table 2's or 4's 512 figure
+    table1 = [t for t in PAPER_TABLES if t.section == "table1_sota"][0]
+    assert table1.lookup(plain) is None and table1.lookup(at_2048(plain))["mAP"].mean == 31.5
+    # seg3dto2d.fusion.enabled=false feeds zeros: Table 5's row "without"
+    table5 = [t for t in PAPER_TABLES if t.section == "table5_3d_to_2d_fusion"][0]
+    assert table5.key(at_2048({**plain, "seg3dto2d": {"fusion": {"mode": "fuse", "enabled": False}}})) == ("without",)
 
 
 def test_the_pipeline_facet_writes_each_cascade_as_the_paper_does():

@@ -107,7 +107,9 @@ def _backbone(config: Mapping) -> str | None:
 def _fusion_3d_to_2d(config: Mapping) -> str | None:
     if "seg3dto2d" not in cascade_stages(config):
         return None
-    return "with" if config_value(config, "seg3dto2d.fusion.mode", "fuse") == "fuse" else "without"
+    fused = config_value(config, "seg3dto2d.fusion.mode", "fuse") == "fuse" and \
+        config_value(config, "seg3dto2d.fusion.enabled", True) is not False   # enabled=false: zeros
+    return "with" if fused else "without"
 
 
 FACETS: dict[str, Callable[[Mapping], Any]] = {
@@ -200,7 +202,10 @@ class PaperTable:
     """One published table: ``section`` of the YAML, the ``facets`` that identify a row, the
     override keys an ablation of it ``sweeps``, name ``aliases`` an experiment preset may carry
     (the first is its ``table.name``), the ``parse`` of its section, and ``labels(row, evaluation)``:
-    a preset's ``table.row`` and evaluation label (``table.base`` or the variant's name) as a row key."""
+    a preset's ``table.row`` and evaluation label (``table.base`` or the variant's name) as a row key.
+    ``evaluated_with``: ``(facet, values it may take)`` pairs of the paper's evaluation settings that
+    the row key does not name -- the points per RoI at inference, which moves 3d2d3d's mAP from 31.09
+    (512) to 31.46 (2048, Table 4) -- which a configuration matched by its facets must have."""
 
     section: str
     title: str
@@ -209,6 +214,7 @@ class PaperTable:
     aliases: tuple[str, ...]
     parse: Callable[[Any], dict]
     labels: Callable[[str, str | None], tuple]
+    evaluated_with: tuple[tuple[str, tuple], ...] = ()
 
     def rows(self) -> dict[tuple, dict[str, PaperValue]]:
         return self.parse(load_paper_results()[self.section])
@@ -222,32 +228,41 @@ class PaperTable:
                 return self.labels(str(row), variant or config_value(config, "table.base"))
             except (ValueError, KeyError):
                 return None
+        if any(FACETS[name](config) not in values for name, values in self.evaluated_with):
+            return None
         return facets(config, self.facets)
 
     def lookup(self, config: Mapping, variant: str | None = None) -> dict[str, PaperValue] | None:
         return self.rows().get(self.key(config, variant))
 
 
+# The points per RoI the paper's figures say each table was evaluated with (docs/sunrgbd.md, "Points per
+# RoI at inference"): Tables 1, 5, 6 and 8 repeat Table 4's 2048-point figures, Tables 2 and 3 its 512 ones.
+POINTS_PER_ROI = "points_per_roi"
+AT_2048 = ((POINTS_PER_ROI, (2048,)),)
+AT_512 = ((POINTS_PER_ROI, (512,)),)
+
 PAPER_TABLES: tuple[PaperTable, ...] = (
     PaperTable("table1_sota", "Table 1: the cascades on SUN RGB-D", ("cascade",), ("cascade",),
-               ("table1", "sota", "cascades"), _table1, lambda row, evaluation: (evaluation or row,)),
+               ("table1", "sota", "cascades"), _table1, lambda row, evaluation: (evaluation or row,), AT_2048),
     PaperTable("table2_head_fusion", "Table 2: 2D-to-3D fusion (train / test)", ("fusion_train", "fusion_test"),
                ("refiner.fusion_train", "refiner.fusion_test", "refiner.segmentation_stage"),
-               ("table2", "head_fusion", "fusion_2d"), _table2, lambda row, evaluation: (row, evaluation or row)),
+               ("table2", "head_fusion", "fusion_2d"), _table2, lambda row, evaluation: (row, evaluation or row), AT_512),
     PaperTable("table3_3d_baseline", "Table 3: VoteNet schedules vs 3d3d", ("cascade", "epochs"),
                ("trainer.max_epochs", "cascade"), ("table3", "baseline", "schedule"), _table3,
-               lambda row, evaluation: _table3_key(row)),
+               lambda row, evaluation: _table3_key(row), ((POINTS_PER_ROI, (None, 512)),)),   # VoteNet: no Refiner
     PaperTable("table4_points_per_roi", "Table 4: points per RoI at inference", ("cascade", "points_per_roi"),
                ("refiner.eval_points_per_roi",), ("table4", "points_per_roi"), _table4,
                lambda row, evaluation: (row, int(evaluation))),
     PaperTable("table5_3d_to_2d_fusion", "Table 5: 3D-to-2D fusion", ("fusion_3d_to_2d",),
                ("seg3dto2d.fusion.mode",), ("table5", "3d_to_2d", "fusion_3d"), _table5,
-               lambda row, evaluation: ("with" if row == "fuse" else "without",)),
+               lambda row, evaluation: ("with" if row == "fuse" else "without",), AT_2048),
     PaperTable("table6_recursion", "Table 6: recursions", ("pipeline",), ("cascade.recursions", "cascade"),
-               ("table6", "recursion"), _table6, lambda row, evaluation: (evaluation or row,)),
+               ("table6", "recursion"), _table6, lambda row, evaluation: (evaluation or row,), AT_2048),
     PaperTable("table8_first_2d_backbone", "Table 8: first 2D backbone", ("first_2d_backbone", "pipeline"),
                ("painter/backbone", "painter.network.backbone.depth"), ("table8", "backbone"), _table8,
-               lambda row, evaluation: (row, _painted_pipeline(_recursions(evaluation)))),
+               lambda row, evaluation: (row, _painted_pipeline(_recursions(evaluation))),
+               ((POINTS_PER_ROI, (None, 2048)),)),   # the 2D-only row has no Refiner
 )
 
 
