@@ -558,7 +558,7 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
         assert len(detections.scene_ids) == 2 and all(len(d) == 2 for d in detections.stages.values())
         first_pass = before["runs"][0]
         again = detections.evaluate().to_flat_dict()
-        assert all(first_pass[key] == value or (np.isnan(first_pass[key]) and np.isnan(value))
+        assert all(first_pass[key] == value or (first_pass[key] is None and np.isnan(value))  # NaN: null in JSON
                    for key, value in again.items())
     out = tmp_path / "eval"
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
