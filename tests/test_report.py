@@ -296,9 +296,12 @@ def test_the_report_breaks_ap_down_per_class_next_to_the_papers_rows(tmp_path, m
     assert "**Per-class AP@0.25, mean ± std over trainings**" in markdown
     assert "| setting | trainings | desk | bed |" in markdown   # the evaluation's class order
     assert f"| cascade=3d3d | 2 | {100 * means.mean():.1f} ± {100 * means.std(ddof=1):.1f} | 50.0 ± 0.0 |" in markdown
-    assert "| paper (cascade=3d3d) | | 25.5 | 83.9 |" in markdown   # per_class_ap25 of the published 3d3d
+    # per_class_ap25 of the published 3d3d, its best model, after the row's own best training (the mean over
+    # its evaluations; both trainings' mAP is 0.1, so the first, job 0)
+    assert (f"| best training (cascade=3d3d: job 0) | 1 | {100 * means[0]:.1f} | 50.0 |\n"
+            "| paper, best model (cascade=3d3d) | | 25.5 | 83.9 |") in markdown
     assert "| cascade=3d | 1 | 5.0 | 40.0 |" in markdown   # one training: no std; the paper has no 3d row
-    assert "paper (cascade=3d)" not in markdown
+    assert "paper, best model (cascade=3d)" not in markdown and "(cascade=3d: job" not in markdown
     per_class = json.loads((report.folder / "report.json").read_text())["per_class"]
     assert [(c["setting"], c["threshold"]) for c in per_class] == [
         ("cascade=3d3d", "AP@0.25"), ("cascade=3d", "AP@0.25"), ("cascade=3d3d", "AP@0.50")]

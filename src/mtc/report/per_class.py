@@ -4,7 +4,9 @@ For each row with 3D detections and each threshold of :data:`PER_CLASS_THRESHOLD
 class (``AP@0.25/<class>`` of the evaluations), mean ± std over the row's trainings (each training's
 mean over its evaluations first, as the ``trainings`` columns of the main table; sample std). Where
 the sweep reproduces Table 1, the paper's per-class row of the same cascade follows each row
-(``per_class_ap25`` / ``per_class_ap50`` of ``paper_results.yaml``: its best model, SUN RGB-D).
+(``per_class_ap25`` / ``per_class_ap50`` of ``paper_results.yaml``: its best model, SUN RGB-D --
+each row averages to Table 1's "best" column), after the row's own best training (by mean mAP, as
+the main table picks it; the mean over its evaluations), which is what it compares with.
 
 Per class is where the synthetic rooms' *shape twins* show (:mod:`mtc.data.synth.objects`): table /
 desk and dresser / night_stand have one geometry, so a 3D-only cascade confuses them and a cascade
@@ -31,13 +33,16 @@ _TABLE1 = "table1_sota"
 @dataclass(frozen=True)
 class PerClass:
     """One row's per-class AP at one threshold: ``values`` ``{class: (mean, std)}`` fractions over
-    ``trainings``; ``paper`` ``{class: percent}`` of the same cascade in the paper (None: none)."""
+    ``trainings``; ``paper`` ``{class: percent}`` of the same cascade's best model in the paper (None:
+    none); ``best`` ``{class: fraction}`` of the row's best training ``best_job``, where ``paper`` is set."""
 
     label: str
     threshold: str
     trainings: int
     values: dict[str, tuple[float, float]]
     paper: dict[str, float] | None = None
+    best: dict[str, float] | None = None
+    best_job: str | None = None
 
 
 def _paper_row(threshold: str, row: Row, paper: PaperTable | None) -> dict[str, float] | None:
@@ -63,7 +68,10 @@ def per_class_ap(rows: Sequence[Row], labels: Sequence[str], paper: PaperTable |
             if not classes:
                 continue
             values = {name: (result.mean[prefix + name], result.std.get(prefix + name, math.nan)) for name in classes}
-            found.append(PerClass(label, threshold, len(result.runs), values, _paper_row(threshold, row, paper)))
+            published = _paper_row(threshold, row, paper)
+            best = {name: row.best.mean.get(prefix + name, math.nan) for name in classes} if published else None
+            found.append(PerClass(label, threshold, len(result.runs), values, published, best,
+                                  row.best_job if published else None))
     return found
 
 
@@ -84,7 +92,9 @@ def per_class_markdown(entries: Sequence[PerClass]) -> str:
             cells = [_percent(*entry.values.get(name, (math.nan, math.nan))) for name in classes]
             lines.append(f"| {entry.label} | {entry.trainings} | " + " | ".join(cells) + " |")
             if entry.paper:
+                cells = [_percent(entry.best.get(name, math.nan), math.nan) for name in classes]
+                lines.append(f"| best training ({entry.label}: job {entry.best_job}) | 1 | " + " | ".join(cells) + " |")
                 cells = [f"{entry.paper[name]:.1f}" if name in entry.paper else "-" for name in classes]
-                lines.append(f"| paper ({entry.label}) | | " + " | ".join(cells) + " |")
+                lines.append(f"| paper, best model ({entry.label}) | | " + " | ".join(cells) + " |")
         sections.append("\n".join(lines) + "\n")
     return "\n".join(sections)

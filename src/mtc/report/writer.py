@@ -119,7 +119,7 @@ def _json(sweep: Sweep, table, rows: Sequence[Row], paper: PaperTable | None, ga
                         "refiner": r.a, "gain": r.difference} for r in refinements],
         "per_class": [{"setting": c.label, "threshold": c.threshold, "trainings": c.trainings,
                        "values": {name: {"mean": mean, "std": std} for name, (mean, std) in c.values.items()},
-                       "paper": c.paper} for c in per_class],
+                       "paper": c.paper, "best": c.best, "best_job": c.best_job} for c in per_class],
         "jobs": [{"name": job.name, "status": job.status, "error": job.error, "overrides": job.overrides,
                   "seconds": job.seconds} for job in sweep.jobs],
     }
