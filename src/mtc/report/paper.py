@@ -215,6 +215,7 @@ class PaperTable:
     parse: Callable[[Any], dict]
     labels: Callable[[str, str | None], tuple]
     evaluated_with: tuple[tuple[str, tuple], ...] = ()
+    decimals: int = 2   # as published: Table 1 one decimal, the ablations two (31.09 against 31.35)
 
     def rows(self) -> dict[tuple, dict[str, PaperValue]]:
         return self.parse(load_paper_results()[self.section])
@@ -244,7 +245,8 @@ AT_512 = ((POINTS_PER_ROI, (512,)),)
 
 PAPER_TABLES: tuple[PaperTable, ...] = (
     PaperTable("table1_sota", "Table 1: the cascades on SUN RGB-D", ("cascade",), ("cascade",),
-               ("table1", "sota", "cascades"), _table1, lambda row, evaluation: (evaluation or row,), AT_2048),
+               ("table1", "sota", "cascades"), _table1, lambda row, evaluation: (evaluation or row,), AT_2048,
+               decimals=1),
     PaperTable("table2_head_fusion", "Table 2: 2D-to-3D fusion (train / test)", ("fusion_train", "fusion_test"),
                ("refiner.fusion_train", "refiner.fusion_test", "refiner.segmentation_stage"),
                ("table2", "head_fusion", "fusion_2d"), _table2, lambda row, evaluation: (row, evaluation or row), AT_512),

@@ -114,5 +114,7 @@ def report_table(rows: Sequence[Row], paper: PaperTable | None = None, title: st
     spread = ", the trainings' means" if len(groups) > 2 else ""
     title = f"{title}: best of {'/'.join(map(str, sorted(counts)))} training(s), all evaluations{spread}, mean ± std" + \
         (f"; paper: {paper.title}" if paper else "")
+    # In the published table's precision: an ablation's 0.1-0.3 point effects vanish at one decimal.
     return ResultTable(title=title, row_header="setting", rows=tuple(row_labels(rows)),
-                       columns=tuple(columns), cells=tuple(tuple(row) for row in cells))
+                       columns=tuple(columns), cells=tuple(tuple(row) for row in cells),
+                       decimals=paper.decimals if paper is not None else 1)
