@@ -4,7 +4,8 @@
 #   mtc-train experiment=sunrgbd_paper_3d data.root=/data/sunrgbd_trainval
 # Every stage group is composed; the cascade builds the stages it lists (cascade.stages) and, coming
 # after them, sets how they connect.
-# recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch).
+# recipe comes after trainer and data because it sets some of their keys (epochs, clipping, batch;
+# the CPU recipes also halve the synthetic images, so on real data mtc-train warns of them).
 # _self_ comes early so that the groups after it (protocol, experiment) can change this file's keys
 # (eval.seeds, eval.variants, table); protocol comes before experiment so a preset can refine it.
 #   mtc-train -m experiment=synthetic_table1 protocol=paper   (conf/experiment/README.md)

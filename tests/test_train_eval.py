@@ -52,6 +52,19 @@ def test_every_experiment_and_group_composes(tmp_path):
     assert paper.data.batch_size == 8
 
 
+def test_the_cpu_recipe_on_real_data_is_warned_of(tmp_path):
+    """The default recipe halves the synthetic images and trains 9 epochs: on SUN RGB-D (data=sunrgbd
+    without a preset) it shrank the real images to a short side of ~120 without a word."""
+    from mtc.engine.train import cpu_recipe_warning
+
+    warning = cpu_recipe_warning(compose_train(tmp_path, ["data=sunrgbd"]))
+    assert warning.startswith("recipe=laptop (the default) is the synthetic rooms' CPU budget: 9 epochs, training "
+                              "images at a short side in [108, 132], evaluation at 120; on real SUN RGB-D")
+    assert "experiment=sunrgbd_paper_*" in warning
+    for fine in ([], ["data=sunrgbd", "recipe=paper"], ["experiment=sunrgbd_paper_3d"]):
+        assert cpu_recipe_warning(compose_train(tmp_path, fine)) is None, fine
+
+
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     from mtc.engine.train import train

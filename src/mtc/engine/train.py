@@ -104,8 +104,9 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
     fresh_start = fresh_start_warning(cfg)
-    if fresh_start and trainer.is_global_zero:  # under the configuration's print (above it, it scrolled away)
-        log.warning(fresh_start)
+    for warning in (fresh_start, cpu_recipe_warning(cfg)):
+        if warning and trainer.is_global_zero:  # under the configuration's print (above it, it scrolled away)
+            log.warning(warning)
     for logger in trainer.loggers:
         logger.log_hyperparams(OmegaConf.to_container(cfg, resolve=True))
     try:
@@ -220,6 +221,25 @@ def fresh_start_warning(cfg: DictConfig) -> str | None:
         return None
     return (f"ckpt_path=last: {', '.join(map(str, folders))} holds no last.ckpt, so this run's training starts "
             f"from scratch (resume a run with hydra.run.dir=<its folder>)")
+
+
+# The recipes of the synthetic rooms on a CPU budget (conf/recipe), which also halve the image size.
+CPU_RECIPES = ("laptop", "synthetic_small")
+
+
+def cpu_recipe_warning(cfg: DictConfig) -> str | None:
+    """What to say of a CPU recipe on real data (``mtc-train data=sunrgbd`` without a preset): the
+    default recipe trains 9 epochs on images at a short side of ~120 pixels, its budget for the
+    synthetic rooms. None otherwise."""
+    recipe = str((cfg.get("recipe") or {}).get("name"))
+    if recipe not in CPU_RECIPES or str(cfg.data.get("_target_", "")).endswith("SyntheticDataModule"):
+        return None
+    augmentation = cfg.data.get("augmentation") or {}
+    default = " (the default)" if recipe == "laptop" else ""
+    return (f"recipe={recipe}{default} is the synthetic rooms' CPU budget: {cfg.trainer.max_epochs} epochs, "
+            f"training images at a short side in {list(augmentation.get('short_side_range', []))}, evaluation at "
+            f"{cfg.data.get('eval_short_side')}; on real SUN RGB-D the paper's recipe is recipe=paper, or a preset "
+            "experiment=sunrgbd_paper_* (docs/sunrgbd.md)")
 
 
 @contextlib.contextmanager
