@@ -16,10 +16,14 @@ defaults:
   - _self_
 
 partition: null            # sbatch --partition; null: the cluster's default partition
-timeout_min: 4320          # minutes per job: 3 days, a 240-epoch SUN RGB-D training on one GPU with room
-                           # to spare; a job killed at the limit resumes with ckpt_path=last
+timeout_min: 4320          # minutes per job: 3 days. The issue's GPU target puts a 240-epoch SUN RGB-D
+                           # training at ~1 day, but no GPU has measured it yet (docs/sunrgbd.md §5), and a
+                           # painted cascade trains its Painter first in the same job. A job killed at the
+                           # limit resumes when its sweep is rerun into its folder:
+                           #   mtc-train -m ... hydra.sweep.dir=<the sweep> ckpt_path=last
 nodes: ${trainer.num_nodes}
-gpus_per_node: ${trainer.devices}  # GPUs per node, all visible to every task of the node
+gpus_per_node: ${trainer.devices}  # GPUs per node, all visible to every task of the node (a sweep of one-process
+                                   # CPU jobs: hydra.launcher.gpus_per_node=0 hydra.launcher.tasks_per_node=1)
 tasks_per_node: ${.gpus_per_node}  # one task (process) per GPU, as Lightning's DDP expects under SLURM
 cpus_per_task: 8           # data-loading workers (data.num_workers) + the main process
 mem_gb: 64                 # per node
