@@ -65,6 +65,21 @@ def test_the_cpu_recipe_on_real_data_is_warned_of(tmp_path):
         assert cpu_recipe_warning(compose_train(tmp_path, fine)) is None, fine
 
 
+def test_the_paper_recipe_on_another_batch_is_warned_of(tmp_path):
+    """Under DDP data.batch_size is each process's: trainer=ddp's 2 GPUs stepped on 16 scenes at the
+    learning rate of the paper's 8, without a word."""
+    from mtc.engine.train import paper_batch_warning
+
+    paper = compose_train(tmp_path, ["experiment=sunrgbd_paper_3d"])
+    assert paper_batch_warning(paper, 1) is None
+    assert paper_batch_warning(paper, 2) == (
+        "recipe=paper: each optimiser step takes 2 process(es) x data.batch_size=8 = 16 scenes, the paper 8 at the "
+        "same learning rate (data.batch_size=4 keeps it; under DDP the batch size is each process's)")
+    assert "no data.batch_size gives 8 over 3 processes" in paper_batch_warning(paper, 3)
+    assert paper_batch_warning(compose_train(tmp_path, ["experiment=sunrgbd_paper_3d", "data.batch_size=4"]), 2) is None
+    assert paper_batch_warning(compose_train(tmp_path, []), 2) is None   # the CPU recipe has a batch of its own
+
+
 @pytest.fixture(scope="module")
 def trained_run(tmp_path_factory):
     from mtc.engine.train import train

@@ -104,7 +104,7 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
     fresh_start = fresh_start_warning(cfg)
-    for warning in (fresh_start, cpu_recipe_warning(cfg)):
+    for warning in (fresh_start, cpu_recipe_warning(cfg), paper_batch_warning(cfg, trainer.world_size)):
         if warning and trainer.is_global_zero:  # under the configuration's print (above it, it scrolled away)
             log.warning(warning)
     for logger in trainer.loggers:
@@ -240,6 +240,24 @@ def cpu_recipe_warning(cfg: DictConfig) -> str | None:
             f"training images at a short side in {list(augmentation.get('short_side_range', []))}, evaluation at "
             f"{cfg.data.get('eval_short_side')}; on real SUN RGB-D the paper's recipe is recipe=paper, or a preset "
             "experiment=sunrgbd_paper_* (docs/sunrgbd.md)")
+
+
+PAPER_BATCH = 8  # scenes per optimiser step (supplement), the batch recipe=paper's learning rate is for
+
+
+def paper_batch_warning(cfg: DictConfig, world_size: int) -> str | None:
+    """What to say where the paper's recipe steps on another batch than the paper's 8 scenes: under
+    DDP data.batch_size is each process's, so trainer=ddp (2 GPUs) stepped on 16 at the same rate."""
+    if str((cfg.get("recipe") or {}).get("name")) != "paper":
+        return None
+    per_process = int(cfg.data.batch_size)
+    if per_process * world_size == PAPER_BATCH:
+        return None
+    keep = (f"data.batch_size={PAPER_BATCH // world_size} keeps it" if PAPER_BATCH % world_size == 0 else
+            f"no data.batch_size gives {PAPER_BATCH} over {world_size} processes")
+    return (f"recipe=paper: each optimiser step takes {world_size} process(es) x data.batch_size={per_process} = "
+            f"{world_size * per_process} scenes, the paper {PAPER_BATCH} at the same learning rate ({keep}; "
+            "under DDP the batch size is each process's)")
 
 
 @contextlib.contextmanager
