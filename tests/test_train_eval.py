@@ -703,6 +703,22 @@ def test_mixed_precision_trains_every_stage_under_autocast(tmp_path):
     _train_under_autocast(tmp_path, ["trainer.precision=bf16-mixed"], torch.bfloat16)
 
 
+def test_a_true_precision_run_is_evaluated_in_float32_as_mtc_eval_evaluates_it(tmp_path):
+    """trainer.precision=bf16-true leaves the weights in bfloat16: the evaluation after the fit fed
+    them float32 batches and failed, after the whole training."""
+    from mtc.cli.eval import main
+    from mtc.engine.train import train
+
+    train(compose_train(tmp_path, TINY + ["trainer.precision=bf16-true"]))
+    run = tmp_path / "run"
+    stored = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["state_dict"]
+    assert {value.dtype for value in stored.values() if value.is_floating_point()} == {torch.bfloat16}
+    assert main([str(run / "checkpoints" / "last.ckpt"), f"eval.output_dir={tmp_path / 'eval'}", "eval.pictures=0",
+                 "viz.num_scenes=0"]) == 0
+    assert (json.loads((tmp_path / "eval" / "metrics.json").read_text())["runs"]
+            == json.loads((run / "evaluation" / "metrics.json").read_text())["runs"])
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="16-mixed on a GPU needs a CUDA device")
 @pytest.mark.parametrize("precision, dtype", [("16-mixed", torch.float16), ("bf16-mixed", torch.bfloat16)])
 def test_mixed_precision_trains_every_stage_on_cuda(tmp_path, precision, dtype):

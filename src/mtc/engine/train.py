@@ -514,6 +514,9 @@ def evaluate_trained(cfg: DictConfig, model, datamodule, trainer, variants: dict
     # A resumed fit's evaluation is of new weights: the files of the one before (a variant since
     # dropped, detections no longer kept, the training split's table) stood beside its own as if of them.
     shutil.rmtree(output_dir / "evaluation", ignore_errors=True)
+    # In float32, as mtc-eval's: a "-true" precision (bf16-true, 16-true) leaves the weights in its
+    # dtype, and the evaluation of float32 batches failed after the whole training.
+    model.float()
     device = trainer.strategy.root_device
     result = evaluate_model(model, datamodule, seeds=list(cfg.eval.seeds), device=device,
                             iou_thresholds=cfg.eval.get("iou_thresholds"),
