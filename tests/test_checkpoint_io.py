@@ -286,3 +286,26 @@ def test_mtc_eval_evaluates_where_mtc_train_did(monkeypatch):
     assert run_evaluation_device(OmegaConf.create({})).type == "cuda"  # Lightning's default: auto
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
     assert run_evaluation_device(OmegaConf.create({"trainer": {"accelerator": "gpu"}})).type == "cpu"
+
+
+def test_mtc_eval_sets_the_runs_deterministic_mode(monkeypatch):
+    """Lightning sets torch's deterministic mode for mtc-train's process, and on a GPU it switches mtc
+    to its deterministic kernels: mtc-eval, with no Trainer, evaluated such a run with the others."""
+    import os
+
+    from omegaconf import OmegaConf
+
+    from mtc.engine.machine import apply_run_torch_flags
+
+    calls = []
+    monkeypatch.setattr(torch, "use_deterministic_algorithms", lambda mode, **kwargs: calls.append((mode, kwargs)))
+    monkeypatch.setattr(torch.backends.cudnn, "benchmark", True)  # a value neither run sets: left as it was
+    monkeypatch.setenv("CUBLAS_WORKSPACE_CONFIG", "")  # recorded, so that the variable set below is undone
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG")
+    apply_run_torch_flags(OmegaConf.create({"trainer": {"deterministic": None, "benchmark": None}}))
+    assert calls == [] and torch.backends.cudnn.benchmark is True and "CUBLAS_WORKSPACE_CONFIG" not in os.environ
+    apply_run_torch_flags(OmegaConf.create({"trainer": {"deterministic": True}}))
+    assert calls == [(True, {})] and torch.backends.cudnn.benchmark is False
+    assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
+    apply_run_torch_flags(OmegaConf.create({"trainer": {"deterministic": "warn", "benchmark": True}}))
+    assert calls[-1] == (True, {"warn_only": True}) and torch.backends.cudnn.benchmark is True

@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
     from ..engine.logging import quiet_library_notices
-    from ..engine.machine import checked_device, run_evaluation_device
+    from ..engine.machine import apply_run_torch_flags, checked_device, run_evaluation_device
     from ..engine.report import report_model_evaluation
     quiet_library_notices()
 
@@ -152,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if "eval.device" not in settings:
         device = run_evaluation_device(cfg)
+    apply_run_torch_flags(cfg)
     absent = overrides_of_absent_stages(cfg, overrides)
     if absent:  # they would leave the table as it was, and the user thinking it measured them
         print(f"mtc-eval: error: {absent_stages_message(cfg, absent)}", file=sys.stderr)

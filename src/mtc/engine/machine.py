@@ -86,3 +86,26 @@ def run_evaluation_device(cfg):
 
     accelerator = str((cfg.get("trainer") or {}).get("accelerator", "auto"))
     return torch.device("cpu") if accelerator == "cpu" else checked_device(None)
+
+
+def apply_run_torch_flags(cfg) -> None:
+    """The process-wide torch flags that mtc-train's Trainer set from the run's ``trainer.deterministic``
+    and ``trainer.benchmark`` (as Lightning sets them), for mtc-eval, which builds no Trainer. On a GPU
+    deterministic mode also switches mtc to its deterministic kernels (:mod:`mtc.models.deterministic`):
+    without it mtc-eval evaluated a deterministic run with other kernels than the run's evaluation."""
+    import os
+
+    import torch
+
+    trainer = cfg.get("trainer") or {}
+    deterministic, benchmark = trainer.get("deterministic"), trainer.get("benchmark")
+    if deterministic and benchmark is None:
+        benchmark = False
+    if benchmark is not None:
+        torch.backends.cudnn.benchmark = bool(benchmark)
+    if deterministic == "warn":
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    elif isinstance(deterministic, bool):
+        torch.use_deterministic_algorithms(deterministic)
+    if deterministic:
+        os.environ["CUBLAS_WORKSPACE_CONFIG"] = ":4096:8"  # cuBLAS's reproducible workspace, as Lightning sets it
