@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -600,8 +601,13 @@ def test_jobs_that_would_share_a_run_folder_stop_the_sweep(tmp_path, monkeypatch
         assert job_settings_problem(config, rows, ["experiment/rows/table1"], loader).startswith(
             f"job 1 of the sweep (+experiment/rows/table1@_global_=3d2d3d) writes into {shared}, as job 0 of the "
             "sweep (+experiment/rows/table1@_global_=3d3d) does")  # the rows named, not just numbered
-        fixed_subdir = job_settings_problem(config, jobs("hydra.sweep.subdir=x"), ["seed"], loader)
-        assert fixed_subdir.startswith("job 1 of the sweep (seed=1) writes into ") and "/x, as job 0" in fixed_subdir
+        # hydra.sweep.dir holds ${now:...}: a second's tick between two jobs' resolution must not part them
+        compose_job = loader.load_sweep_config
+        monkeypatch.setattr(loader, "load_sweep_config", lambda *args: (compose_job(*args), time.sleep(1.1))[0])
+        fixed_subdir = job_settings_problem(config, [["cascade=3d", "hydra.sweep.subdir=x"],
+                                                     ["cascade=3d3d", "hydra.sweep.subdir=x"]], ["cascade"], loader)
+        assert fixed_subdir.startswith("job 1 of the sweep (cascade=3d3d) writes into ") and "/x, as job 0" in fixed_subdir
+        monkeypatch.setattr(loader, "load_sweep_config", compose_job)
         # a folder per job: Hydra's numbered ones, or the user's own that follow a swept key
         assert job_settings_problem(config, jobs(), ["seed"], loader) is None
         assert job_settings_problem(config, jobs(f"paths.output_dir={shared}/" + "${seed}"), ["seed"], loader) is None

@@ -238,6 +238,10 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     # Submitted jobs run on other machines: what this one has installed (open3d) is not theirs.
     on_this_machine = config.hydra.launcher.get("_target_") in LOCAL_LAUNCHERS
 
+    # Resolved once before any job is composed: load_sweep_config copies the multirun's resolver cache
+    # into each job, so that hydra.sweep.dir's ${now:...} is one time for all jobs, as the launcher's
+    # sweep folder is (resolved per job, two jobs sharing a folder across a second's tick looked apart).
+    OmegaConf.select(config, "hydra.sweep.dir")
     composed: dict[tuple[str, ...], Any] = {}  # a job of each kind, composed once
     folders: dict[str, str] = {}  # run folder -> the job that writes into it
     for number, overrides in enumerate(jobs):
