@@ -425,6 +425,10 @@ def test_maps_painted_at_another_resolution_are_another_source(mixed_root, tmp_p
     with pytest.raises(DataError, match="painted by 'X at short side 48', not by 'X at short side 64'"):
         paint(GroundTruthStage(), datamodule(mixed_root, eval_short_side=64), cache, splits="val",
               source="X", progress=False)
+    # The depth channel's scale and the padding change the maps too: said where not the defaults.
+    other = datamodule(mixed_root, eval_short_side=48, max_depth=10.0, pad_multiple=16)
+    with pytest.raises(DataError, match="not by 'X at short side 48, depth scaled to 10 m, padded to multiples of 16'"):
+        paint(GroundTruthStage(), other, cache, splits="val", source="X", progress=False)
 
 
 def test_the_cache_the_configuration_reads_may_be_the_one_being_written(mixed_root, tmp_path):

@@ -51,10 +51,11 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..data import batch as keys
 from ..data.classes import SEG_CLASS_NAMES
-from ..data.collate import SAMPLE_IMAGE_RGB, padded_size
+from ..data.collate import DEFAULT_PAD_MULTIPLE, SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError, first_few
 from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
 from ..data.sunrgbd import SPLITS, PainterInputs, scene_file_name
+from ..data.transforms import DEFAULT_MAX_DEPTH
 from .evaluate import move_batch
 
 PAINTER_STAGE = "painter"
@@ -333,6 +334,14 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
     # mtc-paint's (the checkpoint's) shared a folder, and maps of two sizes mixed in it unnoticed.
     short_side = getattr(datamodule, "eval_short_side", None)
     source = f"{source} {f'at short side {short_side}' if short_side else 'at native size'}"
+    # So do the depth channel's scale and the padding the network sees, where set to other than their
+    # defaults (unwritten at the defaults, so that the caches painted before keep their source).
+    max_depth = getattr(datamodule, "max_depth", DEFAULT_MAX_DEPTH)
+    pad_multiple = getattr(getattr(datamodule, "collate", None), "pad_multiple", DEFAULT_PAD_MULTIPLE)
+    if max_depth != DEFAULT_MAX_DEPTH:
+        source += f", depth scaled to {max_depth:g} m"
+    if pad_multiple != DEFAULT_PAD_MULTIPLE:
+        source += f", padded to multiples of {pad_multiple}"
     datasets = {split: evaluation_dataset(datamodule, split) for split in chosen}  # fail before writing anything
     wanted = _checked_scene_ids(scene_ids, datasets)
     writer = _open_writer(cache_dir, class_names, source, overwrite)
