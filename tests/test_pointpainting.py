@@ -87,9 +87,10 @@ def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
     assert json.loads((tmp_path / "run" / "status.json").read_text())["status"] == "completed"
 
 
-def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(tmp_path):
+def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(tmp_path, capsys):
     """``ckpt_path=<old run>/checkpoints/last.ckpt`` into a new folder used to train a new Painter and
     resume the Proposer on its paint; it now reads the cache the checkpoint was trained on."""
+    from mtc.cli.eval import main as mtc_eval
     from mtc.engine.pointpainting import paint_of_resumed_run
     from mtc.engine.train import read_resumed, train
 
@@ -107,6 +108,14 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     assert stored.data.painter_cache_dir == str(cache)
     assert stored.painter.ckpt == str(last_checkpoint(old_run / "painter"))
     assert json.loads((new_run / "status.json").read_text())["status"] == "completed"
+    # ... and pins which Painter painted it: the folder painted again by another (mtc-paint ...
+    # paint.overwrite=true) was read by mtc-eval as the paint the cascade had learnt to read.
+    meta = json.loads((cache / "meta.json").read_text())
+    assert stored.data.painter_source == meta["source"]
+    (cache / "meta.json").write_text(json.dumps({**meta, "source": "mtc-paint other.ckpt sha256:0 head=dl3"}))
+    assert mtc_eval([str(last_checkpoint(new_run)), f"eval.output_dir={tmp_path / 'eval'}", "eval.device=cpu"]) == 2
+    assert "the folder was painted again since" in capsys.readouterr().err
+    (cache / "meta.json").write_text(json.dumps(meta))
     # The paint it was trained on is gone: said, naming the folder, before anything trains.
     moved = tmp_path / "moved"
     cache.rename(moved)
@@ -323,15 +332,26 @@ def test_painter_ckpt_of_a_run_without_a_painter_is_a_config_error(tmp_path):
 def test_a_named_cache_without_its_channel_count_gives_it_to_the_config(tmp_path):
     """data.painter_cache_dir without data.painter_channels built a Proposer for 0 painted channels,
     and the fit failed at its first batch."""
-    from mtc.data.painter_cache import PainterCacheWriter
     from mtc.data.errors import DataError
+    from mtc.data.painter_cache import PainterCache, PainterCacheWriter
     from mtc.engine.pointpainting import with_painted_channels
 
-    PainterCacheWriter(tmp_path / "cache", 3, ["background", "a", "b"], downsample=4)
+    PainterCacheWriter(tmp_path / "cache", 3, ["background", "a", "b"], downsample=4, source="Painter A")
     cfg = OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "cache"), "painter_channels": None}})
-    assert with_painted_channels(cfg).data.painter_channels == 3 and cfg.data.painter_channels is None
+    painted = with_painted_channels(cfg)
+    assert painted.data.painter_channels == 3 and cfg.data.painter_channels is None
+    # The paint the run trains on is pinned too: a resume or mtc-eval refuses the folder painted again since.
+    assert painted.data.painter_source == "Painter A"
+    with pytest.raises(DataError, match=r"meta.json: painter cache was painted by 'Painter A', but the run was trained "
+                                        r"on the paint of 'Painter B' \(data.painter_source\): the folder was painted "
+                                        r"again since"):
+        PainterCache(tmp_path / "cache", 3, "Painter B")
     given = OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "cache"), "painter_channels": 5}})
-    assert with_painted_channels(given) is given       # a given count is checked by the DataModule
+    with pytest.raises(DataError, match="painter cache has 3 channels but the configuration expects 5"):
+        with_painted_channels(given)
+    pinned = OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "cache"), "painter_channels": 3,
+                                        "painter_source": "Painter A"}})
+    assert with_painted_channels(pinned) is pinned       # checked by the DataModule
     with pytest.raises(DataError, match="gone: painter cache folder does not exist"):
         with_painted_channels(OmegaConf.create({"data": {"painter_cache_dir": str(tmp_path / "gone"),
                                                          "painter_channels": None}}))

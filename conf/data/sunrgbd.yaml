@@ -17,6 +17,7 @@ eval_short_side: null
 sampling_seed: 0
 painter_cache_dir: null
 painter_channels: null
+painter_source: null          # meta.json's source of the cache the run trained on (set by mtc-train)
 held_out_fold: null            # {index: k, folds: K}: train without fold k of K (cross-fitted painting)
 pin_memory: true
 persistent_workers: true

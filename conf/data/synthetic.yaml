@@ -22,6 +22,7 @@ eval_short_side: null            # evaluate at the native size
 sampling_seed: 0
 painter_cache_dir: null
 painter_channels: null
+painter_source: null          # meta.json's source of the cache the run trained on (set by mtc-train)
 held_out_fold: null            # {index: k, folds: K}: train without fold k of K (cross-fitted painting)
 pin_memory: false
 persistent_workers: false

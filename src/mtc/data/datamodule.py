@@ -62,6 +62,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         eval_short_side: shorter image side for val / test (None: native resolution, no resize).
         painter_cache_dir: painter cache to paint the points from (None: unpainted points).
         painter_channels: channels the painter cache must have (None: accept its meta.json).
+        painter_source: the producer the painter cache must be of (meta.json's ``source``; mtc-train
+            records the one its run trained on, so that a cache painted again since is refused).
         point_cache_dir: the point cache ``mtc-data cache`` wrote (default ``ROOT/mtc_cache``).
         seed: training randomness; None takes ``torch.initial_seed()`` at setup, so
             ``pl.seed_everything`` controls it.
@@ -82,7 +84,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
     def __init__(self, root: str | Path, label_version: str = "v2", num_points: int = 20000, batch_size: int = 8,
                  num_workers: int = 4, augmentation: AugmentationConfig | dict | None = None,
                  eval_short_side: int | None = None, painter_cache_dir: str | Path | None = None,
-                 painter_channels: int | None = None, point_cache_dir: str | Path | None = None,
+                 painter_channels: int | None = None, painter_source: str | None = None,
+                 point_cache_dir: str | Path | None = None,
                  seed: int | None = None, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
                  pad_multiple: int = DEFAULT_PAD_MULTIPLE, pin_memory: bool = True,
                  persistent_workers: bool = False, drop_last: bool = False, eval_batch_size: int | None = None,
@@ -103,6 +106,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         self.eval_short_side = eval_short_side
         self.painter_cache_dir = painter_cache_dir
         self.painter_channels = painter_channels
+        self.painter_source = painter_source
         self.point_cache_dir = point_cache_dir
         self.seed = seed
         self.sampling_seed = sampling_seed
@@ -141,7 +145,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
             self.root, split, label_version=self.label_version, num_points=self.num_points, train=train,
             augmentation=self.augmentation, eval_short_side=self.eval_short_side,
             painter_cache_dir=self.painter_cache_dir if painted else None,
-            painter_channels=self.painter_channels if painted else None, seed=seed,
+            painter_channels=self.painter_channels if painted else None,
+            painter_source=self.painter_source if painted else None, seed=seed,
             sampling_seed=self.sampling_seed, max_depth=self.max_depth, point_cache_dir=self.point_cache_dir,
             scene_ids=self._scene_ids(split))
 

@@ -259,6 +259,7 @@ class SUNRGBDDataset(Dataset):
         eval_short_side: evaluation resize of the shorter image side; None keeps native size.
         painter_cache_dir: a painter cache to paint the points from; None for unpainted points.
         painter_channels: channels the painter cache must have (None: whatever it has).
+        painter_source: the producer the painter cache must be of (None: whatever it is).
         seed: training seed; sampling_seed: evaluation seed (both >= 0).
         max_depth: metres mapped to 1 in the depth channel (DEFAULT_MAX_DEPTH, 8 m).
         point_cache_dir: the reader's point cache (default ``ROOT/mtc_cache``).
@@ -269,7 +270,7 @@ class SUNRGBDDataset(Dataset):
                  num_points: int = 20000, train: bool = False,
                  augmentation: AugmentationConfig | dict | None = None, eval_short_side: int | None = None,
                  painter_cache_dir: str | Path | None = None, painter_channels: int | None = None,
-                 seed: int = 0, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
+                 painter_source: str | None = None, seed: int = 0, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
                  point_cache_dir: str | Path | None = None, scene_ids: list[str] | None = None):
         check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side)
         self.reader = SUNRGBDReader(root, label_version=label_version, cache_dir=point_cache_dir)
@@ -281,7 +282,8 @@ class SUNRGBDDataset(Dataset):
         self.augmentation = AugmentationConfig.from_value(augmentation)
         self.eval_short_side = eval_short_side
         self._check_scene_files()
-        self.painter = PainterCache(painter_cache_dir, painter_channels) if painter_cache_dir is not None else None
+        self.painter = (PainterCache(painter_cache_dir, painter_channels, painter_source)
+                        if painter_cache_dir is not None else None)
         if self.painter is not None:
             self._check_painted()
         self.seed = int(seed)

@@ -266,9 +266,12 @@ class PainterCache:
         root: the cache folder.
         num_channels: the channel count the configuration expects; a cache with another count
             raises DataError (None accepts the cache's).
+        source: the producer the configuration's run was trained on (meta.json's ``source``); a cache
+            painted since by another (``mtc-paint ... paint.overwrite=true`` into the folder) raises
+            DataError (None accepts the cache's).
     """
 
-    def __init__(self, root: str | Path, num_channels: int | None = None):
+    def __init__(self, root: str | Path, num_channels: int | None = None, source: str | None = None):
         self.root = Path(root)
         if not self.root.is_dir():
             raise DataError("painter cache folder does not exist", path=self.root)
@@ -276,6 +279,11 @@ class PainterCache:
         if num_channels is not None and num_channels != self.meta["num_channels"]:
             raise DataError(f"painter cache has {self.meta['num_channels']} channels but the configuration "
                             f"expects {num_channels}", path=self.root / META_FILE)
+        if source is not None and source != self.meta["source"]:
+            raise DataError(f"painter cache was painted by {self.meta['source']!r}, but the run was trained on the "
+                            f"paint of {source!r} (data.painter_source): the folder was painted again since; paint "
+                            "it with the run's Painter, or give its cache (data.painter_cache_dir)",
+                            path=self.root / META_FILE)
 
     @property
     def num_channels(self) -> int:

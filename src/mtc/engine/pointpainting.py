@@ -82,20 +82,24 @@ def needs_painting(cfg: DictConfig) -> bool:
 
 
 def with_painted_channels(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with ``data.painter_channels`` read from the cache's meta.json when a cache is named
-    without it: the Proposer's input width follows from it, and it was taken as 0 (the fit then
-    failed at its first batch, 'expects points with 4 channels ... got 15'). Stored in the run's
-    configuration, so that mtc-eval builds the same model."""
+    """``cfg`` with ``data.painter_channels`` and ``data.painter_source`` read from the cache's
+    meta.json where a cache is named without them. The Proposer's input width follows from the
+    channels, which were taken as 0 (the fit then failed at its first batch, 'expects points with 4
+    channels ... got 15'); the source is the paint the run trains on, so that a resume or mtc-eval
+    refuses the folder once another Painter has painted it. Both are stored in the run's
+    configuration."""
     data = cfg.data
-    if not data.get("painter_cache_dir") or data.get("painter_channels") is not None:
+    if not data.get("painter_cache_dir") or (data.get("painter_channels") is not None
+                                             and data.get("painter_source") is not None):
         return cfg
     from ..data.painter_cache import PainterCache
 
-    channels = PainterCache(data.painter_cache_dir).num_channels
-    log.info("data.painter_channels=%d, from %s", channels, data.painter_cache_dir)
+    cache = PainterCache(data.painter_cache_dir, data.get("painter_channels"), data.get("painter_source"))
+    log.info("data.painter_channels=%d, from %s", cache.num_channels, data.painter_cache_dir)
     cfg = copy.deepcopy(cfg)
     with open_dict(cfg):
-        cfg.data.painter_channels = channels
+        cfg.data.painter_channels = cache.num_channels
+        cfg.data.painter_source = str(cache.meta["source"])
     return cfg
 
 
@@ -115,7 +119,10 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
                           "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
                           "cache (data.painter_cache_dir=PATH)")
     log.info("resuming %s: its painter cache %s, not a new Painter", checkpoint, cache)
-    return _painted_config(cfg, cache, stored.data.get("painter_channels"), stored.get("painter", {}).get("ckpt"))
+    resumed = _painted_config(cfg, cache, stored.data.get("painter_channels"), stored.get("painter", {}).get("ckpt"))
+    with open_dict(resumed):
+        resumed.data.painter_source = stored.data.get("painter_source")  # the paint it trained on
+    return resumed
 
 
 def cross_fit_folds(cfg: DictConfig) -> int:
