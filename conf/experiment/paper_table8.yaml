@@ -1,5 +1,7 @@
 # @package _global_
 # Table 8: the first 2D network's backbone (painter/backbone=resnet18|50|101) in 2D->3D->2D->3D,
+# the supplement's "larger initial 2D backbones" table (the seventh table of the paper's source; Table 8
+# as paper_results.yaml names it),
 # each evaluated with 1, 2 and 3 passes (base recursions_1; variants recursions_2, recursions_3).
 # Deviation: the paper trains the cascade on ResNet18 paint and swaps the Painter at inference;
 # here each job trains its cascade on its own Painter's paint (README.md, "Table 8").

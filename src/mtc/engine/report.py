@@ -4,6 +4,7 @@ precision-recall curves of a 3D cascade (``pr_curves.npz`` / ``pr_curves.png``).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
@@ -148,9 +149,8 @@ def print_run_summary(output_dir: Path, seconds: float, console: Console | None 
     minutes, rest = divmod(round(seconds), 60)
     lines = [f"[bold]mtc-train finished in {minutes} min {rest:02d} s[/bold]: {output_dir}"]
     metrics = output_dir / "evaluation" / "metrics.json"
-    from ..report.sweep import read_metrics
-
-    mean = read_metrics(metrics).mean if metrics.is_file() else {}
+    written = json.loads(metrics.read_text()).get("mean", {}) if metrics.is_file() else {}
+    mean = {key: math.nan if value is None else value for key, value in written.items()}  # null: NaN
     shown = [key for key in SUMMARY_METRICS if key in mean]
     shown += [key for key in mean if key.endswith("/mIoU") and key.count("/") == 2]  # <stage>/<head>/mIoU
     if shown:
