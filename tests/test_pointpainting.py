@@ -82,7 +82,7 @@ def test_resuming_a_painted_cascade_reuses_its_painter(tmp_path):
         train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=2", "ckpt_path=last"]))
     assert digest(painter) == before
     # Resuming in place is what the checkpoint folder is kept for: Lightning's "Checkpoint directory
-    # ... exists and is not empty" is muted for that fit (mtc.engine.train.resume_in_place_quiet).
+    # ... exists and is not empty" is muted for that fit (mtc.engine.resume_checks.resume_in_place_quiet).
     assert not [w for w in caught if "exists and is not empty" in str(w.message)]
     assert json.loads((tmp_path / "run" / "status.json").read_text())["status"] == "completed"
 
@@ -92,7 +92,8 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     resume the Proposer on its paint; it now reads the cache the checkpoint was trained on."""
     from mtc.cli.eval import main as mtc_eval
     from mtc.engine.pointpainting import paint_of_resumed_run
-    from mtc.engine.train import read_resumed, train
+    from mtc.engine.resume_checks import read_resumed
+    from mtc.engine.train import train
 
     train(compose_train(tmp_path, PAINTED + ["trainer.max_epochs=1"]))
     old_run = tmp_path / "run"

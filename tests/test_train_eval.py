@@ -271,7 +271,8 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     """Lightning restores the optimiser and the scheduler (milestones, base LRs) from the checkpoint:
     recipe values changed for the resume used to be written to config.yaml and never applied."""
     from mtc.engine.build import ConfigError
-    from mtc.engine.train import check_resumed_recipe, fit_and_evaluate, read_resumed
+    from mtc.engine.resume_checks import check_resumed_recipe, read_resumed
+    from mtc.engine.train import fit_and_evaluate
 
     tmp_path, _, _ = trained_run
     before = sorted((tmp_path / "run").rglob("*"))
@@ -350,7 +351,7 @@ def test_a_fresh_fit_into_a_folder_holding_a_runs_checkpoints_is_refused(trained
 def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path):
     from mtc.engine.build import ConfigError
     from mtc.engine.pointpainting import painter_run_config
-    from mtc.engine.train import check_resume_checkpoint, fresh_start_warning
+    from mtc.engine.resume_checks import check_resume_checkpoint, fresh_start_warning
 
     cfg = compose_train(tmp_path, ["cascade=3d", "ckpt_path=last"])
     assert check_resume_checkpoint(cfg) is None

@@ -29,7 +29,7 @@ Painter of step 1, which every later use of the model (mtc-eval, new scenes) pai
 **Resume.** ``mtc-train ... ckpt_path=last`` on a painted cascade's folder does not train its Painters
 again: a Painter run of this folder that completed is reused, one that was killed is resumed from its
 own last checkpoint. A fresh run into a folder that holds the cascade's checkpoints is refused
-(:func:`mtc.engine.train.check_no_earlier_run`); one into a folder with only a Painter run (killed
+(:func:`mtc.engine.resume_checks.check_no_earlier_run`); one into a folder with only a Painter run (killed
 before the cascade's first checkpoint) retrains the Painters and repaints its own cache from
 scratch (an old Painter's maps never mix with a new one's). A resume from a checkpoint file
 (``ckpt_path=<run>/checkpoints/last.ckpt``, into any folder) trains on the paint that checkpoint

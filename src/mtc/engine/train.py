@@ -20,7 +20,6 @@ import logging
 import os
 import shutil
 import time
-import warnings
 from pathlib import Path
 
 import pytorch_lightning as pl
@@ -28,13 +27,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..cli.values import override_key
-from ..data.classes import NUM_SEG_CLASSES
-from ..data.errors import first_few
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
 from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer,
-                    checkpoint_callback_configs)
-from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights, read_checkpoint
+                    weight_shapes, with_stand_in_paint)
+from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
+from .resume_checks import (check_no_earlier_run, check_resume_checkpoint, check_resumed_cascade, check_resumed_recipe,
+                            check_resumed_weights, fresh_start_warning, read_resumed, resume_in_place_quiet)
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import job_status
@@ -45,10 +44,6 @@ from .pointpainting import (CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN, cross_
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
-LIGHTNING_CHECKPOINT_NAMES = ("hpc", "registry")  # ckpt_path values Lightning resolves (registry:<name>:<version>)
-# What Lightning restores from a checkpoint on resume, whatever the configuration says (recipe.*):
-# the optimiser's hyperparameters, and the scheduler's state with its milestones and base LRs.
-RESTORED_RECIPE_KEYS = ("optimizer", "weight_decay", "scheduler")
 
 log = logging.getLogger(__name__)
 
@@ -183,46 +178,6 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
         return
 
 
-def checkpoint_folders(cfg: DictConfig) -> list[Path] | None:
-    """The folders of the configured checkpoint callbacks, where Lightning's ``ckpt_path=last`` looks
-    for a ``last*.ckpt``; None where one is not a local folder known before the fit (no ``dirpath``:
-    Lightning picks it at setup; a URL), and [] without a checkpoint callback."""
-    folders = set()
-    for callback in checkpoint_callback_configs(cfg):
-        dirpath = callback.get("dirpath")
-        if not dirpath or "://" in str(dirpath):
-            return None
-        folders.add(Path(str(dirpath)))
-    return sorted(folders)
-
-
-def resume_folders(cfg: DictConfig) -> list[Path]:
-    """The checkpoint folders, or the run's ``checkpoints/`` where they are not known before the fit."""
-    folders = checkpoint_folders(cfg)
-    return [Path(cfg.paths.output_dir) / "checkpoints"] if folders is None else folders
-
-
-def newest_last_checkpoint(cfg: DictConfig) -> Path | None:
-    """What ``ckpt_path=last`` resumes from, as Lightning picks it: the newest ``last*.ckpt`` of the
-    checkpoint folders (:func:`resume_folders`)."""
-    candidates = [path for folder in resume_folders(cfg) for path in folder.glob("last*.ckpt")]
-    return max(candidates, key=lambda path: path.stat().st_mtime) if candidates else None
-
-
-def fresh_start_warning(cfg: DictConfig) -> str | None:
-    """What to say of ``ckpt_path=last`` where the checkpoint folders hold no ``last*.ckpt``:
-    Lightning would start from scratch, in words that advise ``ModelCheckpoint(save_last=True)``
-    (which every mtc run has). A warning, not an error: SLURM's requeue idiom passes
-    ``ckpt_path=last`` to a job's first start too. None where Lightning finds one, or where the
-    folders are not known before the fit (its own warning then stands). A painted cascade's Painter
-    run has folders of its own."""
-    folders = checkpoint_folders(cfg)
-    if str(cfg.get("ckpt_path")) != "last" or not folders or newest_last_checkpoint(cfg) is not None:
-        return None
-    return (f"ckpt_path=last: {', '.join(map(str, folders))} holds no last.ckpt, so this run's training starts "
-            f"from scratch (resume a run with hydra.run.dir=<its folder>)")
-
-
 # The recipes of the synthetic rooms on a CPU budget (conf/recipe), which also halve the image size.
 CPU_RECIPES = ("laptop", "synthetic_small")
 
@@ -260,130 +215,6 @@ def paper_batch_warning(cfg: DictConfig, world_size: int) -> str | None:
             "under DDP the batch size is each process's)")
 
 
-@contextlib.contextmanager
-def resume_in_place_quiet(cfg: DictConfig, resumed: Path | None):
-    """Lightning warns at every fit whose checkpoint folder is not empty. A resume from a checkpoint
-    of that very folder (``ckpt_path=last``, or its file named) is what the folder is kept for, so
-    there, and only for this fit, the warning is muted; a resume from elsewhere into a folder of
-    other checkpoints keeps it."""
-    if resumed is None or resumed.resolve().parent not in {folder.resolve() for folder in resume_folders(cfg)}:
-        yield
-        return
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=r"Checkpoint directory .* exists and is not empty")
-        yield
-
-
-def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
-    """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (where there is no
-    ``last*.ckpt``, :func:`fresh_start_warning` says so), or a name Lightning resolves itself
-    (``hpc``, ``registry...``). Returns the file the fit resumes from -- for ``last`` the newest
-    ``last*.ckpt`` of the checkpoint folders, Lightning's pick (:func:`newest_last_checkpoint`) -- or
-    None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
-    ckpt_path = cfg.get("ckpt_path")
-    if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
-        return None
-    if str(ckpt_path) == "last":
-        return newest_last_checkpoint(cfg)
-    if not Path(ckpt_path).is_file():
-        raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
-                          "hydra.run.dir=<run folder> resumes a run)")
-    return Path(ckpt_path)
-
-
-def check_no_earlier_run(run_dir: Path) -> None:
-    """A fresh fit into a run folder that holds checkpoints (``hydra.run.dir`` of an earlier run)
-    would replace its last.ckpt, config.yaml and evaluation without a word, and leave its other
-    checkpoints beside the new ones: refused, naming the ways on."""
-    found = sorted((run_dir / "checkpoints").glob("*.ckpt")) if (run_dir / "checkpoints").is_dir() else []
-    if found:
-        raise ConfigError(f"{run_dir} holds an earlier run's checkpoints ({found[0].name}"
-                          f"{f' and {len(found) - 1} more' if len(found) > 1 else ''}): resume it with "
-                          "ckpt_path=last, or train into another folder (leave hydra.run.dir out for a new "
-                          "one, or delete this one)")
-
-
-def read_resumed(checkpoint: Path) -> tuple[DictConfig, dict[str, tuple[int, ...]]]:
-    """(the stored configuration, ``{name: shape}`` of the weights) of the checkpoint a fit resumes
-    from, read once; ConfigError naming the file where it cannot be read."""
-    try:
-        content = read_checkpoint(checkpoint)
-    except CheckpointError as error:
-        raise ConfigError(f"ckpt_path: {error}") from error
-    return (OmegaConf.create(content["mtc_config"]),
-            {name: tuple(value.shape) for name, value in content["state_dict"].items()})
-
-
-def _leaves(node, prefix: str) -> dict[str, object]:
-    if not isinstance(node, dict):
-        return {prefix: node}
-    return {key: value for name, child in node.items() for key, value in _leaves(child, f"{prefix}.{name}").items()}
-
-
-def check_resumed_cascade(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
-    """A resumed fit loads every weight of its checkpoint into the configured cascade: one of other
-    stages failed inside the fit, after the data and any Painter were prepared, with PyTorch's
-    list of missing keys. ConfigError naming both cascades, before anything runs."""
-    now, then = list(cfg.cascade.stages), list((stored.get("cascade") or {}).get("stages") or [])
-    if then and now != then:
-        raise ConfigError(f"ckpt_path={checkpoint}: it holds cascade {stored.cascade.get('name', '?')} "
-                          f"(stages {then}), not the configured cascade {cfg.cascade.get('name', '?')} "
-                          f"(stages {now}); resume it with its own cascade, or start the stages from it "
-                          f"with <stage>.ckpt=... instead")
-
-
-def check_resumed_weights(cfg: DictConfig, stored: DictConfig, stored_shapes: dict[str, tuple[int, ...]],
-                          checkpoint: Path) -> None:
-    """The same stages with other settings -- ``proposer=votenet`` on the resume of a votenet_small
-    run, a preset left off the command line -- failed inside the fit, after the data and any Painter
-    were prepared, with PyTorch's size mismatches. ConfigError naming a weight that differs and the
-    stage settings that differ, before anything runs."""
-    configured = weight_shapes(cfg)
-    changed = sorted(name for name in configured.keys() | stored_shapes.keys()
-                     if configured.get(name) != stored_shapes.get(name))
-    if not changed:
-        return
-
-    def said(shape) -> str:
-        return "absent" if shape is None else f"({', '.join(map(str, shape))})"
-
-    def leaves(config, group: str) -> dict[str, object]:
-        node = config.get(group)
-        return {} if node is None else _leaves(OmegaConf.to_container(node, resolve=True), group)
-
-    settings = []
-    for group in (name for name in cfg.cascade.stages if name in STAGE_GROUPS):
-        now, then = leaves(cfg, group), leaves(stored, group)
-        settings += [f"{key}={now.get(key)} (the checkpoint's: {then.get(key)})"
-                     for key in sorted(now.keys() | then.keys()) if now.get(key) != then.get(key)]
-    example = changed[0]
-    raise ConfigError(
-        f"ckpt_path={cfg.ckpt_path}: the weights in {checkpoint} do not fit the configured networks "
-        f"({len(changed)} differ, e.g. {example}: {said(stored_shapes.get(example))} in the checkpoint, "
-        f"{said(configured.get(example))} as configured)"
-        + (f"; the stage settings that differ: {first_few(settings, 3, '; ')}" if settings else "")
-        + "; resume with the run's own settings (its config.yaml), or start a new run from its weights "
-          "(<stage>.ckpt=PATH)")
-
-
-def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) -> None:
-    """A resumed fit takes the optimiser's hyperparameters and the scheduler's state (milestones,
-    base LRs) from its checkpoint, whatever the configuration says: a recipe changed for the resume
-    would be recorded in config.yaml and the new checkpoint, and never applied. ConfigError naming
-    every such key (a key only one side has is not compared: a recipe option newer than the run)."""
-    def leaves(config) -> dict[str, object]:
-        recipe = OmegaConf.to_container(config.get("recipe") or OmegaConf.create(), resolve=True)
-        return {key: value for part in RESTORED_RECIPE_KEYS if part in recipe
-                for key, value in _leaves(recipe[part], f"recipe.{part}").items()}
-
-    now, then = leaves(cfg), leaves(stored)
-    changed = [f"{key}={now[key]} (the checkpoint's: {then[key]})" for key in now if key in then and now[key] != then[key]]
-    if changed:
-        raise ConfigError(f"ckpt_path={cfg.ckpt_path}: a resumed run continues the optimizer and learning-rate "
-                          f"schedule stored in {checkpoint}, so {', '.join(changed)} would not take effect; resume "
-                          "with the checkpoint's values, or start a new run from its weights (<stage>.ckpt=PATH)")
-
-
 def check_evaluation(cfg: DictConfig, on_this_machine: bool = True) -> None:
     """Before anything is trained: the evaluation's and the figures' settings, and (``on_this_machine``:
     the run is on this machine, not submitted to another) open3d where the figures' PLY needs it
@@ -408,17 +239,6 @@ def check_cascade_builds(cfg: DictConfig) -> None:
     where they are not set (the widths do not decide whether a setting is valid)."""
     build_datamodule(cfg)
     check_training_batch_size(cfg, build_model(with_stand_in_paint(cfg), load_init_weights=False))
-
-
-def with_stand_in_paint(cfg: DictConfig) -> DictConfig:
-    """``cfg`` with ``data.painter_channels`` set to the Painter's classes where a painted cascade
-    does not know them yet (only its painting gives them): enough to build the stages."""
-    if not cfg.cascade.get("painter", False) or cfg.data.get("painter_channels") is not None:
-        return cfg
-    preview = copy.deepcopy(cfg)
-    with open_dict(preview):
-        preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
-    return preview
 
 
 def check_settings(cfg: DictConfig, on_this_machine: bool = True) -> None:
@@ -589,12 +409,6 @@ def check_variants(cfg: DictConfig) -> dict[str, list[str]]:
                                   f"({', '.join(changed[:3])}{', ...' if len(changed) > 3 else ''}), which only a "
                                   f"retraining can; a variant may only change inference settings")
     return variants
-
-
-def weight_shapes(cfg: DictConfig) -> dict[str, tuple[int, ...]]:
-    """``{name: shape}`` of the weights of the model ``cfg`` describes, built without reading any file."""
-    model = build_model(with_stand_in_paint(cfg), load_init_weights=False)
-    return {key: tuple(value.shape) for key, value in model.state_dict().items()}
 
 
 def rebuild_with_overrides(model, overrides: list[str]):
