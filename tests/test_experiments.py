@@ -606,7 +606,8 @@ def test_jobs_that_would_share_a_run_folder_stop_the_sweep(tmp_path, monkeypatch
         monkeypatch.setattr(loader, "load_sweep_config", lambda *args: (compose_job(*args), time.sleep(1.1))[0])
         fixed_subdir = job_settings_problem(config, [["cascade=3d", "hydra.sweep.subdir=x"],
                                                      ["cascade=3d3d", "hydra.sweep.subdir=x"]], ["cascade"], loader)
-        assert fixed_subdir.startswith("job 1 of the sweep (cascade=3d3d) writes into ") and "/x, as job 0" in fixed_subdir
+        assert fixed_subdir.startswith("job 1 of the sweep (cascade=3d3d) writes into ")
+        assert "/x, as job 0" in fixed_subdir
         monkeypatch.setattr(loader, "load_sweep_config", compose_job)
         # a folder per job: Hydra's numbered ones, or the user's own that follow a swept key
         assert job_settings_problem(config, jobs(), ["seed"], loader) is None

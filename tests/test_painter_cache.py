@@ -213,7 +213,8 @@ def test_corrupt_files_are_reported(written: Path):
     with pytest.raises(DataError, match="corrupt"):
         cache.read_map("2", (HEIGHT, WIDTH))
     # a compressed map whose deflate stream is damaged: zlib.error, naming neither scene nor file
-    compressed = PainterCacheWriter(written / "compressed", 3, compressed=True).write("2", affine_probabilities(HEIGHT, WIDTH))
+    compressed = PainterCacheWriter(written / "compressed", 3, compressed=True).write(
+        "2", affine_probabilities(HEIGHT, WIDTH))
     whole = bytearray(compressed.read_bytes())
     start = whole.index(b"probs.npy") + len("probs.npy") + 200  # inside the member's deflate data
     whole[start:start + 8] = bytes(byte ^ 0x55 for byte in whole[start:start + 8])

@@ -392,7 +392,8 @@ def test_variants_make_rows_and_match_table_4(tmp_path):
     assert table.rows == ("all jobs", "all jobs · points_1024")   # nothing but the variant varies
     paper_map = table.columns.index("paper mAP")
     assert [row[paper_map].mean for row in table.cells] == pytest.approx([0.3109, 0.3135])
-    # as Table 4 publishes them, two decimals (at one, 31.09 / 31.35 read 31.1 / 31.4; Table 6's 31.79 / 31.80 one number)
+    # as Table 4 publishes them, two decimals (at one, 31.09 / 31.35 read 31.1 / 31.4, and Table 6's
+    # 31.79 / 31.80 one number)
     assert [row[paper_map] for row in table.formatted()] == ["31.09", "31.35"]
     assert table.cells[1][table.columns.index("paper 2D mIoU")].mean == pytest.approx(0.5135)
     variant = report.rows[1]

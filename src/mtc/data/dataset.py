@@ -270,7 +270,8 @@ class SUNRGBDDataset(Dataset):
                  num_points: int = 20000, train: bool = False,
                  augmentation: AugmentationConfig | dict | None = None, eval_short_side: int | None = None,
                  painter_cache_dir: str | Path | None = None, painter_channels: int | None = None,
-                 painter_source: str | None = None, seed: int = 0, sampling_seed: int = 0, max_depth: float = DEFAULT_MAX_DEPTH,
+                 painter_source: str | None = None, seed: int = 0, sampling_seed: int = 0,
+                 max_depth: float = DEFAULT_MAX_DEPTH,
                  point_cache_dir: str | Path | None = None, scene_ids: list[str] | None = None):
         check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side)
         self.reader = SUNRGBDReader(root, label_version=label_version, cache_dir=point_cache_dir)

@@ -27,7 +27,7 @@ from typing import Any
 
 from hydra.experimental.callback import Callback
 
-from ..cli.values import override_key
+from ..cli.values import override_key, parse_value, split_override
 from .job_status import expand_sweep
 
 # The settings that the SLURM launcher's request is made of, and the groups that set them.
@@ -262,7 +262,7 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
             with open_dict(job_config):
                 for override in overrides:  # a seed-only sibling of the composed job: its own seed
                     if override_key(override) in UNCHECKED_KEYS:
-                        OmegaConf.update(job_config, override_key(override), parse_value(override))
+                        OmegaConf.update(job_config, override_key(override), parse_value(*split_override(override)))
                 job_config.hydra.job.id = number
                 job_config.hydra.job.num = number
             hydra_config.set_config(job_config)
@@ -284,13 +284,6 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
         finally:
             hydra_config.cfg = previous
     return None
-
-
-def parse_value(override: str):
-    """The value of a one-value override (``seed=3`` -> 3), as Hydra parses it."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    return OverridesParser.create().parse_override(override).value()
 
 
 def shared_folder_problem(task, name: str, folders: dict[str, str]) -> str | None:

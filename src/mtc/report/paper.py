@@ -249,7 +249,8 @@ PAPER_TABLES: tuple[PaperTable, ...] = (
                decimals=1),
     PaperTable("table2_head_fusion", "Table 2: 2D-to-3D fusion (train / test)", ("fusion_train", "fusion_test"),
                ("refiner.fusion_train", "refiner.fusion_test", "refiner.segmentation_stage"),
-               ("table2", "head_fusion", "fusion_2d"), _table2, lambda row, evaluation: (row, evaluation or row), AT_512),
+               ("table2", "head_fusion", "fusion_2d"), _table2, lambda row, evaluation: (row, evaluation or row),
+               AT_512),
     PaperTable("table3_3d_baseline", "Table 3: VoteNet schedules vs 3d3d", ("cascade", "epochs"),
                ("trainer.max_epochs", "cascade"), ("table3", "baseline", "schedule"), _table3,
                lambda row, evaluation: _table3_key(row), ((POINTS_PER_ROI, (None, 512)),)),   # VoteNet: no Refiner
