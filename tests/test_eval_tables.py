@@ -124,6 +124,20 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
     assert target.read_text() == "new contents\n" and os.listdir(tmp_path) == ["table.md"]
 
 
+def test_an_exclusive_write_creates_the_file_only_where_none_is(tmp_path):
+    """Two first paintings of one folder both found no meta.json, and the second's replaced the
+    first's: an exclusive write leaves an existing file as it is and says so."""
+    from mtc.io import atomic_write
+
+    target = tmp_path / "meta.json"
+    with atomic_write(target, "w", encoding="utf-8", exclusive=True) as stream:
+        stream.write("first")
+    with pytest.raises(FileExistsError):
+        with atomic_write(target, "w", encoding="utf-8", exclusive=True) as stream:
+            stream.write("second")
+    assert target.read_text() == "first" and os.listdir(tmp_path) == ["meta.json"]  # no temporary file left
+
+
 def test_bad_result_type():
     with pytest.raises(ValueError, match="DetectionResult, a RepeatedResult or a dict"):
         metrics_table(np.zeros(3))

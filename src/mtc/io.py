@@ -25,8 +25,11 @@ ARRAY_FILE_ERRORS = (OSError, ValueError, EOFError, KeyError, SyntaxError, NotIm
 
 
 @contextlib.contextmanager
-def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None) -> Iterator[IO]:
-    """``with atomic_write(path) as stream: ...`` -- the file appears at ``path`` only on success."""
+def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None,
+                 exclusive: bool = False) -> Iterator[IO]:
+    """``with atomic_write(path) as stream: ...`` -- the file appears at ``path`` only on success.
+    ``exclusive``: only where ``path`` does not exist, else FileExistsError (``path`` untouched),
+    decided by the last step, a hard link, which of two writers creating the file at once only one wins."""
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_write mode must be 'w' or 'wb', got {mode!r}")
     path = Path(path)
@@ -41,7 +44,11 @@ def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(temporary, 0o666 & ~umask)
-        os.replace(temporary, path)
+        if exclusive:
+            os.link(temporary, path)
+            os.unlink(temporary)
+        else:
+            os.replace(temporary, path)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise

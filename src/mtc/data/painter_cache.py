@@ -185,7 +185,11 @@ class PainterCacheWriter:
             raise ValueError(f"invalid painter cache settings: {error.reason}") from error
         meta_path = self.root / META_FILE
         self.existing_source = ""   # the producer an existing cache records ("" for a new one)
-        if meta_path.exists():
+        # Created exclusively: two first paintings of one folder both found no meta.json, and the
+        # second's overwrote the first's while both wrote maps, two producers' maps under one source.
+        try:
+            self._write_meta(exclusive=True)
+        except FileExistsError:
             existing = read_meta(self.root)
             keys = ("num_channels", "channel_names", "dtype", "downsample")
             different = [k for k in keys if existing.get(k) != meta[k]]
@@ -194,12 +198,11 @@ class PainterCacheWriter:
                                 f"({', '.join(f'{k}: {existing.get(k)!r} vs {meta[k]!r}' for k in different)})",
                                 path=meta_path)
             self.existing_source = str(existing.get("source", ""))
-        else:
-            self._write_meta()
 
-    def _write_meta(self) -> None:
+    def _write_meta(self, exclusive: bool = False) -> None:
         text = json.dumps(self.meta, indent=2).encode()
-        _atomic_write(self.root / META_FILE, lambda stream: stream.write(text))
+        with atomic_write(self.root / META_FILE, "wb", exclusive=exclusive) as stream:
+            stream.write(text)
 
     def clear(self) -> int:
         """Remove every map and record this writer's source in meta.json; returns the maps removed."""
