@@ -124,11 +124,16 @@ def test_writes_are_atomic(tmp_path, monkeypatch):
     assert target.read_text() == "new contents\n" and os.listdir(tmp_path) == ["table.md"]
 
 
-def test_an_exclusive_write_creates_the_file_only_where_none_is(tmp_path):
+@pytest.mark.parametrize("hard_links", [True, False])
+def test_an_exclusive_write_creates_the_file_only_where_none_is(tmp_path, monkeypatch, hard_links):
     """Two first paintings of one folder both found no meta.json, and the second's replaced the
-    first's: an exclusive write leaves an existing file as it is and says so."""
+    first's: an exclusive write leaves an existing file as it is and says so (on a file system
+    without hard links too, by a check before the rename)."""
+    import mtc.io
     from mtc.io import atomic_write
 
+    if not hard_links:
+        monkeypatch.setattr(mtc.io.os, "link", lambda *args: (_ for _ in ()).throw(PermissionError(1, "no links")))
     target = tmp_path / "meta.json"
     with atomic_write(target, "w", encoding="utf-8", exclusive=True) as stream:
         stream.write("first")

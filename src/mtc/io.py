@@ -44,11 +44,19 @@ def atomic_write(path: str | Path, mode: str = "wb", encoding: str | None = None
         umask = os.umask(0)
         os.umask(umask)
         os.chmod(temporary, 0o666 & ~umask)
-        if exclusive:
-            os.link(temporary, path)
-            os.unlink(temporary)
-        else:
+        if not exclusive:
             os.replace(temporary, path)
+        else:
+            try:
+                os.link(temporary, path)
+            except FileExistsError:
+                raise
+            except OSError:  # no hard links on this file system (FAT, some network ones): a check, then the rename
+                if path.exists():
+                    raise FileExistsError(17, "File exists", str(path)) from None
+                os.replace(temporary, path)
+            else:
+                os.unlink(temporary)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise

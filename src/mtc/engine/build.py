@@ -210,16 +210,15 @@ def build_model(cfg: DictConfig, load_init_weights: bool = True) -> CascadeModul
     return model
 
 
-
 def with_stand_in_paint(cfg: DictConfig) -> DictConfig:
     """``cfg`` with ``data.painter_channels`` set to the Painter's classes where a painted cascade
     does not know them yet (only its painting gives them): enough to build the stages."""
+    from ..data.classes import NUM_SEG_CLASSES
+
     if not cfg.cascade.get("painter", False) or cfg.data.get("painter_channels") is not None:
         return cfg
     preview = copy.deepcopy(cfg)
     with open_dict(preview):
-        from ..data.classes import NUM_SEG_CLASSES
-
         preview.data.painter_channels = int(preview.painter.get("num_classes") or NUM_SEG_CLASSES)
     return preview
 
@@ -228,6 +227,7 @@ def weight_shapes(cfg: DictConfig) -> dict[str, tuple[int, ...]]:
     """``{name: shape}`` of the weights of the model ``cfg`` describes, built without reading any file."""
     model = build_model(with_stand_in_paint(cfg), load_init_weights=False)
     return {key: tuple(value.shape) for key, value in model.state_dict().items()}
+
 
 def build_datamodule(cfg: DictConfig):
     return _instantiate("data", cfg.data)

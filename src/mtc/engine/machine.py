@@ -76,7 +76,6 @@ def checked_device(name: str | None):
     return device
 
 
-
 def run_evaluation_device(cfg):
     """Where mtc-train evaluated the run of ``cfg`` after its fit, if that can run here: the CPU for
     ``trainer.accelerator=cpu``, else cuda when available. mtc-eval's default device, so that it
