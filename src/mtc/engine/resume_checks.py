@@ -184,7 +184,8 @@ def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
                 for key, value in _leaves(recipe[part], f"recipe.{part}").items()}
 
     now, then = leaves(cfg), leaves(stored)
-    changed = [f"{key}={now[key]} (the checkpoint's: {then[key]})" for key in now if key in then and now[key] != then[key]]
+    changed = [f"{key}={now[key]} (the checkpoint's: {then[key]})"
+               for key in now if key in then and now[key] != then[key]]
     if changed:
         raise ConfigError(f"ckpt_path={cfg.ckpt_path}: a resumed run continues the optimizer and learning-rate "
                           f"schedule stored in {checkpoint}, so {', '.join(changed)} would not take effect; resume "

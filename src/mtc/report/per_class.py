@@ -93,7 +93,8 @@ def per_class_markdown(entries: Sequence[PerClass]) -> str:
             lines.append(f"| {entry.label} | {entry.trainings} | " + " | ".join(cells) + " |")
             if entry.paper:
                 cells = [_percent(entry.best.get(name, math.nan), math.nan) for name in classes]
-                lines.append(f"| best training ({entry.label}: job {entry.best_job}) | 1 | " + " | ".join(cells) + " |")
+                best = f"best training ({entry.label}: job {entry.best_job})"
+                lines.append(f"| {best} | 1 | " + " | ".join(cells) + " |")
                 cells = [f"{entry.paper[name]:.1f}" if name in entry.paper else "-" for name in classes]
                 lines.append(f"| paper, best model ({entry.label}) | | " + " | ".join(cells) + " |")
         sections.append("\n".join(lines) + "\n")

@@ -167,7 +167,8 @@ def _per_training(results: Sequence[tuple[str, RepeatedResult]]) -> RepeatedResu
 
 
 def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, RepeatedResult]],
-         variant_overrides: Sequence[str] = (), **variant_problems) -> Row:
+         variant_overrides: Sequence[str] = (), jobs_without_variant: tuple[str, ...] = (),
+         other_variant_overrides: tuple[tuple[str, ...], ...] = ()) -> Row:
     def score(item) -> float:
         _, config, result = item
         key = headline_key(config, result.mean)
@@ -179,7 +180,8 @@ def _row(setting: dict, variant: str | None, trainings: list[tuple[Job, dict, Re
                config=best_config, headline=headline_key(best_config, best.mean),
                all=_pool([(job.name, result) for job, _, result in trainings]), best=best, best_job=best_job.name,
                segmentation=segmentation_keys(best_config, best.mean), variant_overrides=tuple(variant_overrides),
-               trainings=_per_training([(job.name, result) for job, _, result in trainings]), **variant_problems)
+               trainings=_per_training([(job.name, result) for job, _, result in trainings]),
+               jobs_without_variant=jobs_without_variant, other_variant_overrides=other_variant_overrides)
 
 
 def build_rows(sweep: Sweep, ignored_keys: Sequence[str] = DEFAULT_IGNORED_KEYS,
