@@ -130,6 +130,11 @@ def test_build_trainer_keeps_the_users_plugins_and_drops_the_bar_when_switched_o
     trainer = build_trainer(cfg)
     assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
     assert type(trainer.strategy.precision_plugin).__name__ == "DoublePrecision"
+    with open_dict(cfg):  # one plugin as a mapping, not a list (its merge with the list failed, naming no key)
+        cfg.trainer.plugins = {"_target_": "pytorch_lightning.plugins.precision.DoublePrecision"}
+    trainer = build_trainer(cfg)
+    assert isinstance(trainer.strategy.checkpoint_io, AtomicCheckpointIO)
+    assert type(trainer.strategy.precision_plugin).__name__ == "DoublePrecision"
 
 
 def test_cpu_ddp_with_sync_batchnorm_is_a_config_error(tmp_path):

@@ -1,7 +1,9 @@
 # Every run also gets mtc.engine.resume's RNGState and DataPosition (added by build_trainer), so
 # `mtc-train ... ckpt_path=last` after a kill resumes exactly where the last checkpoint stopped.
 model_checkpoint:
-  # One checkpoint per epoch (the newest kept) and last.ckpt at every epoch end.
+  # One checkpoint per validated epoch (the newest kept) and last.ckpt with it: at every epoch end
+  # where every epoch validates, else at the validation epochs only (trainer.check_val_every_n_epoch;
+  # Lightning's rule), and the step checkpoint below bounds what a kill loses.
   _target_: pytorch_lightning.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: "epoch{epoch:03d}"

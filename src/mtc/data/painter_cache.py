@@ -188,6 +188,8 @@ class PainterCacheWriter:
         # Created exclusively: two first paintings of one folder both found no meta.json, and the
         # second's overwrote the first's while both wrote maps, two producers' maps under one source.
         try:
+            if meta_path.exists():  # a cache painted before, maybe read-only: nothing written to it here
+                raise FileExistsError(meta_path)
             self._write_meta(exclusive=True)
         except FileExistsError:
             existing = read_meta(self.root)

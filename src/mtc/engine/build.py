@@ -252,7 +252,7 @@ def build_loggers(cfg: DictConfig) -> list:
 
 def build_trainer(cfg: DictConfig, **overrides):
     """The configured Trainer, plus what every mtc run needs: atomic checkpoint writes
-    (:class:`~mtc.engine.checkpoint_io.AtomicCheckpointIO`, unless ``plugins`` are given) and the
+    (:class:`~mtc.engine.checkpoint_io.AtomicCheckpointIO`, unless a given plugin is a CheckpointIO) and the
     callbacks of an exact resume (:func:`~mtc.engine.resume.resume_callbacks`). Sets PyTorch's
     ``fill_uninitialized_memory`` from the configuration's key of that name."""
     from pytorch_lightning.callbacks import LearningRateMonitor, ProgressBar
@@ -280,6 +280,10 @@ def build_trainer(cfg: DictConfig, **overrides):
     callbacks += [c for c in resume_callbacks() if type(c) not in present]
     overrides["plugins"] = with_atomic_checkpoints(
         overrides["plugins"] if "plugins" in overrides else _instantiate("trainer.plugins", trainer_cfg.get("plugins")))
+    if trainer_cfg.get("plugins") is not None:  # given as built: one plugin's mapping would not merge with the list
+        trainer_cfg = copy.deepcopy(cfg).trainer
+        with open_dict(trainer_cfg):
+            trainer_cfg.plugins = None
     trainer = _instantiate("trainer", trainer_cfg, callbacks=callbacks, logger=loggers or False, **overrides)
     # Process-wide, like the deterministic mode Lightning has just set (trainer.deterministic); it acts only there.
     torch.utils.deterministic.fill_uninitialized_memory = bool(cfg.get("fill_uninitialized_memory", True))

@@ -13,7 +13,7 @@ and removes the temporary one (a ``kill -9`` can leave a ``.NAME.*.tmp`` beside 
 target). Remote fsspec paths (``s3://...``) keep Lightning's transaction, which object stores
 commit atomically.
 
-``build_trainer`` installs it unless the configuration passes its own ``plugins``.
+``build_trainer`` installs it unless one of the configured ``plugins`` is a CheckpointIO itself.
 """
 
 from __future__ import annotations
