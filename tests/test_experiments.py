@@ -612,6 +612,9 @@ def test_jobs_that_would_share_a_run_folder_stop_the_sweep(tmp_path, monkeypatch
         # a folder per job: Hydra's numbered ones, or the user's own that follow a swept key
         assert job_settings_problem(config, jobs(), ["seed"], loader) is None
         assert job_settings_problem(config, jobs(f"paths.output_dir={shared}/" + "${seed}"), ["seed"], loader) is None
+        # seed siblings are composed too: a folder named by the overrides differs by the seed
+        by_overrides = jobs("hydra.sweep.subdir=${hydra.job.override_dirname}")
+        assert job_settings_problem(config, by_overrides, ["seed"], loader) is None
     assert not shared.exists() and not (tmp_path / "outputs").exists()
 
 

@@ -27,7 +27,7 @@ from typing import Any
 
 from hydra.experimental.callback import Callback
 
-from ..cli.values import override_key, parse_value, split_override
+from ..cli.values import override_key
 from .job_status import expand_sweep
 
 # The settings that the SLURM launcher's request is made of, and the groups that set them.
@@ -242,27 +242,23 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
     # into each job, so that hydra.sweep.dir's ${now:...} is one time for all jobs, as the launcher's
     # sweep folder is (resolved per job, two jobs sharing a folder across a second's tick looked apart).
     OmegaConf.select(config, "hydra.sweep.dir")
-    composed: dict[tuple[str, ...], Any] = {}  # a job of each kind, composed once
+    checked: set[tuple[str, ...]] = set()  # the kinds of job whose settings were checked
     folders: dict[str, str] = {}  # run folder -> the job that writes into it
     for number, overrides in enumerate(jobs):
         kind = tuple(override for override in overrides if override_key(override) not in UNCHECKED_KEYS)
         name = job_name(number, overrides, swept, numbered)
-        first_of_its_kind = kind not in composed
-        if first_of_its_kind:
-            try:
-                composed[kind] = loader.load_sweep_config(config, list(overrides))
-            except (HydraException, OmegaConfBaseException):
-                return None  # the sweeper composes every job before launching any, and refuses this one itself
-        job_config = copy.deepcopy(composed[kind])
+        # Every job composed, seed siblings too: its folder may follow its overrides in ways only the
+        # composition knows (hydra.sweep.subdir=${hydra.job.override_dirname}).
+        try:
+            job_config = loader.load_sweep_config(config, list(overrides))
+        except (HydraException, OmegaConfBaseException):
+            return None  # the sweeper composes every job before launching any, and refuses this one itself
         # The job as the launcher and hydra.core.utils.run_job make it: numbered, its folder set, Hydra's
         # configuration the job's (for ${hydra:...} in its settings), its task without the hydra node.
         hydra_config = HydraConfig.instance()
         previous = hydra_config.cfg
         try:
             with open_dict(job_config):
-                for override in overrides:  # a seed-only sibling of the composed job: its own seed
-                    if override_key(override) in UNCHECKED_KEYS:
-                        OmegaConf.update(job_config, override_key(override), parse_value(*split_override(override)))
                 job_config.hydra.job.id = number
                 job_config.hydra.job.num = number
             hydra_config.set_config(job_config)
@@ -277,7 +273,8 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
             problem = shared_folder_problem(task, name, folders)
             if problem:
                 return problem
-            if first_of_its_kind:
+            if kind not in checked:
+                checked.add(kind)
                 check_settings(task, on_this_machine)
         except (ConfigError, DataError, ValueError) as error:
             return f"{name}: {error}"
