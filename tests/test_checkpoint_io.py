@@ -314,3 +314,17 @@ def test_mtc_eval_sets_the_runs_deterministic_mode(monkeypatch):
     assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
     apply_run_torch_flags(OmegaConf.create({"trainer": {"deterministic": "warn", "benchmark": True}}))
     assert calls[-1] == (True, {"warn_only": True}) and torch.backends.cudnn.benchmark is True
+
+
+def test_another_painter_cache_named_for_a_checkpoint_brings_its_own_paint():
+    """data.painter_source pins the paint of the run's own cache folder: conf/experiment/README's Table 8
+    evaluation, ``mtc-eval CKPT data.painter_cache_dir=<another Painter's cache>``, was refused by it."""
+    from mtc.engine.checkpoint import config_from_checkpoint
+
+    stored = {"mtc_config": {"data": {"painter_cache_dir": "/runs/a/painter/painted", "painter_source": "Painter A"}}}
+    assert config_from_checkpoint(stored, []).data.painter_source == "Painter A"
+    assert config_from_checkpoint(stored, ["data.painter_cache_dir=/runs/a/painter/painted"]).data.painter_source \
+        == "Painter A"
+    assert config_from_checkpoint(stored, ["data.painter_cache_dir=/runs/b/painted"]).data.painter_source is None
+    pinned = config_from_checkpoint(stored, ["data.painter_cache_dir=/runs/b/painted", "data.painter_source=Painter B"])
+    assert pinned.data.painter_source == "Painter B"

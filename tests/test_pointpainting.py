@@ -91,6 +91,7 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     """``ckpt_path=<old run>/checkpoints/last.ckpt`` into a new folder used to train a new Painter and
     resume the Proposer on its paint; it now reads the cache the checkpoint was trained on."""
     from mtc.cli.eval import main as mtc_eval
+    from mtc.data.errors import DataError
     from mtc.engine.pointpainting import paint_of_resumed_run
     from mtc.engine.resume_checks import read_resumed
     from mtc.engine.train import train
@@ -117,6 +118,23 @@ def test_resuming_a_painted_cascade_from_a_checkpoint_file_trains_on_its_paint(t
     assert mtc_eval([str(last_checkpoint(new_run)), f"eval.output_dir={tmp_path / 'eval'}", "eval.device=cpu"]) == 2
     assert "the folder was painted again since" in capsys.readouterr().err
     (cache / "meta.json").write_text(json.dumps(meta))
+    # A cascade trained on that cache named by hand, without the Painter: its resume was refused for weights
+    # of 4 channels where the checkpoint's have 15 (the weight check ran before the channel count was read),
+    # and the resume, naming the same folder, is pinned to the paint its checkpoint trained on.
+    named = TINY_2D + ["cascade=3d", "evaluate=false", f"data.painter_cache_dir={cache}"]
+    on_named = compose_train(tmp_path, named + ["trainer.max_epochs=1"])
+    with open_dict(on_named):
+        on_named.paths.output_dir = str(tmp_path / "named")
+    train(on_named)
+    resumed = compose_train(tmp_path, named + ["trainer.max_epochs=2", f"ckpt_path={last_checkpoint(tmp_path / 'named')}"])
+    with open_dict(resumed):
+        resumed.paths.output_dir = str(tmp_path / "named")
+    (cache / "meta.json").write_text(json.dumps({**meta, "source": "mtc-paint other.ckpt sha256:0 head=dl3"}))
+    with pytest.raises(DataError, match="the folder was painted again since"):
+        train(resumed)
+    (cache / "meta.json").write_text(json.dumps(meta))
+    train(resumed)
+    assert OmegaConf.load(tmp_path / "named" / "config.yaml").data.painter_source == meta["source"]
     # The paint it was trained on is gone: said, naming the folder, before anything trains.
     moved = tmp_path / "moved"
     cache.rename(moved)

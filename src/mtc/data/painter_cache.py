@@ -287,7 +287,7 @@ class PainterCache:
         if source is not None and source != self.meta["source"]:
             raise DataError(f"painter cache was painted by {self.meta['source']!r}, but the run was trained on the "
                             f"paint of {source!r} (data.painter_source): the folder was painted again since; paint "
-                            "it with the run's Painter, or give its cache (data.painter_cache_dir)",
+                            "it with the run's Painter, or add data.painter_source=null to use this paint",
                             path=self.root / META_FILE)
 
     @property

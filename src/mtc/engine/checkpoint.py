@@ -138,6 +138,20 @@ def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None)
                               f"the checkpoint is added with +{key}=...") from error
         _check_same_kind(key, stored, OmegaConf.select(cfg, key), override)
     OmegaConf.set_struct(cfg, False)
+    return _unpinned_other_paint(cfg, checkpoint["mtc_config"], overrides or [])
+
+
+def _unpinned_other_paint(cfg: DictConfig, stored: dict, overrides: list[str]) -> DictConfig:
+    """``data.painter_source`` pins the paint of the run's own cache folder: an override naming
+    another folder (Table 8's evaluation on another Painter's paint) drops the pin, unless it is
+    overridden too."""
+    folder = (stored.get("data") or {}).get("painter_cache_dir")
+    named = OmegaConf.select(cfg, "data.painter_cache_dir", default=None)
+    if folder is None or named == folder or OmegaConf.select(cfg, "data.painter_source", default=None) is None or \
+            any(override.lstrip("+").startswith("data.painter_source=") for override in overrides):
+        return cfg
+    with open_dict(cfg):
+        cfg.data.painter_source = None
     return cfg
 
 

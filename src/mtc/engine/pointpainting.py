@@ -112,8 +112,10 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     from .build import ConfigError
 
     cache = stored.get("data", {}).get("painter_cache_dir")
-    if not needs_painting(cfg) or not cache:
+    if not cache:
         return cfg
+    if not needs_painting(cfg):
+        return _with_stored_paint_source(cfg, stored)
     if not (Path(cache) / META_FILE).is_file():
         raise ConfigError(f"ckpt_path={checkpoint}: its cascade was trained on the points painted in {cache}, "
                           "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
@@ -123,6 +125,20 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     with open_dict(resumed):
         resumed.data.painter_source = stored.data.get("painter_source")  # the paint it trained on
     return resumed
+
+
+def _with_stored_paint_source(cfg: DictConfig, stored: DictConfig) -> DictConfig:
+    """``cfg`` pinned to the paint its checkpoint trained on where it names that run's cache folder
+    itself (``data.painter_cache_dir=<the run's cache> ckpt_path=...``) without a source of its own;
+    another folder brings its own paint."""
+    named, source = cfg.data.get("painter_cache_dir"), stored.data.get("painter_source")
+    if not named or cfg.data.get("painter_source") is not None or source is None or \
+            os.path.abspath(str(named)) != os.path.abspath(str(stored.data.painter_cache_dir)):
+        return cfg
+    cfg = copy.deepcopy(cfg)
+    with open_dict(cfg):
+        cfg.data.painter_source = source
+    return cfg
 
 
 def cross_fit_folds(cfg: DictConfig) -> int:

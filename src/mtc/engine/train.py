@@ -79,7 +79,8 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
         check_resumed_cascade(cfg, stored, resumed)
         check_resumed_recipe(cfg, stored, resumed)
         cfg = paint_of_resumed_run(cfg, stored, resumed)
-        check_resumed_weights(cfg, stored, stored_shapes, resumed)
+        # with the cache's channel count, which the stages' widths follow (a named cache's, from its meta.json)
+        check_resumed_weights(with_painted_channels(cfg), stored, stored_shapes, resumed)
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         check_painter_runs(cfg)  # a fold's Painter trains after the first Painter
