@@ -32,7 +32,8 @@ and these the qualitative figures (the paper's Fig. 4), in <output_dir>/figures/
 
 An override of a setting mtc-eval does not use (``trainer.*``, ``callbacks``, ``logger``, ``hydra``,
 ``recipe``, ``painter_run``, ``seed``, ``paths``, ``eval.variants``, ``eval.train_split``, ...) is
-refused: it would change nothing. mtc-eval evaluates in one process on ``eval.device``.
+refused: it would change nothing. mtc-eval evaluates in one process on ``eval.device``, with the
+run's own ``trainer.deterministic`` / ``trainer.benchmark`` (as Lightning set them for mtc-train).
 
 The seeds, counts, threshold and flags are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`: ``null``, ``[0,1]``, ``true``) and refused with the same words; the split,
@@ -55,7 +56,8 @@ VIZ_KEYS = {"num_scenes", "score_threshold", "ply"}
 # while the user took the table for its measure (trainer.devices=4 evaluated in one process).
 UNUSED_SETTINGS = {
     **TRAINING_ONLY_SETTINGS,
-    "trainer": "evaluates in one process on eval.device, without a Lightning Trainer",
+    "trainer": ("evaluates in one process on eval.device, without a Lightning Trainer, in the run's own "
+                "deterministic mode"),
     "logger": "writes its report to eval.output_dir and sends nothing to a logger",
     "seed": "trains nothing (the evaluation's point-sampling seeds are eval.seeds)",
     "evaluate": "always evaluates",
