@@ -147,7 +147,8 @@ def _unpinned_other_paint(cfg: DictConfig, stored: dict, overrides: list[str]) -
     overridden too."""
     folder = (stored.get("data") or {}).get("painter_cache_dir")
     named = OmegaConf.select(cfg, "data.painter_cache_dir", default=None)
-    if folder is None or named == folder or OmegaConf.select(cfg, "data.painter_source", default=None) is None or \
+    if folder is None or named is None or os.path.abspath(str(named)) == os.path.abspath(str(folder)) or \
+            OmegaConf.select(cfg, "data.painter_source", default=None) is None or \
             any(override.lstrip("+").startswith("data.painter_source=") for override in overrides):
         return cfg
     with open_dict(cfg):
