@@ -41,6 +41,7 @@ then rename). The dequantised values are not renormalised: they sum to 1 within 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -137,6 +138,16 @@ def _validated_meta(meta: dict, path: Path) -> dict:
     if not isinstance(factor, int) or factor < 1:
         fail(f"downsample must be an integer >= 1, got {factor!r}")
     return meta
+
+
+def pinned_source(folder: str | Path | None, run_folder: str | Path | None, run_source: str | None) -> str | None:
+    """The producer a reader of the cache ``folder`` must find (``data.painter_source``), for a run
+    that trained on the paint of ``run_source`` in ``run_folder``: that source for the run's own
+    folder (compared as absolute paths), None for another folder, which brings its own paint
+    (Table 8's evaluation on another Painter's cache)."""
+    if folder is None or run_folder is None:
+        return None
+    return run_source if os.path.abspath(str(folder)) == os.path.abspath(str(run_folder)) else None
 
 
 def read_meta(root: str | Path) -> dict:

@@ -143,16 +143,17 @@ def config_from_checkpoint(checkpoint: dict, overrides: list[str] | None = None)
 
 def _unpinned_other_paint(cfg: DictConfig, stored: dict, overrides: list[str]) -> DictConfig:
     """``data.painter_source`` pins the paint of the run's own cache folder: an override naming
-    another folder (Table 8's evaluation on another Painter's paint) drops the pin, unless it is
-    overridden too."""
-    folder = (stored.get("data") or {}).get("painter_cache_dir")
+    another folder (Table 8's evaluation on another Painter's paint) drops the pin
+    (:func:`mtc.data.painter_cache.pinned_source`), unless it is overridden too."""
+    from ..data.painter_cache import pinned_source
+
+    data = stored.get("data") or {}
     named = OmegaConf.select(cfg, "data.painter_cache_dir", default=None)
-    if folder is None or named is None or os.path.abspath(str(named)) == os.path.abspath(str(folder)) or \
-            OmegaConf.select(cfg, "data.painter_source", default=None) is None or \
-            any(override.lstrip("+").startswith("data.painter_source=") for override in overrides):
+    pin = OmegaConf.select(cfg, "data.painter_source", default=None)
+    if named is None or pin is None or any(o.lstrip("+").startswith("data.painter_source=") for o in overrides):
         return cfg
     with open_dict(cfg):
-        cfg.data.painter_source = None
+        cfg.data.painter_source = pinned_source(named, data.get("painter_cache_dir"), pin)
     return cfg
 
 

@@ -131,9 +131,13 @@ def _with_stored_paint_source(cfg: DictConfig, stored: DictConfig) -> DictConfig
     """``cfg`` pinned to the paint its checkpoint trained on where it names that run's cache folder
     itself (``data.painter_cache_dir=<the run's cache> ckpt_path=...``) without a source of its own;
     another folder brings its own paint."""
-    named, source = cfg.data.get("painter_cache_dir"), stored.data.get("painter_source")
-    if not named or cfg.data.get("painter_source") is not None or source is None or \
-            os.path.abspath(str(named)) != os.path.abspath(str(stored.data.painter_cache_dir)):
+    from ..data.painter_cache import pinned_source
+
+    if cfg.data.get("painter_source") is not None:
+        return cfg
+    source = pinned_source(cfg.data.get("painter_cache_dir"), stored.data.get("painter_cache_dir"),
+                           stored.data.get("painter_source"))
+    if source is None:
         return cfg
     cfg = copy.deepcopy(cfg)
     with open_dict(cfg):

@@ -297,7 +297,7 @@ def shared_folder_problem(task, name: str, folders: dict[str, str]) -> str | Non
         return None  # the job cannot resolve it either, and says so when it starts
     if folder is None:
         return None
-    folder = os.path.normpath(os.path.abspath(str(folder)))
+    folder = os.path.abspath(str(folder))  # normalised too
     if folder in folders:
         return (f"{name} writes into {folder}, as {folders[folder]} does: each job of a sweep needs a run folder of "
                 "its own (leave paths.output_dir and hydra.sweep.subdir out, and every job writes into "
