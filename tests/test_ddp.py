@@ -290,7 +290,8 @@ def test_a_killed_ddp_run_resumes_to_the_weights_of_the_uninterrupted_one(tmp_pa
     assert crash.returncode != 0 and f"killed after step {kill_at_step}" in crash.stdout
     checkpoint = torch.load(killed / "checkpoints" / "last.ckpt", weights_only=True)
     assert checkpoint["global_step"] == 4  # the step-4 checkpoint: epoch 1 after its first batch
-    assert checkpoint["callbacks"]["DataPosition"] == {"epoch": 1, "batches_done": 1}
+    position = checkpoint["callbacks"]["DataPosition"]
+    assert (position["epoch"], position["batches_done"], position["order"]["processes"]) == (1, 1, 2)
     assert len(checkpoint["callbacks"]["RNGState"]["ranks"]) == 2
     run_ddp(tmp_path, "resumed", [*ddp_resume, f"hydra.run.dir={killed}", "ckpt_path=last"])
     weights = [torch.load(run / "checkpoints" / "last.ckpt", weights_only=True) for run in (uninterrupted, killed)]

@@ -115,7 +115,11 @@ def test_the_kill_left_a_mid_epoch_checkpoint_with_rng_and_data_position(uninter
     checkpoint, _ = mid_epoch
     assert checkpoint["global_step"] == 4 and checkpoint["epoch"] == 1  # 1 of epoch 1's 3 batches done
     states = checkpoint["callbacks"]
-    assert states["DataPosition"] == {"epoch": 1, "batches_done": 1}
+    position = states["DataPosition"]
+    assert {key: position[key] for key in ("epoch", "batches_done", "batches_in_epoch")} == {
+        "epoch": 1, "batches_done": 1, "batches_in_epoch": STEPS_PER_EPOCH}
+    assert {key: position["order"][key] for key in ("processes", "scenes", "batch_size")} == {
+        "processes": 1, "scenes": 6, "batch_size": 2}
     [rng] = states["RNGState"]["ranks"]  # one process, one stream
     assert rng["torch"].dtype == torch.uint8 and len(rng["python"]["state"]) == 625
     assert rng["numpy"]["keys"].shape == (624,)
@@ -142,11 +146,19 @@ def test_resumed_run_ends_with_the_weights_and_metrics_of_the_uninterrupted_one(
     assert set(reference[1]) == {"proposer", "refiner"} and "mAP" in reference[1]["refiner"]
 
 
-def test_resume_from_an_epoch_end_checkpoint_continues_with_the_next_epochs_data(uninterrupted):
-    root, reference = uninterrupted
-    checkpoint, resumed = kill_and_resume(root, "epoch_end", STEPS_PER_EPOCH)  # dies as epoch 1 starts
+@pytest.fixture(scope="module")
+def epoch_end(uninterrupted):
+    root, _ = uninterrupted
+    return kill_and_resume(root, "epoch_end", STEPS_PER_EPOCH)  # dies as epoch 1 starts
+
+
+def test_resume_from_an_epoch_end_checkpoint_continues_with_the_next_epochs_data(uninterrupted, epoch_end):
+    _, reference = uninterrupted
+    checkpoint, resumed = epoch_end
     assert checkpoint["global_step"] == STEPS_PER_EPOCH
-    assert checkpoint["callbacks"]["DataPosition"] == {"epoch": 0, "batches_done": STEPS_PER_EPOCH}
+    position = checkpoint["callbacks"]["DataPosition"]
+    assert (position["epoch"], position["batches_done"], position["batches_in_epoch"]) == (0, STEPS_PER_EPOCH,
+                                                                                         STEPS_PER_EPOCH)
     assert_same_run(reference, resumed)
 
 
@@ -180,6 +192,75 @@ def test_without_the_rng_state_or_the_data_position_a_resume_would_differ(uninte
                           ("no_position", {"DataPosition": Forgetful})):
         model, _ = resume_again(root, name, **patches)
         assert any(not torch.equal(value, model.state_dict()[key]) for key, value in model_a.state_dict().items()), name
+
+
+def test_a_mid_epoch_resume_with_another_batch_size_is_refused_naming_it(uninterrupted, mid_epoch):
+    """The skip is counted in batches: in batches of 3 the resume skipped the epoch's first 3 scenes,
+    not the 2 trained on, and one of the 6 was not trained on in that epoch."""
+    from mtc.engine.build import ConfigError
+
+    root, _ = uninterrupted
+    run = root / "other_batch_size"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes((root / "mid_epoch_crash.ckpt").read_bytes())
+    with pytest.raises(ConfigError, match=r"after 1 of 3 batches of epoch 1.*data\.batch_size: batch size 3 "
+                                          r"\(the checkpoint's: 2\)") as refused:
+        fit(root, run, ["ckpt_path=last", "data.batch_size=3"])
+    assert "seed" not in str(refused.value).split("stopped:")[-1].split(".")[0]  # only what differs is named
+
+
+def test_an_epoch_end_checkpoint_resumes_with_another_batch_size(uninterrupted, epoch_end):
+    root, _ = uninterrupted
+    run = root / "epoch_end_other_batch_size"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes((root / "epoch_end_crash.ckpt").read_bytes())
+    fit(root, run, ["ckpt_path=last", "data.batch_size=3"])
+    resumed = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert resumed["global_step"] == STEPS_PER_EPOCH + 2  # epoch 1 in two batches of 3
+    assert resumed["callbacks"]["DataPosition"]["order"]["batch_size"] == 3
+
+
+def data_position_of(order: dict, world_size: int = 1):
+    """A DataPosition set up on a trainer whose DataModule draws ``order``; returns it and the
+    resume_training calls it made."""
+    from types import SimpleNamespace
+
+    from mtc.engine.resume import DataPosition
+
+    calls = []
+    datamodule = SimpleNamespace(training_order=lambda: dict(order),
+                                 resume_training=lambda epoch, batches: calls.append((epoch, batches)))
+    position = DataPosition()
+    position.setup(SimpleNamespace(datamodule=datamodule, world_size=world_size), None, "fit")
+    return position, calls
+
+
+ORDER = {"scenes": 6, "scene_ids_crc32": 12345, "seed": 7, "batch_size": 2}
+
+
+@pytest.mark.parametrize("change, named", [({"seed": 8}, r"seed / data\.seed: seed 8 \(the checkpoint's: 7\)"),
+                                           ({"scene_ids_crc32": 1}, "the training split: other scene ids"),
+                                           ({"processes": 2}, r"trainer\.devices x trainer\.num_nodes: processes 2")])
+def test_data_position_refuses_a_mid_epoch_resume_in_another_order(change, named):
+    stored = {"epoch": 3, "batches_done": 1, "batches_in_epoch": 3, "order": {"processes": 1, **ORDER}}
+    position, calls = data_position_of({**ORDER, **change}, world_size=change.get("processes", 1))
+    from mtc.engine.build import ConfigError
+
+    with pytest.raises(ConfigError, match=named):
+        position.load_state_dict(stored)
+    assert calls == []
+    unchanged, calls = data_position_of(ORDER)
+    unchanged.load_state_dict(stored)
+    assert calls == [(3, 1)]
+
+
+def test_data_position_resumes_an_epoch_end_or_an_older_checkpoint_in_any_order():
+    other = {**ORDER, "batch_size": 3, "seed": 1}
+    for stored in ({"epoch": 3, "batches_done": 3, "batches_in_epoch": 3, "order": {"processes": 1, **ORDER}},
+                   {"epoch": 3, "batches_done": 1}):  # written before the epoch's length and order were kept
+        position, calls = data_position_of(other)
+        position.load_state_dict(stored)
+        assert calls == [(3, stored["batches_done"])] and position.state_dict() == stored
 
 
 def test_same_seed_same_metrics_other_seed_other_weights(uninterrupted):

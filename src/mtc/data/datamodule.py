@@ -18,6 +18,7 @@ one, so creating a loader does not shift the random stream the model's dropout d
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -199,6 +200,17 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         if epoch < 0 or batches_done < 0:
             raise ValueError(f"resume_training: epoch and batches_done must be >= 0, got {epoch}, {batches_done}")
         self._resume_at = (int(epoch), int(batches_done))
+
+    def training_order(self) -> dict[str, int]:
+        """What fixes which scenes each training batch of an epoch holds, besides the epoch and the
+        number of processes: the training scenes (a CRC-32 of their ids, and their count), the
+        sampler's seed and the batch size of a rank. A mid-epoch resume skips its first
+        ``batches_done * batch_size`` keys of the epoch's order, so it may change none of these
+        (:class:`mtc.engine.resume.DataPosition` compares them); plain ints, for the checkpoint."""
+        dataset = self._require("train")
+        ids = zlib.crc32("\n".join(dataset.scene_ids).encode())
+        return {"scenes": len(dataset), "scene_ids_crc32": ids, "seed": int(dataset.seed),
+                "batch_size": int(self.batch_size)}
 
     def _trainer_epoch(self) -> int:
         trainer = getattr(self, "trainer", None)

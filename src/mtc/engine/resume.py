@@ -155,11 +155,21 @@ class DataPosition(Callback):
 
     The count is taken in ``on_train_batch_end``, which runs before ModelCheckpoint's (Lightning
     moves checkpoint callbacks last), so a step checkpoint counts the batch it follows.
+
+    The skip is ``batches_done`` batches of the epoch's order as the run drew it, so a mid-epoch
+    resume must draw the same order: with the epoch's length the state keeps the number of
+    processes and the DataModule's ``training_order()`` (scenes, seed, batch size), and a resume
+    of a checkpoint that stopped mid-epoch with any of them changed is refused, naming them
+    (another batch size skipped another number of scenes than were trained on; another seed or
+    world, other scenes). A checkpoint at an epoch's end resumes with any of them: the next epoch
+    starts afresh.
     """
 
     def __init__(self) -> None:
         self.epoch = 0
         self.batches_done = 0
+        self.batches_in_epoch: int | None = None
+        self.order: dict[str, int] | None = None
         self._trainer: pl.Trainer | None = None
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
@@ -167,18 +177,32 @@ class DataPosition(Callback):
 
     def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         self.epoch, self.batches_done = trainer.current_epoch, 0
+        batches = trainer.num_training_batches
+        self.batches_in_epoch = int(batches) if batches != float("inf") else None
+        self.order = run_training_order(trainer)
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
         self.epoch, self.batches_done = trainer.current_epoch, batch_idx + 1
 
-    def state_dict(self) -> dict[str, int]:
-        return {"epoch": int(self.epoch), "batches_done": int(self.batches_done)}
+    def state_dict(self) -> dict[str, Any]:
+        state: dict[str, Any] = {"epoch": int(self.epoch), "batches_done": int(self.batches_done)}
+        if self.batches_in_epoch is not None:
+            state["batches_in_epoch"] = self.batches_in_epoch
+        if self.order is not None:
+            state["order"] = dict(self.order)
+        return state
 
-    def load_state_dict(self, state_dict: dict[str, int]) -> None:
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        # Checkpoints written before the epoch's length and order were stored hold neither.
         self.epoch, self.batches_done = int(state_dict["epoch"]), int(state_dict["batches_done"])
+        self.batches_in_epoch = state_dict.get("batches_in_epoch")
+        self.order = state_dict.get("order")
         datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
         if datamodule is not None and hasattr(datamodule, "resume_training"):
+            if self.stopped_mid_epoch and self.order is not None:
+                check_same_training_order(self.order, run_training_order(self._trainer), self.epoch,
+                                          self.batches_done, self.batches_in_epoch)
             datamodule.resume_training(self.epoch, self.batches_done)
             # Lightning cannot see that the loader resumes (it is not state_dict-able) and says so.
             warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
@@ -186,6 +210,53 @@ class DataPosition(Callback):
             rank_zero_warn(f"DataPosition: the checkpoint stopped after {self.batches_done} batches of epoch "
                            f"{self.epoch}, but the data module has no resume_training(); the epoch's data restart "
                            "from its beginning.")
+
+    @property
+    def stopped_mid_epoch(self) -> bool:
+        """Whether the state is of an epoch some but not all of whose batches were done."""
+        return self.batches_done > 0 and (self.batches_in_epoch is None or self.batches_done < self.batches_in_epoch)
+
+
+def run_training_order(trainer: pl.Trainer) -> dict[str, int] | None:
+    """The number of processes and the DataModule's ``training_order()`` (None without one):
+    what, with the epoch, fixes the scenes of each training batch (:class:`DataPosition`)."""
+    datamodule = getattr(trainer, "datamodule", None)
+    if datamodule is None or not hasattr(datamodule, "training_order"):
+        return None
+    return {"processes": int(trainer.world_size), **datamodule.training_order()}
+
+
+# What a user changes to change each entry of a training order, for the refusal's words.
+ORDER_SETTINGS = {"processes": "trainer.devices x trainer.num_nodes", "batch_size": "data.batch_size",
+                  "seed": "seed / data.seed", "scenes": "the training split", "scene_ids_crc32": "the training split"}
+
+
+def check_same_training_order(stored: dict[str, int], now: dict[str, int] | None, epoch: int, batches_done: int,
+                              batches_in_epoch: int | None) -> None:
+    """ConfigError naming every entry of the training order (:func:`run_training_order`) that
+    differs from the one a mid-epoch checkpoint was trained with; an entry only one side has is
+    not compared (an order entry newer than the run)."""
+    if now is None:
+        return
+    changed = [key for key in stored if key in now and int(now[key]) != int(stored[key])]
+    if "scenes" in changed:  # another count: the ids differ too, and saying so adds nothing
+        changed = [key for key in changed if key != "scene_ids_crc32"]
+    if not changed:
+        return
+    from .build import ConfigError
+
+    def said(key: str) -> str:
+        if key == "scene_ids_crc32":
+            return f"{ORDER_SETTINGS[key]}: other scene ids, as many as the checkpoint's"
+        return f"{ORDER_SETTINGS[key]}: {key.replace('_', ' ')} {now[key]} (the checkpoint's: {stored[key]})"
+
+    of = f" of {batches_in_epoch}" if batches_in_epoch is not None else ""
+    raise ConfigError(
+        f"ckpt_path: the checkpoint stopped mid-epoch, after {batches_done}{of} batches of epoch {epoch}, and this "
+        f"run would not continue that epoch's data where it stopped: {'; '.join(said(key) for key in changed)}. "
+        "Resume with the run's own settings (its config.yaml) until the epoch ends, or resume from a checkpoint "
+        "written at an epoch's end (ckpt_path=<run>/checkpoints/epochNNN.ckpt), whose next epoch starts afresh "
+        "with any of them")
 
 
 def resume_callbacks() -> list[Callback]:
