@@ -384,6 +384,34 @@ def test_resuming_a_run_folder_without_checkpoints_says_so(tmp_path):
         check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d", f"ckpt_path={tmp_path / 'nope.ckpt'}"]))
 
 
+def test_lightnings_slurm_requeue_checkpoint_is_checked_like_any_resume(trained_run, tmp_path, monkeypatch):
+    """A SLURM job that Lightning requeued restarts with its command line unchanged, and its fit
+    resumes the newest hpc_ckpt_<N>.ckpt of trainer.default_root_dir by itself: the earlier-run
+    refusal stopped it, and the resume's checks never read that checkpoint."""
+    from lightning_fabric.plugins.environments import SLURMEnvironment
+
+    from mtc.engine.build import ConfigError
+    from mtc.engine.resume_checks import check_resume_checkpoint
+    from mtc.engine.train import train
+
+    with pytest.raises(ConfigError, match=r"ckpt_path=hpc: .*run \(trainer\.default_root_dir\) holds no "
+                                          r"hpc_ckpt_<N>\.ckpt"):
+        check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d", "ckpt_path=hpc"]))
+    trained = (trained_run[0] / "run" / "checkpoints" / "last.ckpt").read_bytes()  # a cascade=3d run's
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "last.ckpt").write_bytes(trained)
+    for version in (2, 10):  # Lightning's pick: the highest number, not the newest name
+        (tmp_path / "run" / f"hpc_ckpt_{version}.ckpt").write_bytes(trained)
+    newest = tmp_path / "run" / "hpc_ckpt_10.ckpt"
+    assert check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d", "ckpt_path=hpc"])) == newest
+    assert check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d"])) is None  # not a SLURM job
+    monkeypatch.setattr(SLURMEnvironment, "detect", staticmethod(lambda: True))
+    assert check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d"])) == newest
+    with pytest.raises(ConfigError, match=rf"the SLURM requeue checkpoint {newest} \(which a SLURM job's fit "
+                                          r"without ckpt_path resumes\): it holds cascade 3d"):
+        train(compose_train(tmp_path, TINY + ["cascade=3d3d"]))
+
+
 def test_a_gpu_trainer_without_a_gpu_names_the_way_out(tmp_path, monkeypatch):
     from mtc.engine.build import ConfigError, build_trainer
 

@@ -110,6 +110,7 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     ConfigError when that cache is gone."""
     from ..data.painter_cache import META_FILE
     from .build import ConfigError
+    from .resume_checks import resume_named
 
     cache = stored.get("data", {}).get("painter_cache_dir")
     if not cache:
@@ -117,7 +118,7 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     if not needs_painting(cfg):
         return _with_stored_paint_source(cfg, stored)
     if not (Path(cache) / META_FILE).is_file():
-        raise ConfigError(f"ckpt_path={checkpoint}: its cascade was trained on the points painted in {cache}, "
+        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: its cascade was trained on the points painted in {cache}, "
                           "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
                           "cache (data.painter_cache_dir=PATH)")
     log.info("resuming %s: its painter cache %s, not a new Painter", checkpoint, cache)

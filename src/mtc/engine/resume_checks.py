@@ -5,13 +5,17 @@ optimiser and the learning-rate schedule stored there whatever the configuration
 weight into the configured networks. So a resume with other stages, other networks or another recipe
 is refused here, naming the keys, instead of failing inside the fit (or silently not applying the
 recipe); a fresh fit into a folder of earlier checkpoints is refused too, and ``ckpt_path=last`` with
-no checkpoint to resume says that the training starts afresh. The resumed state itself (random
-streams, data position) is :mod:`mtc.engine.resume`'s.
+no checkpoint to resume says that the training starts afresh. Lightning's SLURM requeue checkpoint
+(``ckpt_path=hpc``, and what a requeued SLURM job's fit without ``ckpt_path`` resumes by itself) is
+checked the same way. The resumed state itself (random streams, data position) is
+:mod:`mtc.engine.resume`'s.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import re
 import warnings
 from pathlib import Path
 
@@ -21,7 +25,11 @@ from ..data.errors import first_few
 from .build import STAGE_GROUPS, ConfigError, checkpoint_callback_configs, weight_shapes
 from .checkpoint import CheckpointError, read_checkpoint
 
-LIGHTNING_CHECKPOINT_NAMES = ("hpc", "registry")  # ckpt_path values Lightning resolves (registry:<name>:<version>)
+LIGHTNING_CHECKPOINT_NAMES = ("registry",)  # ckpt_path values Lightning resolves alone (registry:<name>:<version>)
+# Lightning's SLURM requeue checkpoints, hpc_ckpt_<N>.ckpt in trainer.default_root_dir (its
+# _CheckpointConnector.hpc_save_path): the highest N is what ckpt_path=hpc resumes, and what a
+# SLURM job's fit without ckpt_path resumes by itself.
+HPC_CHECKPOINT = re.compile(r"hpc_ckpt_(\d+)\.ckpt")
 # What Lightning restores from a checkpoint on resume, whatever the configuration says (recipe.*):
 # the optimiser's hyperparameters, and the scheduler's state with its milestones and base LRs.
 RESTORED_RECIPE_KEYS = ("optimizer", "weight_decay", "scheduler")
@@ -81,21 +89,61 @@ def resume_in_place_quiet(cfg: DictConfig, resumed: Path | None):
         yield
 
 
+def newest_hpc_checkpoint(cfg: DictConfig) -> Path | None:
+    """The SLURM requeue checkpoint Lightning would resume (:data:`HPC_CHECKPOINT`) in the run's
+    ``trainer.default_root_dir`` (the working folder where unset, as Lightning's default), or None:
+    none there, or a remote folder."""
+    root = cfg.get("trainer", {}).get("default_root_dir") or os.getcwd()
+    if "://" in str(root) or not Path(root).is_dir():
+        return None
+    versions = {int(match.group(1)): path for path in Path(root).iterdir()
+                if (match := HPC_CHECKPOINT.fullmatch(path.name))}
+    return versions[max(versions)] if versions else None
+
+
+def slurm_requeue_checkpoint(cfg: DictConfig) -> Path | None:
+    """What a fit without ``ckpt_path`` resumes by itself: in a SLURM job, Lightning takes the newest
+    requeue checkpoint (:func:`newest_hpc_checkpoint`) -- the job Lightning's auto-requeue
+    restarted after a preemption or time-out signal; None elsewhere."""
+    from lightning_fabric.plugins.environments import SLURMEnvironment
+
+    return newest_hpc_checkpoint(cfg) if cfg.get("ckpt_path") is None and SLURMEnvironment.detect() else None
+
+
 def check_resume_checkpoint(cfg: DictConfig) -> Path | None:
     """``ckpt_path``, before anything is trained: a file that exists, or ``last`` (where there is no
-    ``last*.ckpt``, :func:`fresh_start_warning` says so), or a name Lightning resolves itself
-    (``hpc``, ``registry...``). Returns the file the fit resumes from -- for ``last`` the newest
-    ``last*.ckpt`` of the checkpoint folders, Lightning's pick (:func:`newest_last_checkpoint`) -- or
-    None (a fresh start, a Lightning name, or a Painter of the folder to resume)."""
+    ``last*.ckpt``, :func:`fresh_start_warning` says so), or ``hpc`` (Lightning's SLURM requeue
+    checkpoint, which must exist), or a name Lightning resolves alone (``registry...``). Returns
+    the file the fit resumes from -- for ``last`` the newest ``last*.ckpt`` of the checkpoint
+    folders, Lightning's pick (:func:`newest_last_checkpoint`); without ``ckpt_path`` in a SLURM
+    job, the requeue checkpoint Lightning resumes by itself (:func:`slurm_requeue_checkpoint`) --
+    or None (a fresh start, a registry name, or a Painter of the folder to resume)."""
     ckpt_path = cfg.get("ckpt_path")
-    if ckpt_path is None or str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
+    if ckpt_path is None:
+        return slurm_requeue_checkpoint(cfg)
+    if str(ckpt_path).split(":", 1)[0] in LIGHTNING_CHECKPOINT_NAMES:
         return None
     if str(ckpt_path) == "last":
         return newest_last_checkpoint(cfg)
+    if str(ckpt_path) == "hpc":
+        found = newest_hpc_checkpoint(cfg)
+        if found is None:
+            raise ConfigError(f"ckpt_path=hpc: {cfg.trainer.get('default_root_dir') or os.getcwd()} (trainer."
+                              "default_root_dir) holds no hpc_ckpt_<N>.ckpt, Lightning's SLURM requeue checkpoint "
+                              "(ckpt_path=last resumes the run's own last.ckpt)")
+        return found
     if not Path(ckpt_path).is_file():
         raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file (ckpt_path=last with "
                           "hydra.run.dir=<run folder> resumes a run)")
     return Path(ckpt_path)
+
+
+def resume_named(cfg: DictConfig, checkpoint: Path, shown: object | None = None) -> str:
+    """How a refusal names the resume: ``ckpt_path=<shown>`` (default: its configured value), or,
+    without one, the SLURM requeue checkpoint Lightning resumes by itself."""
+    if cfg.get("ckpt_path") is None:
+        return f"the SLURM requeue checkpoint {checkpoint} (which a SLURM job's fit without ckpt_path resumes)"
+    return f"ckpt_path={cfg.ckpt_path if shown is None else shown}"
 
 
 def check_no_earlier_run(run_dir: Path) -> None:
@@ -133,7 +181,7 @@ def check_resumed_cascade(cfg: DictConfig, stored: DictConfig, checkpoint: Path)
     list of missing keys. ConfigError naming both cascades, before anything runs."""
     now, then = list(cfg.cascade.stages), list((stored.get("cascade") or {}).get("stages") or [])
     if then and now != then:
-        raise ConfigError(f"ckpt_path={checkpoint}: it holds cascade {stored.cascade.get('name', '?')} "
+        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: it holds cascade {stored.cascade.get('name', '?')} "
                           f"(stages {then}), not the configured cascade {cfg.cascade.get('name', '?')} "
                           f"(stages {now}); resume it with its own cascade, or start the stages from it "
                           f"with <stage>.ckpt=... instead")
@@ -165,7 +213,7 @@ def check_resumed_weights(cfg: DictConfig, stored: DictConfig, stored_shapes: di
                      for key in sorted(now.keys() | then.keys()) if now.get(key) != then.get(key)]
     example = changed[0]
     raise ConfigError(
-        f"ckpt_path={cfg.ckpt_path}: the weights in {checkpoint} do not fit the configured networks "
+        f"{resume_named(cfg, checkpoint)}: the weights in {checkpoint} do not fit the configured networks "
         f"({len(changed)} differ, e.g. {example}: {said(stored_shapes.get(example))} in the checkpoint, "
         f"{said(configured.get(example))} as configured)"
         + (f"; the stage settings that differ: {first_few(settings, 3, '; ')}" if settings else "")
@@ -187,6 +235,6 @@ def check_resumed_recipe(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     changed = [f"{key}={now[key]} (the checkpoint's: {then[key]})"
                for key in now if key in then and now[key] != then[key]]
     if changed:
-        raise ConfigError(f"ckpt_path={cfg.ckpt_path}: a resumed run continues the optimizer and learning-rate "
+        raise ConfigError(f"{resume_named(cfg, checkpoint)}: a resumed run continues the optimizer and learning-rate "
                           f"schedule stored in {checkpoint}, so {', '.join(changed)} would not take effect; resume "
                           "with the checkpoint's values, or start a new run from its weights (<stage>.ckpt=PATH)")

@@ -33,7 +33,8 @@ from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamo
                     weight_shapes, with_stand_in_paint)
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
 from .resume_checks import (check_no_earlier_run, check_resume_checkpoint, check_resumed_cascade, check_resumed_recipe,
-                            check_resumed_weights, fresh_start_warning, read_resumed, resume_in_place_quiet)
+                            check_resumed_weights, fresh_start_warning, read_resumed, resume_in_place_quiet,
+                            slurm_requeue_checkpoint)
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import job_status
@@ -57,7 +58,8 @@ def train(cfg: DictConfig, summary: bool = True, refuse_earlier_run: bool = True
     asks it of a single run, not of a sweep's jobs (whose refused folders would keep their old
     results under the rerun's overrides) nor of a Painter's sub-run."""
     started = time.monotonic()
-    if refuse_earlier_run and cfg.get("ckpt_path") is None:
+    # Not a SLURM job that Lightning requeued with its command line unchanged: its fit resumes.
+    if refuse_earlier_run and cfg.get("ckpt_path") is None and slurm_requeue_checkpoint(cfg) is None:
         check_no_earlier_run(Path(cfg.paths.output_dir))  # before status.json is written over the run's
     with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
         status["headline"] = fit_and_evaluate(cfg)
