@@ -338,6 +338,22 @@ def test_job_status_records_success_and_failure(tmp_path):
     assert failed["status"] == "failed" and failed["error"] == "MemoryError: out of memory"
     assert failed["machine"] == machine
     assert "raise MemoryError" in failed["traceback"]
+    # A run refused by its checks before it began leaves an earlier run's status as it was; one
+    # that had begun, or in a folder of its own, records its failure.
+    completed = (tmp_path / "ok" / "status.json").read_text()
+    for began, expected in ((False, "completed"), (True, "failed")):
+        with pytest.raises(ValueError, match="refused"):
+            with job_status(tmp_path / "ok") as record:
+                if began:
+                    record.began()
+                raise ValueError("refused")
+        assert read_status(tmp_path / "ok")["status"] == expected
+        if not began:
+            assert (tmp_path / "ok" / "status.json").read_text() == completed
+    with pytest.raises(ValueError, match="refused"):
+        with job_status(tmp_path / "new"):
+            raise ValueError("refused")
+    assert read_status(tmp_path / "new")["error"] == "ValueError: refused"
     (tmp_path / "bad").mkdir()
     (tmp_path / "bad" / "status.json").write_text("{trunc")
     with pytest.raises(ValueError, match=r"bad/status.json: not valid JSON"):

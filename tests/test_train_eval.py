@@ -312,6 +312,20 @@ def test_a_resume_refuses_a_recipe_it_would_not_apply(trained_run):
     assert [path.stat().st_mtime_ns for path in before] == stamps
 
 
+def test_a_refused_resume_leaves_the_runs_status_as_it_was(trained_run):
+    """mtc-train's refusal of a resume with another recipe wrote status.json over: the completed
+    run said "failed", with the refusal as its error, and mtc-report counted it failed."""
+    from mtc.engine.build import ConfigError
+    from mtc.engine.train import train
+
+    tmp_path, _, _ = trained_run
+    status = (tmp_path / "run" / "status.json").read_text()
+    assert json.loads(status)["status"] == "completed"
+    with pytest.raises(ConfigError, match="recipe.optimizer.lr=0.1"):
+        train(compose_train(tmp_path, TINY + ["ckpt_path=last", "trainer.max_epochs=3", "recipe.optimizer.lr=0.1"]))
+    assert (tmp_path / "run" / "status.json").read_text() == status
+
+
 def test_a_resumed_run_leaves_no_file_of_its_earlier_evaluation(trained_run, tmp_path):
     """The evaluation after a resumed fit wrote over the earlier one's files and left the rest: the
     training split's table, detections no longer kept, or a dropped variant read as the new weights'."""

@@ -6,7 +6,9 @@ half a file), and only on the global rank 0 of a multi-process run:
 * ``{"status": "running", "started": "<ISO time>", "machine": {...}}`` when the run starts;
 * ``{"status": "completed", "started", "machine", "seconds", "headline": {...}}`` when it ends;
 * ``{"status": "failed", "started", "machine", "seconds", "error": "<type>: <message>", "traceback": "..."}``
-  when it raises -- the exception then goes on up, unchanged.
+  when it raises -- the exception then goes on up, unchanged. A run refused by its checks before
+  it began (:meth:`JobRecord.began` not yet called) in a folder with an earlier run's status.json
+  puts that file back instead: a refused resume of a completed run left it saying "failed".
 
 ``machine`` is what ran it (:func:`mtc.engine.machine.describe_machine`: CPU model, family and clock,
 cores, torch and its threads, the GPU), so that a run's timing can be compared with another's.
@@ -78,22 +80,42 @@ def read_status(output_dir: str | Path) -> dict[str, Any]:
     return status
 
 
+class JobRecord(dict):
+    """What the body of :func:`job_status` adds to the completed status (``record["headline"]``),
+    and whether the run has begun (:meth:`began`): until then a failure is a refusal of its checks,
+    which leaves an earlier run's status.json as it was."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.has_begun = False
+
+    def began(self) -> None:
+        """The checks passed: from here on the run writes into its folder, and a failure is recorded."""
+        self.has_begun = True
+
+
 @contextlib.contextmanager
-def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[dict[str, Any]]:
+def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[JobRecord]:
     """``with job_status(dir, machine={...}) as record: ...; record["headline"] = {...}`` -- status.json
     says running while the body runs, then completed (with what the body put in ``record``) or failed;
-    every version of it holds the ``fixed`` fields (what ran it, known from the start)."""
+    every version of it holds the ``fixed`` fields (what ran it, known from the start). A body that
+    calls ``record.began()`` after its checks keeps an earlier status.json when a check refuses."""
     started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
     start = time.monotonic()
+    path = Path(output_dir) / STATUS_FILE
+    earlier = path.read_text(encoding="utf-8") if _is_global_zero() and path.is_file() else None
     write_status(output_dir, {"status": "running", "started": started_at, **fixed})
-    record: dict[str, Any] = {}
+    record = JobRecord()
     try:
         yield record
     except BaseException as error:  # KeyboardInterrupt too: the status must not stay "running"
-        write_status(output_dir, {"status": "failed", "started": started_at, **fixed,
-                                  "seconds": round(time.monotonic() - start, 3),
-                                  "error": f"{type(error).__name__}: {error}",
-                                  "traceback": traceback.format_exc()})
+        if earlier is not None and not record.has_begun:
+            atomic_write_text(path, earlier)
+        else:
+            write_status(output_dir, {"status": "failed", "started": started_at, **fixed,
+                                      "seconds": round(time.monotonic() - start, 3),
+                                      "error": f"{type(error).__name__}: {error}",
+                                      "traceback": traceback.format_exc()})
         raise
     write_status(output_dir, {"status": "completed", "started": started_at, **fixed,
                               "seconds": round(time.monotonic() - start, 3), **record})

@@ -37,7 +37,7 @@ from .resume_checks import (check_no_earlier_run, check_resume_checkpoint, check
                             slurm_requeue_checkpoint)
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
-from .job_status import job_status
+from .job_status import JobRecord, job_status
 from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
 from .pointpainting import (CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN, cross_fit_folds, needs_painting,
@@ -62,16 +62,19 @@ def train(cfg: DictConfig, summary: bool = True, refuse_earlier_run: bool = True
     if refuse_earlier_run and cfg.get("ckpt_path") is None and slurm_requeue_checkpoint(cfg) is None:
         check_no_earlier_run(Path(cfg.paths.output_dir))  # before status.json is written over the run's
     with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
-        status["headline"] = fit_and_evaluate(cfg)
+        status["headline"] = fit_and_evaluate(cfg, status)
     base = {k: v for k, v in status["headline"].items() if k != VARIANTS_DIR}
     if summary and base:
         print_run_summary(Path(cfg.paths.output_dir), time.monotonic() - started)
     return next(iter(base.values()), None)
 
 
-def fit_and_evaluate(cfg: DictConfig) -> dict:
+def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
-    ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0)."""
+    ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0).
+    ``record``: the run's status (:func:`mtc.engine.job_status.job_status`), told when the checks
+    that refuse a run before it writes anything (the variants, the evaluation, the resume, a
+    painted cascade's) have passed."""
     cfg = with_absolute_paths(cfg)
     variants = check_variants(cfg)
     resumed = check_resume_checkpoint(cfg)
@@ -86,6 +89,9 @@ def fit_and_evaluate(cfg: DictConfig) -> dict:
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         check_painter_runs(cfg)  # a fold's Painter trains after the first Painter
+    if record is not None:
+        record.began()
+    if needs_painting(cfg):
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
