@@ -206,7 +206,9 @@ def test_a_mid_epoch_resume_with_another_batch_size_is_refused_naming_it(uninter
     with pytest.raises(ConfigError, match=r"after 1 of 3 batches of epoch 1.*data\.batch_size: batch size 3 "
                                           r"\(the checkpoint's: 2\)") as refused:
         fit(root, run, ["ckpt_path=last", "data.batch_size=3"])
-    assert "seed" not in str(refused.value).split("stopped:")[-1].split(".")[0]  # only what differs is named
+    named = str(refused.value).split("where it stopped: ")[1].split(". Resume")[0]
+    assert named == "data.batch_size: batch size 3 (the checkpoint's: 2)"  # only what differs
+    assert not (run / "config.yaml").exists()  # refused before the fit, the run's files as they were
 
 
 def test_an_epoch_end_checkpoint_resumes_with_another_batch_size(uninterrupted, epoch_end):

@@ -162,7 +162,8 @@ class DataPosition(Callback):
     of a checkpoint that stopped mid-epoch with any of them changed is refused, naming them
     (another batch size skipped another number of scenes than were trained on; another seed or
     world, other scenes). A checkpoint at an epoch's end resumes with any of them: the next epoch
-    starts afresh.
+    starts afresh. mtc-train makes the same check before the fit
+    (:func:`check_resumed_training_order`), so that a refused resume rewrites none of the run's files.
     """
 
     def __init__(self) -> None:
@@ -179,7 +180,7 @@ class DataPosition(Callback):
         self.epoch, self.batches_done = trainer.current_epoch, 0
         batches = trainer.num_training_batches
         self.batches_in_epoch = int(batches) if batches != float("inf") else None
-        self.order = run_training_order(trainer)
+        self.order = training_order(trainer.world_size, getattr(trainer, "datamodule", None))
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
@@ -200,9 +201,8 @@ class DataPosition(Callback):
         self.order = state_dict.get("order")
         datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
         if datamodule is not None and hasattr(datamodule, "resume_training"):
-            if self.stopped_mid_epoch and self.order is not None:
-                check_same_training_order(self.order, run_training_order(self._trainer), self.epoch,
-                                          self.batches_done, self.batches_in_epoch)
+            # mtc-train checks this before the fit (check_resumed_training_order); a fit of one's own, here.
+            check_same_training_order(state_dict, training_order(self._trainer.world_size, datamodule))
             datamodule.resume_training(self.epoch, self.batches_done)
             # Lightning cannot see that the loader resumes (it is not state_dict-able) and says so.
             warnings.filterwarnings("ignore", message="You're resuming from a checkpoint that ended before the epoch")
@@ -211,19 +211,32 @@ class DataPosition(Callback):
                            f"{self.epoch}, but the data module has no resume_training(); the epoch's data restart "
                            "from its beginning.")
 
-    @property
-    def stopped_mid_epoch(self) -> bool:
-        """Whether the state is of an epoch some but not all of whose batches were done."""
-        return self.batches_done > 0 and (self.batches_in_epoch is None or self.batches_done < self.batches_in_epoch)
+
+def stopped_mid_epoch(position: dict[str, Any]) -> bool:
+    """Whether a :class:`DataPosition` state is of an epoch some but not all of whose batches were
+    done (an older state, without the epoch's length: whether any were)."""
+    done, batches = int(position["batches_done"]), position.get("batches_in_epoch")
+    return done > 0 and (batches is None or done < int(batches))
 
 
-def run_training_order(trainer: pl.Trainer) -> dict[str, int] | None:
+def training_order(world_size: int, datamodule: Any) -> dict[str, int] | None:
     """The number of processes and the DataModule's ``training_order()`` (None without one):
     what, with the epoch, fixes the scenes of each training batch (:class:`DataPosition`)."""
-    datamodule = getattr(trainer, "datamodule", None)
     if datamodule is None or not hasattr(datamodule, "training_order"):
         return None
-    return {"processes": int(trainer.world_size), **datamodule.training_order()}
+    return {"processes": int(world_size), **datamodule.training_order()}
+
+
+def check_resumed_training_order(position: dict[str, Any] | None, world_size: int, datamodule: Any) -> None:
+    """mtc-train's check, before the fit and before the run's config.yaml is rewritten, of the
+    :class:`DataPosition` state ``position`` of the checkpoint it resumes
+    (:func:`check_same_training_order`); sets the DataModule's training split up to read its order,
+    only where the checkpoint stopped mid-epoch."""
+    if position is None or position.get("order") is None or not stopped_mid_epoch(position):
+        return
+    if hasattr(datamodule, "training_order"):
+        datamodule.setup("fit")
+    check_same_training_order(position, training_order(world_size, datamodule))
 
 
 # What a user changes to change each entry of a training order, for the refusal's words.
@@ -231,13 +244,16 @@ ORDER_SETTINGS = {"processes": "trainer.devices x trainer.num_nodes", "batch_siz
                   "seed": "seed / data.seed", "scenes": "the training split", "scene_ids_crc32": "the training split"}
 
 
-def check_same_training_order(stored: dict[str, int], now: dict[str, int] | None, epoch: int, batches_done: int,
-                              batches_in_epoch: int | None) -> None:
-    """ConfigError naming every entry of the training order (:func:`run_training_order`) that
-    differs from the one a mid-epoch checkpoint was trained with; an entry only one side has is
-    not compared (an order entry newer than the run)."""
-    if now is None:
+def check_same_training_order(position: dict[str, Any], now: dict[str, int] | None) -> None:
+    """ConfigError naming every entry of the training order ``now`` (:func:`training_order`) that
+    differs from the one a checkpoint that stopped mid-epoch was trained with (its
+    :class:`DataPosition` state ``position``); an entry only one side has is not compared (an order
+    entry newer than the run). Nothing to check at an epoch's end, or without a stored order."""
+    stored = position.get("order")
+    if now is None or stored is None or not stopped_mid_epoch(position):
         return
+    epoch, batches_done, batches_in_epoch = (position["epoch"], position["batches_done"],
+                                             position.get("batches_in_epoch"))
     changed = [key for key in stored if key in now and int(now[key]) != int(stored[key])]
     if "scenes" in changed:  # another count: the ids differ too, and saying so adds nothing
         changed = [key for key in changed if key != "scene_ids_crc32"]
@@ -254,7 +270,7 @@ def check_same_training_order(stored: dict[str, int], now: dict[str, int] | None
     raise ConfigError(
         f"ckpt_path: the checkpoint stopped mid-epoch, after {batches_done}{of} batches of epoch {epoch}, and this "
         f"run would not continue that epoch's data where it stopped: {'; '.join(said(key) for key in changed)}. "
-        "Resume with the run's own settings (its config.yaml) until the epoch ends, or resume from a checkpoint "
+        "Resume with the checkpoint's values until the epoch ends, or resume from a checkpoint "
         "written at an epoch's end (ckpt_path=<run>/checkpoints/epochNNN.ckpt), whose next epoch starts afresh "
         "with any of them")
 

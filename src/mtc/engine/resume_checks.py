@@ -18,6 +18,7 @@ import os
 import re
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 from omegaconf import DictConfig, OmegaConf
 
@@ -158,15 +159,24 @@ def check_no_earlier_run(run_dir: Path) -> None:
                           "one, or delete this one)")
 
 
-def read_resumed(checkpoint: Path) -> tuple[DictConfig, dict[str, tuple[int, ...]]]:
-    """(the stored configuration, ``{name: shape}`` of the weights) of the checkpoint a fit resumes
-    from, read once; ConfigError naming the file where it cannot be read."""
+class Resumed(NamedTuple):
+    """What the checks read of the checkpoint a fit resumes from (:func:`read_resumed`)."""
+
+    config: DictConfig                    # the stored configuration
+    shapes: dict[str, tuple[int, ...]]    # {weight name: shape}
+    data_position: dict | None            # DataPosition's state (mtc.engine.resume), None without one
+
+
+def read_resumed(checkpoint: Path) -> Resumed:
+    """The checkpoint a fit resumes from, read once; ConfigError naming the file where it cannot be read."""
     try:
         content = read_checkpoint(checkpoint)
     except CheckpointError as error:
         raise ConfigError(f"ckpt_path: {error}") from error
-    return (OmegaConf.create(content["mtc_config"]),
-            {name: tuple(value.shape) for name, value in content["state_dict"].items()})
+    position = (content.get("callbacks") or {}).get("DataPosition")
+    return Resumed(OmegaConf.create(content["mtc_config"]),
+                   {name: tuple(value.shape) for name, value in content["state_dict"].items()},
+                   position if isinstance(position, dict) else None)
 
 
 def _leaves(node, prefix: str) -> dict[str, object]:

@@ -42,6 +42,7 @@ from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
 from .pointpainting import (CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN, cross_fit_folds, needs_painting,
                             paint_of_resumed_run, painter_run_config, prepare_painted_data, with_painted_channels)
+from .resume import check_resumed_training_order
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
@@ -80,7 +81,7 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     resumed = check_resume_checkpoint(cfg)
     check_evaluation(cfg)
     if resumed is not None:
-        stored, stored_shapes = read_resumed(resumed)
+        stored, stored_shapes, data_position = read_resumed(resumed)
         check_resumed_cascade(cfg, stored, resumed)
         check_resumed_recipe(cfg, stored, resumed)
         cfg = paint_of_resumed_run(cfg, stored, resumed)
@@ -98,8 +99,6 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     pl.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
-
     datamodule = build_datamodule(cfg)
     # A resumed run's checkpoint brings every weight: its <stage>.ckpt and pretrained files are not
     # read again (they may be gone since).
@@ -107,6 +106,10 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     check_training_batch_size(cfg, model)
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
+    if resumed is not None:
+        check_resumed_training_order(data_position, trainer.world_size, datamodule)
+    # After the last refusal before the fit: a refused resume leaves the run's config.yaml as it was.
+    atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     fresh_start = fresh_start_warning(cfg)
     for warning in (fresh_start, cpu_recipe_warning(cfg), paper_batch_warning(cfg, trainer.world_size)):
         if warning and trainer.is_global_zero:  # under the configuration's print (above it, it scrolled away)
