@@ -78,6 +78,15 @@ def test_the_paper_recipe_on_another_batch_is_warned_of(tmp_path):
     assert "no data.batch_size gives 8 over 3 processes" in paper_batch_warning(paper, 3)
     assert paper_batch_warning(compose_train(tmp_path, ["experiment=sunrgbd_paper_3d", "data.batch_size=4"]), 2) is None
     assert paper_batch_warning(compose_train(tmp_path, []), 2) is None   # the CPU recipe has a batch of its own
+    # Gradient accumulation steps on its batches together: 4 scenes twice are the paper's 8.
+    accumulated = ["experiment=sunrgbd_paper_3d", "data.batch_size=4", "trainer.accumulate_grad_batches=2"]
+    assert paper_batch_warning(compose_train(tmp_path, accumulated), 1) is None
+    assert paper_batch_warning(compose_train(tmp_path, accumulated), 2) == (
+        "recipe=paper: each optimiser step takes 2 process(es) x data.batch_size=4 x trainer.accumulate_grad_batches=2 "
+        "= 16 scenes, the paper 8 at the same learning rate (data.batch_size=2 keeps it; under DDP the batch size is "
+        "each process's)")
+    assert "no data.batch_size gives 8 over 3 processes x 2 accumulated batches" in paper_batch_warning(
+        compose_train(tmp_path, accumulated), 3)
 
 
 @pytest.fixture(scope="module")

@@ -214,16 +214,22 @@ PAPER_BATCH = 8  # scenes per optimiser step (supplement), the batch recipe=pape
 
 def paper_batch_warning(cfg: DictConfig, world_size: int) -> str | None:
     """What to say where the paper's recipe steps on another batch than the paper's 8 scenes: under
-    DDP data.batch_size is each process's, so trainer=ddp (2 GPUs) stepped on 16 at the same rate."""
+    DDP data.batch_size is each process's, so trainer=ddp (2 GPUs) stepped on 16 at the same rate.
+    Gradient accumulation counts (``trainer.accumulate_grad_batches``: 4 scenes twice on a small
+    GPU step on the paper's 8)."""
     if str((cfg.get("recipe") or {}).get("name")) != "paper":
         return None
     per_process = int(cfg.data.batch_size)
-    if per_process * world_size == PAPER_BATCH:
+    accumulated = int(cfg.trainer.get("accumulate_grad_batches") or 1)
+    per_step = world_size * accumulated
+    if per_process * per_step == PAPER_BATCH:
         return None
-    keep = (f"data.batch_size={PAPER_BATCH // world_size} keeps it" if PAPER_BATCH % world_size == 0 else
-            f"no data.batch_size gives {PAPER_BATCH} over {world_size} processes")
-    return (f"recipe=paper: each optimiser step takes {world_size} process(es) x data.batch_size={per_process} = "
-            f"{world_size * per_process} scenes, the paper {PAPER_BATCH} at the same learning rate ({keep}; "
+    keep = (f"data.batch_size={PAPER_BATCH // per_step} keeps it" if PAPER_BATCH % per_step == 0 else
+            f"no data.batch_size gives {PAPER_BATCH} over {world_size} processes"
+            + (f" x {accumulated} accumulated batches" if accumulated > 1 else ""))
+    return (f"recipe=paper: each optimiser step takes {world_size} process(es) x data.batch_size={per_process}"
+            + (f" x trainer.accumulate_grad_batches={accumulated}" if accumulated > 1 else "")
+            + f" = {per_step * per_process} scenes, the paper {PAPER_BATCH} at the same learning rate ({keep}; "
             "under DDP the batch size is each process's)")
 
 
