@@ -94,15 +94,16 @@ def uninterrupted(tmp_path_factory):
     return root, fit(root, root / "uninterrupted")
 
 
-def kill_and_resume(root: Path, name: str, kill_at_step: int):
+def kill_and_resume(root: Path, name: str, kill_at_step: int, overrides: list[str] = ()):
     """Train until the crash before step ``kill_at_step + 1``, then resume with ``ckpt_path=last``;
     returns the checkpoint the crash left and the resumed run's (model, figures)."""
     with pytest.raises(Killed):
-        fit(root, root / name, [f"+callbacks.kill._target_={__name__}.KillAtStep", f"+callbacks.kill.step={kill_at_step}"])
+        fit(root, root / name, [*overrides, f"+callbacks.kill._target_={__name__}.KillAtStep",
+                                f"+callbacks.kill.step={kill_at_step}"])
     crash = root / f"{name}_crash.ckpt"  # the resumed run overwrites last.ckpt
     crash.write_bytes((root / name / "checkpoints" / "last.ckpt").read_bytes())
     checkpoint = torch.load(crash, weights_only=True)
-    return checkpoint, fit(root, root / name, ["ckpt_path=last"])
+    return checkpoint, fit(root, root / name, [*overrides, "ckpt_path=last"])
 
 
 @pytest.fixture(scope="module")
@@ -116,8 +117,8 @@ def test_the_kill_left_a_mid_epoch_checkpoint_with_rng_and_data_position(uninter
     assert checkpoint["global_step"] == 4 and checkpoint["epoch"] == 1  # 1 of epoch 1's 3 batches done
     states = checkpoint["callbacks"]
     position = states["DataPosition"]
-    assert {key: position[key] for key in ("epoch", "batches_done", "batches_in_epoch")} == {
-        "epoch": 1, "batches_done": 1, "batches_in_epoch": STEPS_PER_EPOCH}
+    assert {key: position[key] for key in ("epoch", "batches_done", "batches_in_epoch", "epoch_ended")} == {
+        "epoch": 1, "batches_done": 1, "batches_in_epoch": STEPS_PER_EPOCH, "epoch_ended": False}
     assert {key: position["order"][key] for key in ("processes", "scenes", "batch_size")} == {
         "processes": 1, "scenes": 6, "batch_size": 2}
     [rng] = states["RNGState"]["ranks"]  # one process, one stream
@@ -157,8 +158,7 @@ def test_resume_from_an_epoch_end_checkpoint_continues_with_the_next_epochs_data
     checkpoint, resumed = epoch_end
     assert checkpoint["global_step"] == STEPS_PER_EPOCH
     position = checkpoint["callbacks"]["DataPosition"]
-    assert (position["epoch"], position["batches_done"], position["batches_in_epoch"]) == (0, STEPS_PER_EPOCH,
-                                                                                         STEPS_PER_EPOCH)
+    assert (position["epoch"], position["batches_done"], position["epoch_ended"]) == (0, STEPS_PER_EPOCH, True)
     assert_same_run(reference, resumed)
 
 
@@ -203,23 +203,35 @@ def test_a_mid_epoch_resume_with_another_batch_size_is_refused_naming_it(uninter
     run = root / "other_batch_size"
     (run / "checkpoints").mkdir(parents=True)
     (run / "checkpoints" / "last.ckpt").write_bytes((root / "mid_epoch_crash.ckpt").read_bytes())
+    (run / "status.json").write_text('{"status": "completed"}')  # an earlier run's
     with pytest.raises(ConfigError, match=r"after 1 of 3 batches of epoch 1.*data\.batch_size: batch size 3 "
                                           r"\(the checkpoint's: 2\)") as refused:
         fit(root, run, ["ckpt_path=last", "data.batch_size=3"])
     named = str(refused.value).split("where it stopped: ")[1].split(". Resume")[0]
     assert named == "data.batch_size: batch size 3 (the checkpoint's: 2)"  # only what differs
     assert not (run / "config.yaml").exists()  # refused before the fit, the run's files as they were
+    assert (run / "status.json").read_text() == '{"status": "completed"}'
 
 
-def test_an_epoch_end_checkpoint_resumes_with_another_batch_size(uninterrupted, epoch_end):
+@pytest.mark.parametrize("validation", [1, 2])
+def test_an_epoch_end_checkpoint_resumes_with_another_batch_size(uninterrupted, validation):
+    """Killed as epoch 2 starts, resumed in batches of 1: epochs 2 and 3 in 6 steps each. Where not
+    every epoch validates, Lightning writes the epoch checkpoint when a validation ends unless told
+    otherwise (conf/callbacks: save_on_train_epoch_end), and resumes that one inside its epoch, at
+    its batch counter (3 of the new size's 6 batches): DataPosition refuses it."""
     root, _ = uninterrupted
-    run = root / "epoch_end_other_batch_size"
-    (run / "checkpoints").mkdir(parents=True)
-    (run / "checkpoints" / "last.ckpt").write_bytes((root / "epoch_end_crash.ckpt").read_bytes())
-    fit(root, run, ["ckpt_path=last", "data.batch_size=3"])
-    resumed = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
-    assert resumed["global_step"] == STEPS_PER_EPOCH + 2  # epoch 1 in two batches of 3
-    assert resumed["callbacks"]["DataPosition"]["order"]["batch_size"] == 3
+    name = f"epoch_end_validating_every_{validation}"
+    every = [f"trainer.check_val_every_n_epoch={validation}", "trainer.max_epochs=4",
+             "callbacks.step_checkpoint.every_n_train_steps=0"]
+    with pytest.raises(Killed):  # last.ckpt: epoch 1's end
+        fit(root, root / name, [*every, f"+callbacks.kill._target_={__name__}.KillAtStep",
+                                f"+callbacks.kill.step={2 * STEPS_PER_EPOCH}"])
+    crashed = torch.load(root / name / "checkpoints" / "last.ckpt", weights_only=True)
+    assert crashed["global_step"] == 2 * STEPS_PER_EPOCH and crashed["callbacks"]["DataPosition"]["epoch_ended"]
+    fit(root, root / name, [*every, "ckpt_path=last", "data.batch_size=1"])
+    resumed = torch.load(root / name / "checkpoints" / "last.ckpt", weights_only=True)
+    assert resumed["global_step"] == 2 * STEPS_PER_EPOCH + 2 * 6
+    assert resumed["callbacks"]["DataPosition"]["order"]["batch_size"] == 1
 
 
 def data_position_of(order: dict, world_size: int = 1):
@@ -233,7 +245,7 @@ def data_position_of(order: dict, world_size: int = 1):
     datamodule = SimpleNamespace(training_order=lambda: dict(order),
                                  resume_training=lambda epoch, batches: calls.append((epoch, batches)))
     position = DataPosition()
-    position.setup(SimpleNamespace(datamodule=datamodule, world_size=world_size), None, "fit")
+    position.setup(SimpleNamespace(datamodule=datamodule, world_size=world_size, num_training_batches=3), None, "fit")
     return position, calls
 
 
@@ -256,13 +268,33 @@ def test_data_position_refuses_a_mid_epoch_resume_in_another_order(change, named
     assert calls == [(3, 1)]
 
 
+def test_data_position_refuses_another_order_where_lightning_resumes_inside_a_finished_epoch():
+    """Every batch done, but written before the epoch's end (a step checkpoint on its last batch, or
+    when a validation ended): Lightning resumes inside that epoch, at its batch counter."""
+    from mtc.engine.build import ConfigError
+
+    stored = {"epoch": 3, "batches_done": 3, "batches_in_epoch": 3, "epoch_ended": False,
+              "order": {"processes": 1, **ORDER}}
+    position, _ = data_position_of({**ORDER, "batch_size": 1})
+    with pytest.raises(ConfigError, match=r"was written before epoch 3 ended \(after all its 3 batches: .*"
+                                          r"Lightning resumes it inside that epoch.*data\.batch_size: batch size 1"):
+        position.load_state_dict(stored)
+
+
 def test_data_position_resumes_an_epoch_end_or_an_older_checkpoint_in_any_order():
     other = {**ORDER, "batch_size": 3, "seed": 1}
-    for stored in ({"epoch": 3, "batches_done": 3, "batches_in_epoch": 3, "order": {"processes": 1, **ORDER}},
-                   {"epoch": 3, "batches_done": 1}):  # written before the epoch's length and order were kept
+    for stored in ({"epoch": 3, "batches_done": 3, "batches_in_epoch": 3, "epoch_ended": True,
+                    "order": {"processes": 1, **ORDER}},
+                   {"epoch": 3, "batches_done": 1}):  # written before the epoch's end and order were kept
         position, calls = data_position_of(other)
         position.load_state_dict(stored)
-        assert calls == [(3, stored["batches_done"])] and position.state_dict() == stored
+        assert calls == [(3, stored["batches_done"])]
+        assert position.state_dict() == {"epoch_ended": False, **stored}
+        # The resumed run's order, taken when the fit starts (a resume inside an epoch gets no
+        # on_train_epoch_start): its next checkpoint is checked against what it trains with.
+        position.on_train_start(position._trainer, None)
+        assert position.state_dict()["order"] == {"processes": 1, **other}
+        assert position.state_dict()["batches_in_epoch"] == 3
 
 
 def test_same_seed_same_metrics_other_seed_other_weights(uninterrupted):

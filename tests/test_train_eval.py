@@ -433,6 +433,13 @@ def test_lightnings_slurm_requeue_checkpoint_is_checked_like_any_resume(trained_
     with pytest.raises(ConfigError, match=rf"the SLURM requeue checkpoint {newest} \(which a SLURM job's fit "
                                           r"without ckpt_path resumes\): it holds cascade 3d"):
         train(compose_train(tmp_path, TINY + ["cascade=3d3d"]))
+    # Lightning counts every name with hpc_ckpt_ in it, by its digits: a killed save's leftover
+    # made it load hpc_ckpt_3729.ckpt, which is not there, after the checks had read hpc_ckpt_10.
+    stray = tmp_path / "run" / ".hpc_ckpt_3.ckpt.a7k2_x9q.tmp"
+    stray.write_bytes(b"")
+    with pytest.raises(ConfigError, match=rf"{stray}: Lightning counts this file as SLURM requeue checkpoint version "
+                                          r"3729 and would resume hpc_ckpt_3729.ckpt, which is not there"):
+        check_resume_checkpoint(compose_train(tmp_path, ["cascade=3d"]))
 
 
 def test_a_gpu_trainer_without_a_gpu_names_the_way_out(tmp_path, monkeypatch):

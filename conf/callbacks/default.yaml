@@ -1,9 +1,11 @@
 # Every run also gets mtc.engine.resume's RNGState and DataPosition (added by build_trainer), so
 # `mtc-train ... ckpt_path=last` after a kill resumes exactly where the last checkpoint stopped.
 model_checkpoint:
-  # One checkpoint per validated epoch (the newest kept) and last.ckpt with it: at every epoch end
-  # where every epoch validates, else at the validation epochs only (trainer.check_val_every_n_epoch;
-  # Lightning's rule), and the step checkpoint below bounds what a kill loses.
+  # One checkpoint per epoch (the newest kept) and last.ckpt with it, written when the epoch's
+  # training ends (after its validation, if it validates): Lightning resumes such a checkpoint at
+  # the next epoch, which may change data.batch_size or the GPU count. Lightning's default wrote it
+  # when a validation ended instead wherever trainer.check_val_every_n_epoch != 1, and resumed it
+  # inside the epoch it ended. The step checkpoint below bounds what a kill loses.
   _target_: pytorch_lightning.callbacks.ModelCheckpoint
   dirpath: ${paths.output_dir}/checkpoints
   filename: "epoch{epoch:03d}"
@@ -11,6 +13,7 @@ model_checkpoint:
   save_last: true
   save_top_k: 1
   every_n_epochs: 1
+  save_on_train_epoch_end: true
   # Both checkpoint callbacks write last.ckpt; without this the second would write last-v1.ckpt.
   enable_version_counter: false
 step_checkpoint:

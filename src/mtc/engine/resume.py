@@ -161,14 +161,22 @@ class DataPosition(Callback):
     processes and the DataModule's ``training_order()`` (scenes, seed, batch size), and a resume
     of a checkpoint that stopped mid-epoch with any of them changed is refused, naming them
     (another batch size skipped another number of scenes than were trained on; another seed or
-    world, other scenes). A checkpoint at an epoch's end resumes with any of them: the next epoch
-    starts afresh. mtc-train makes the same check before the fit
+    world, other scenes). mtc-train makes the same check before the fit
     (:func:`check_resumed_training_order`), so that a refused resume rewrites none of the run's files.
+
+    *Mid-epoch* is Lightning's notion: a checkpoint written before the epoch's ``on_train_epoch_end``
+    -- a step checkpoint, also on the epoch's last batch, or one written when a validation ends --
+    is resumed *in* that epoch, at its batch counter (with another batch size, at the wrong scene
+    even where every batch was done); only one written at or after ``on_train_epoch_end`` (this
+    callback's runs first, ModelCheckpoint's last) starts the next epoch afresh, with any order.
+    ``epoch_ended`` tells them apart; mtc's epoch checkpoints are written there
+    (conf/callbacks: ``save_on_train_epoch_end``).
     """
 
     def __init__(self) -> None:
         self.epoch = 0
         self.batches_done = 0
+        self.epoch_ended = False
         self.batches_in_epoch: int | None = None
         self.order: dict[str, int] | None = None
         self._trainer: pl.Trainer | None = None
@@ -176,18 +184,30 @@ class DataPosition(Callback):
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         self._trainer = trainer
 
-    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.epoch, self.batches_done = trainer.current_epoch, 0
+    def _take_order(self, trainer: pl.Trainer) -> None:
         batches = trainer.num_training_batches
         self.batches_in_epoch = int(batches) if batches != float("inf") else None
         self.order = training_order(trainer.world_size, getattr(trainer, "datamodule", None))
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        # A resume in the middle of an epoch gets no on_train_epoch_start for it: the order taken
+        # here (checked equal to the checkpoint's, or absent from an older one) is this run's.
+        self._take_order(trainer)
+
+    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.epoch, self.batches_done, self.epoch_ended = trainer.current_epoch, 0, False
+        self._take_order(trainer)
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
         self.epoch, self.batches_done = trainer.current_epoch, batch_idx + 1
 
+    def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self.epoch_ended = True
+
     def state_dict(self) -> dict[str, Any]:
-        state: dict[str, Any] = {"epoch": int(self.epoch), "batches_done": int(self.batches_done)}
+        state: dict[str, Any] = {"epoch": int(self.epoch), "batches_done": int(self.batches_done),
+                                 "epoch_ended": bool(self.epoch_ended)}
         if self.batches_in_epoch is not None:
             state["batches_in_epoch"] = self.batches_in_epoch
         if self.order is not None:
@@ -197,6 +217,7 @@ class DataPosition(Callback):
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
         # Checkpoints written before the epoch's length and order were stored hold neither.
         self.epoch, self.batches_done = int(state_dict["epoch"]), int(state_dict["batches_done"])
+        self.epoch_ended = bool(state_dict.get("epoch_ended", False))
         self.batches_in_epoch = state_dict.get("batches_in_epoch")
         self.order = state_dict.get("order")
         datamodule = getattr(self._trainer, "datamodule", None) if self._trainer is not None else None
@@ -213,10 +234,9 @@ class DataPosition(Callback):
 
 
 def stopped_mid_epoch(position: dict[str, Any]) -> bool:
-    """Whether a :class:`DataPosition` state is of an epoch some but not all of whose batches were
-    done (an older state, without the epoch's length: whether any were)."""
-    done, batches = int(position["batches_done"]), position.get("batches_in_epoch")
-    return done > 0 and (batches is None or done < int(batches))
+    """Whether Lightning resumes a :class:`DataPosition` state's checkpoint inside an epoch some of
+    whose batches were done: one written before the epoch's end (see the class)."""
+    return int(position["batches_done"]) > 0 and not position.get("epoch_ended", False)
 
 
 def training_order(world_size: int, datamodule: Any) -> dict[str, int] | None:
@@ -227,16 +247,17 @@ def training_order(world_size: int, datamodule: Any) -> dict[str, int] | None:
     return {"processes": int(world_size), **datamodule.training_order()}
 
 
-def check_resumed_training_order(position: dict[str, Any] | None, world_size: int, datamodule: Any) -> None:
+def check_resumed_training_order(position: dict[str, Any] | None, world_size: int, datamodule: Any,
+                                 named: str = "ckpt_path") -> None:
     """mtc-train's check, before the fit and before the run's config.yaml is rewritten, of the
     :class:`DataPosition` state ``position`` of the checkpoint it resumes
     (:func:`check_same_training_order`); sets the DataModule's training split up to read its order,
-    only where the checkpoint stopped mid-epoch."""
+    only where the checkpoint stopped mid-epoch. ``named``: how the refusal names the resume."""
     if position is None or position.get("order") is None or not stopped_mid_epoch(position):
         return
     if hasattr(datamodule, "training_order"):
         datamodule.setup("fit")
-    check_same_training_order(position, training_order(world_size, datamodule))
+    check_same_training_order(position, training_order(world_size, datamodule), named)
 
 
 # What a user changes to change each entry of a training order, for the refusal's words.
@@ -244,7 +265,8 @@ ORDER_SETTINGS = {"processes": "trainer.devices x trainer.num_nodes", "batch_siz
                   "seed": "seed / data.seed", "scenes": "the training split", "scene_ids_crc32": "the training split"}
 
 
-def check_same_training_order(position: dict[str, Any], now: dict[str, int] | None) -> None:
+def check_same_training_order(position: dict[str, Any], now: dict[str, int] | None,
+                              named: str = "ckpt_path") -> None:
     """ConfigError naming every entry of the training order ``now`` (:func:`training_order`) that
     differs from the one a checkpoint that stopped mid-epoch was trained with (its
     :class:`DataPosition` state ``position``); an entry only one side has is not compared (an order
@@ -266,10 +288,15 @@ def check_same_training_order(position: dict[str, Any], now: dict[str, int] | No
             return f"{ORDER_SETTINGS[key]}: other scene ids, as many as the checkpoint's"
         return f"{ORDER_SETTINGS[key]}: {key.replace('_', ' ')} {now[key]} (the checkpoint's: {stored[key]})"
 
-    of = f" of {batches_in_epoch}" if batches_in_epoch is not None else ""
+    if batches_in_epoch is not None and int(batches_done) >= int(batches_in_epoch):
+        where = (f"was written before epoch {epoch} ended (after all its {batches_done} batches: at a step "
+                 "checkpoint, or when a validation ended), so Lightning resumes it inside that epoch")
+    else:
+        of = f" of {batches_in_epoch}" if batches_in_epoch is not None else ""
+        where = f"stopped mid-epoch, after {batches_done}{of} batches of epoch {epoch}"
     raise ConfigError(
-        f"ckpt_path: the checkpoint stopped mid-epoch, after {batches_done}{of} batches of epoch {epoch}, and this "
-        f"run would not continue that epoch's data where it stopped: {'; '.join(said(key) for key in changed)}. "
+        f"{named}: the checkpoint {where}, and this run would not continue that epoch's data where it "
+        f"stopped: {'; '.join(said(key) for key in changed)}. "
         "Resume with the checkpoint's values until the epoch ends, or resume from a checkpoint "
         "written at an epoch's end (ckpt_path=<run>/checkpoints/epochNNN.ckpt), whose next epoch starts afresh "
         "with any of them")

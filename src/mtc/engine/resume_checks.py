@@ -30,7 +30,7 @@ LIGHTNING_CHECKPOINT_NAMES = ("registry",)  # ckpt_path values Lightning resolve
 # Lightning's SLURM requeue checkpoints, hpc_ckpt_<N>.ckpt in trainer.default_root_dir (its
 # _CheckpointConnector.hpc_save_path): the highest N is what ckpt_path=hpc resumes, and what a
 # SLURM job's fit without ckpt_path resumes by itself.
-HPC_CHECKPOINT = re.compile(r"hpc_ckpt_(\d+)\.ckpt")
+HPC_CHECKPOINT_PREFIX = "hpc_ckpt_"
 # What Lightning restores from a checkpoint on resume, whatever the configuration says (recipe.*):
 # the optimiser's hyperparameters, and the scheduler's state with its milestones and base LRs.
 RESTORED_RECIPE_KEYS = ("optimizer", "weight_decay", "scheduler")
@@ -91,15 +91,33 @@ def resume_in_place_quiet(cfg: DictConfig, resumed: Path | None):
 
 
 def newest_hpc_checkpoint(cfg: DictConfig) -> Path | None:
-    """The SLURM requeue checkpoint Lightning would resume (:data:`HPC_CHECKPOINT`) in the run's
-    ``trainer.default_root_dir`` (the working folder where unset, as Lightning's default), or None:
-    none there, or a remote folder."""
-    root = cfg.get("trainer", {}).get("default_root_dir") or os.getcwd()
-    if "://" in str(root) or not Path(root).is_dir():
+    """The SLURM requeue checkpoint Lightning would resume in the run's ``trainer.default_root_dir``
+    (the working folder where unset, as Lightning's default), or None: none there, or a remote
+    folder. Found as Lightning finds it: every name that contains ``hpc_ckpt_`` counts, by the
+    digits after it (``_CheckpointConnector.__max_ckpt_version_in_folder``), and the fit loads
+    ``hpc_ckpt_<highest>.ckpt``; a ConfigError naming the stray file where that is not the file
+    named so (a ``.tmp`` leftover of a killed save counted as version 3729)."""
+    root = Path(cfg.get("trainer", {}).get("default_root_dir") or os.getcwd())
+    if "://" in str(root) or not root.is_dir():
         return None
-    versions = {int(match.group(1)): path for path in Path(root).iterdir()
-                if (match := HPC_CHECKPOINT.fullmatch(path.name))}
-    return versions[max(versions)] if versions else None
+    versions: dict[int, Path] = {}
+    for path in root.iterdir():
+        if HPC_CHECKPOINT_PREFIX in path.name:
+            digits = re.sub("[^0-9]", "", path.name.split(HPC_CHECKPOINT_PREFIX)[-1])
+            versions.setdefault(int(digits) if digits else -1, path)
+    if not versions:
+        return None
+    if -1 in versions:
+        raise ConfigError(f"{versions[-1]}: Lightning reads every name with {HPC_CHECKPOINT_PREFIX} in it as a SLURM "
+                          f"requeue checkpoint's and fails on this one, which has no version number; move it out "
+                          f"of {root} (trainer.default_root_dir)")
+    newest = max(versions)
+    resumed = root / f"{HPC_CHECKPOINT_PREFIX}{newest}.ckpt"
+    if not resumed.is_file():
+        raise ConfigError(f"{versions[newest]}: Lightning counts this file as SLURM requeue checkpoint version "
+                          f"{newest} and would resume {resumed.name}, which is not there; move it out of "
+                          f"{root} (trainer.default_root_dir)")
+    return resumed
 
 
 def slurm_requeue_checkpoint(cfg: DictConfig) -> Path | None:

@@ -34,7 +34,7 @@ from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamo
 from .checkpoint import CheckpointError, config_from_checkpoint, model_with_weights
 from .resume_checks import (check_no_earlier_run, check_resume_checkpoint, check_resumed_cascade, check_resumed_recipe,
                             check_resumed_weights, fresh_start_warning, read_resumed, resume_in_place_quiet,
-                            slurm_requeue_checkpoint)
+                            resume_named, slurm_requeue_checkpoint)
 from .evaluate import TRAIN_SPLIT_EVALUATION, check_evaluation_settings, evaluate_model, headline, write_pictures
 from .figures import cascade_painter, figure_writer_problem, write_cascade_figures
 from .job_status import JobRecord, job_status
@@ -74,8 +74,8 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     """The run itself; returns its headline figures: ``{name: mean}`` of the base evaluation and
     ``{"variants": {variant: {name: mean}}}`` (empty when not evaluated or not global rank 0).
     ``record``: the run's status (:func:`mtc.engine.job_status.job_status`), told when the checks
-    that refuse a run before it writes anything (the variants, the evaluation, the resume, a
-    painted cascade's) have passed."""
+    that refuse a run before it writes anything (the variants, the evaluation, the resume, the
+    batch sizes; a painted cascade's, before its Painter runs) have passed."""
     cfg = with_absolute_paths(cfg)
     variants = check_variants(cfg)
     resumed = check_resume_checkpoint(cfg)
@@ -90,9 +90,8 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     if needs_painting(cfg):
         check_cascade_builds(cfg)
         check_painter_runs(cfg)  # a fold's Painter trains after the first Painter
-    if record is not None:
-        record.began()
-    if needs_painting(cfg):
+        if record is not None:
+            record.began()  # a Painter's run writes into the run's folder
         cfg = prepare_painted_data(cfg, train_painter)
     cfg = with_painted_channels(cfg)
     print_config(cfg)
@@ -107,8 +106,11 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     trainer = build_trainer(cfg)
     check_validation_shards(cfg, trainer.world_size)
     if resumed is not None:
-        check_resumed_training_order(data_position, trainer.world_size, datamodule)
-    # After the last refusal before the fit: a refused resume leaves the run's config.yaml as it was.
+        check_resumed_training_order(data_position, trainer.world_size, datamodule, resume_named(cfg, resumed))
+    # After the last refusal before the fit: a refused resume leaves the run's config.yaml and
+    # status.json as they were.
+    if record is not None:
+        record.began()
     atomic_write_text(output_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
     fresh_start = fresh_start_warning(cfg)
     for warning in (fresh_start, cpu_recipe_warning(cfg), paper_batch_warning(cfg, trainer.world_size)):
