@@ -118,9 +118,9 @@ def paint_of_resumed_run(cfg: DictConfig, stored: DictConfig, checkpoint: Path) 
     if not needs_painting(cfg):
         return _with_stored_paint_source(cfg, stored)
     if not (Path(cache) / META_FILE).is_file():
-        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: its cascade was trained on the points painted in {cache}, "
-                          "which is gone; paint them again with its Painter (painter.ckpt=PATH) or give the "
-                          "cache (data.painter_cache_dir=PATH)")
+        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: its cascade was trained on the points "
+                          f"painted in {cache}, which is gone; paint them again with its Painter (painter.ckpt=PATH) "
+                          "or give the cache (data.painter_cache_dir=PATH)")
     log.info("resuming %s: its painter cache %s, not a new Painter", checkpoint, cache)
     resumed = _painted_config(cfg, cache, stored.data.get("painter_channels"), stored.get("painter", {}).get("ckpt"))
     with open_dict(resumed):

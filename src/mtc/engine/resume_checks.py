@@ -209,10 +209,10 @@ def check_resumed_cascade(cfg: DictConfig, stored: DictConfig, checkpoint: Path)
     list of missing keys. ConfigError naming both cascades, before anything runs."""
     now, then = list(cfg.cascade.stages), list((stored.get("cascade") or {}).get("stages") or [])
     if then and now != then:
-        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: it holds cascade {stored.cascade.get('name', '?')} "
-                          f"(stages {then}), not the configured cascade {cfg.cascade.get('name', '?')} "
-                          f"(stages {now}); resume it with its own cascade, or start the stages from it "
-                          f"with <stage>.ckpt=... instead")
+        raise ConfigError(f"{resume_named(cfg, checkpoint, checkpoint)}: it holds cascade "
+                          f"{stored.cascade.get('name', '?')} (stages {then}), not the configured cascade "
+                          f"{cfg.cascade.get('name', '?')} (stages {now}); resume it with its own cascade, or start "
+                          f"the stages from it with <stage>.ckpt=... instead")
 
 
 def check_resumed_weights(cfg: DictConfig, stored: DictConfig, stored_shapes: dict[str, tuple[int, ...]],
