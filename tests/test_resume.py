@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -234,11 +235,41 @@ def test_an_epoch_end_checkpoint_resumes_with_another_batch_size(uninterrupted, 
     assert resumed["callbacks"]["DataPosition"]["order"]["batch_size"] == 1
 
 
+def test_an_epoch_end_checkpoint_resumed_with_max_steps_is_refused(uninterrupted, epoch_end):
+    """Lightning restarts an iteration-bounded fit at the stored epoch's end and counts that epoch
+    twice: trainer.max_steps=9 (3 epochs of 3) resumed from epoch 0's end stopped at step 6."""
+    from mtc.engine.build import ConfigError
+
+    root, _ = uninterrupted
+    run = root / "epoch_end_max_steps"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.ckpt").write_bytes((root / "epoch_end_crash.ckpt").read_bytes())
+    with pytest.raises(ConfigError, match=r"written at the end of epoch 0, and Lightning resumes such a checkpoint "
+                                          r"with trainer\.max_steps=9 by running that epoch's end again"):
+        fit(root, run, ["ckpt_path=last", "trainer.max_steps=9"])
+    assert not (run / "config.yaml").exists()
+
+
+def test_data_position_says_an_epoch_ended_only_after_all_its_batches():
+    """Lightning calls on_train_epoch_end also where trainer.max_steps stops a fit mid-epoch: that
+    checkpoint is resumed inside the epoch, and its order must be checked."""
+    position, _ = data_position_of(ORDER)
+    trainer = SimpleNamespace(current_epoch=1, num_training_batches=3, world_size=1, datamodule=None)
+    position.on_train_epoch_start(trainer, None)
+    position.on_train_batch_end(trainer, None, None, None, 0)
+    position.on_train_epoch_end(trainer, None)  # max_steps reached after 1 of 3 batches
+    assert position.state_dict()["epoch_ended"] is False
+    for batch_idx in (1, 2):
+        position.on_train_batch_end(trainer, None, None, None, batch_idx)
+    position.on_train_epoch_end(trainer, None)
+    assert position.state_dict()["epoch_ended"] is True
+    position.on_train_batch_end(trainer, None, None, None, 0)  # trained on after it: not ended any more
+    assert position.state_dict()["epoch_ended"] is False
+
+
 def data_position_of(order: dict, world_size: int = 1):
     """A DataPosition set up on a trainer whose DataModule draws ``order``; returns it and the
     resume_training calls it made."""
-    from types import SimpleNamespace
-
     from mtc.engine.resume import DataPosition
 
     calls = []

@@ -3,7 +3,8 @@
 model_checkpoint:
   # One checkpoint per epoch (the newest kept) and last.ckpt with it, written when the epoch's
   # training ends (after its validation, if it validates): Lightning resumes such a checkpoint at
-  # the next epoch, which may change data.batch_size or the GPU count. Lightning's default wrote it
+  # the next epoch, which may change data.batch_size or the GPU count (not under trainer.max_steps,
+  # which Lightning resumes an epoch short: refused, mtc.engine.resume). Lightning's default wrote it
   # when a validation ended instead wherever trainer.check_val_every_n_epoch != 1, and resumed it
   # inside the epoch it ended. The step checkpoint below bounds what a kill loses.
   _target_: pytorch_lightning.callbacks.ModelCheckpoint

@@ -200,10 +200,11 @@ class DataPosition(Callback):
 
     def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
                            batch_idx: int) -> None:
-        self.epoch, self.batches_done = trainer.current_epoch, batch_idx + 1
+        self.epoch, self.batches_done, self.epoch_ended = trainer.current_epoch, batch_idx + 1, False
 
     def on_train_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        self.epoch_ended = True
+        # Lightning calls it also where trainer.max_steps (or an early stop) ends the fit mid-epoch.
+        self.epoch_ended = self.batches_in_epoch is None or self.batches_done >= self.batches_in_epoch
 
     def state_dict(self) -> dict[str, Any]:
         state: dict[str, Any] = {"epoch": int(self.epoch), "batches_done": int(self.batches_done),
@@ -258,6 +259,21 @@ def check_resumed_training_order(position: dict[str, Any] | None, world_size: in
     if hasattr(datamodule, "training_order"):
         datamodule.setup("fit")
     check_same_training_order(position, training_order(world_size, datamodule), named)
+
+
+def check_resumed_epoch_end(position: dict[str, Any] | None, max_steps: int, named: str = "ckpt_path") -> None:
+    """A checkpoint written at an epoch's end, resumed with ``trainer.max_steps`` set: Lightning 2.6
+    then restarts every fit (``_FitLoop.restarting`` under iteration-based training), runs that
+    epoch's end once more and counts the epoch twice, so the resumed run ended an epoch early, with
+    other weights than the uninterrupted one. ConfigError naming the key, before the fit."""
+    if position is None or not position.get("epoch_ended") or int(max_steps) == -1:
+        return
+    from .build import ConfigError
+
+    raise ConfigError(f"{named}: the checkpoint was written at the end of epoch {position['epoch']}, and Lightning "
+                      f"resumes such a checkpoint with trainer.max_steps={max_steps} by running that epoch's end again "
+                      "and counting the epoch twice (the run would end an epoch early); bound the resumed run with "
+                      "trainer.max_epochs instead (trainer.max_steps=-1)")
 
 
 # What a user changes to change each entry of a training order, for the refusal's words.

@@ -42,7 +42,7 @@ from .logging import finish_loggers, log_pictures
 from .machine import describe_machine
 from .pointpainting import (CROSS_FIT_RUNS, FOLD_RUN_PREFIX, PAINTER_RUN, cross_fit_folds, needs_painting,
                             paint_of_resumed_run, painter_run_config, prepare_painted_data, with_painted_channels)
-from .resume import check_resumed_training_order
+from .resume import check_resumed_epoch_end, check_resumed_training_order
 from .report import print_config, print_run_summary, report_model_evaluation
 
 VARIANTS_DIR = "variants"
@@ -107,6 +107,7 @@ def fit_and_evaluate(cfg: DictConfig, record: JobRecord | None = None) -> dict:
     check_validation_shards(cfg, trainer.world_size)
     if resumed is not None:
         check_resumed_training_order(data_position, trainer.world_size, datamodule, resume_named(cfg, resumed))
+        check_resumed_epoch_end(data_position, trainer.max_steps, resume_named(cfg, resumed))
     # After the last refusal before the fit: a refused resume leaves the run's config.yaml and
     # status.json as they were.
     if record is not None:
