@@ -338,20 +338,22 @@ def test_job_status_records_success_and_failure(tmp_path):
     assert failed["status"] == "failed" and failed["error"] == "MemoryError: out of memory"
     assert failed["machine"] == machine
     assert "raise MemoryError" in failed["traceback"]
-    # A run refused by its checks before it began leaves an earlier run's status as it was; one
-    # that had begun, or in a folder of its own, records its failure.
+    # A run refused by its checks (or interrupted) before it began leaves an earlier run's status as
+    # it was; one that had begun, another error, or a folder of its own records the failure.
     completed = (tmp_path / "ok" / "status.json").read_text()
-    for began, expected in ((False, "completed"), (True, "failed")):
-        with pytest.raises(ValueError, match="refused"):
-            with job_status(tmp_path / "ok") as record:
+    for began, error, expected in ((False, ValueError, "completed"), (False, KeyboardInterrupt, "completed"),
+                                   (True, ValueError, "failed"), (False, RuntimeError, "failed")):
+        (tmp_path / "ok" / "status.json").write_text(completed)
+        with pytest.raises(error, match="refused"):
+            with job_status(tmp_path / "ok", refusals=(ValueError,)) as record:
                 if began:
                     record.began()
-                raise ValueError("refused")
-        assert read_status(tmp_path / "ok")["status"] == expected
-        if not began:
+                raise error("refused")
+        assert read_status(tmp_path / "ok")["status"] == expected, (began, error)
+        if expected == "completed":
             assert (tmp_path / "ok" / "status.json").read_text() == completed
     with pytest.raises(ValueError, match="refused"):
-        with job_status(tmp_path / "new"):
+        with job_status(tmp_path / "new", refusals=(ValueError,)):
             raise ValueError("refused")
     assert read_status(tmp_path / "new")["error"] == "ValueError: refused"
     (tmp_path / "bad").mkdir()

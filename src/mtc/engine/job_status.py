@@ -7,8 +7,9 @@ half a file), and only on the global rank 0 of a multi-process run:
 * ``{"status": "completed", "started", "machine", "seconds", "headline": {...}}`` when it ends;
 * ``{"status": "failed", "started", "machine", "seconds", "error": "<type>: <message>", "traceback": "..."}``
   when it raises -- the exception then goes on up, unchanged. A run refused by its checks before
-  it began (:meth:`JobRecord.began` not yet called) in a folder with an earlier run's status.json
-  puts that file back instead: a refused resume of a completed run left it saying "failed".
+  it began (one of the ``refusals`` error types, or an interrupt, before :meth:`JobRecord.began`)
+  in a folder with an earlier run's status.json puts that file back instead: a refused resume of
+  a completed run left it saying "failed". Any other error is recorded.
 
 ``machine`` is what ran it (:func:`mtc.engine.machine.describe_machine`: CPU model, family and clock,
 cores, torch and its threads, the GPU), so that a run's timing can be compared with another's.
@@ -95,11 +96,13 @@ class JobRecord(dict):
 
 
 @contextlib.contextmanager
-def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[JobRecord]:
+def job_status(output_dir: str | Path, *, refusals: tuple[type[BaseException], ...] = (),
+               **fixed: Any) -> Iterator[JobRecord]:
     """``with job_status(dir, machine={...}) as record: ...; record["headline"] = {...}`` -- status.json
     says running while the body runs, then completed (with what the body put in ``record``) or failed;
     every version of it holds the ``fixed`` fields (what ran it, known from the start). A body that
-    calls ``record.began()`` after its checks keeps an earlier status.json when a check refuses."""
+    calls ``record.began()`` after its checks keeps an earlier status.json when a check refuses
+    (raises one of ``refusals``) or the run is interrupted before that."""
     started_at = datetime.now(timezone.utc).isoformat(timespec="seconds")
     start = time.monotonic()
     path = Path(output_dir) / STATUS_FILE
@@ -109,7 +112,7 @@ def job_status(output_dir: str | Path, **fixed: Any) -> Iterator[JobRecord]:
     try:
         yield record
     except BaseException as error:  # KeyboardInterrupt too: the status must not stay "running"
-        if earlier is not None and not record.has_begun:
+        if earlier is not None and not record.has_begun and isinstance(error, (*refusals, KeyboardInterrupt)):
             atomic_write_text(path, earlier)
         else:
             write_status(output_dir, {"status": "failed", "started": started_at, **fixed,

@@ -27,6 +27,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
 from ..cli.values import override_key
+from ..data.errors import DataError
 from ..io import atomic_write_text
 from ..models.deeplab import ASPP
 from .build import (INIT_CHECKPOINT_KEY, STAGE_GROUPS, ConfigError, build_datamodule, build_model, build_trainer,
@@ -62,7 +63,8 @@ def train(cfg: DictConfig, summary: bool = True, refuse_earlier_run: bool = True
     # Not a SLURM job that Lightning requeued with its command line unchanged: its fit resumes.
     if refuse_earlier_run and cfg.get("ckpt_path") is None and slurm_requeue_checkpoint(cfg) is None:
         check_no_earlier_run(Path(cfg.paths.output_dir))  # before status.json is written over the run's
-    with job_status(cfg.paths.output_dir, machine=describe_machine()) as status:
+    with job_status(cfg.paths.output_dir, refusals=(ConfigError, CheckpointError, DataError),
+                    machine=describe_machine()) as status:
         status["headline"] = fit_and_evaluate(cfg, status)
     base = {k: v for k, v in status["headline"].items() if k != VARIANTS_DIR}
     if summary and base:
