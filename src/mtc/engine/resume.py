@@ -240,6 +240,12 @@ def stopped_mid_epoch(position: dict[str, Any]) -> bool:
     return int(position["batches_done"]) > 0 and not position.get("epoch_ended", False)
 
 
+def order_to_keep(position: dict[str, Any] | None) -> dict[str, int] | None:
+    """The training order a resume of a :class:`DataPosition` state must draw: the stored one of a
+    checkpoint that stopped mid-epoch; None at an epoch's end, or for a state older than the order."""
+    return position.get("order") if position is not None and stopped_mid_epoch(position) else None
+
+
 def training_order(world_size: int, datamodule: Any) -> dict[str, int] | None:
     """The number of processes and the DataModule's ``training_order()`` (None without one):
     what, with the epoch, fixes the scenes of each training batch (:class:`DataPosition`)."""
@@ -254,7 +260,7 @@ def check_resumed_training_order(position: dict[str, Any] | None, world_size: in
     :class:`DataPosition` state ``position`` of the checkpoint it resumes
     (:func:`check_same_training_order`); sets the DataModule's training split up to read its order,
     only where the checkpoint stopped mid-epoch. ``named``: how the refusal names the resume."""
-    if position is None or position.get("order") is None or not stopped_mid_epoch(position):
+    if order_to_keep(position) is None:
         return
     if hasattr(datamodule, "training_order"):
         datamodule.setup("fit")
@@ -287,8 +293,8 @@ def check_same_training_order(position: dict[str, Any], now: dict[str, int] | No
     differs from the one a checkpoint that stopped mid-epoch was trained with (its
     :class:`DataPosition` state ``position``); an entry only one side has is not compared (an order
     entry newer than the run). Nothing to check at an epoch's end, or without a stored order."""
-    stored = position.get("order")
-    if now is None or stored is None or not stopped_mid_epoch(position):
+    stored = order_to_keep(position)
+    if now is None or stored is None:
         return
     epoch, batches_done, batches_in_epoch = (position["epoch"], position["batches_done"],
                                              position.get("batches_in_epoch"))
