@@ -548,7 +548,7 @@ def test_a_job_whose_settings_a_run_refuses_stops_the_sweep_before_any_job_runs(
                             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 2, result.stderr[-3000:]
     assert result.stderr.endswith("mtc-train: error: job 2 of the sweep (data.num_points=-5 seed=0): "
-                                  "data: num_points must be >= 1, got -5\n"), result.stderr[-3000:]
+                                  "data: num_points must be an integer >= 1, got -5\n"), result.stderr[-3000:]
     assert not (tmp_path / "outputs").exists() and not (tmp_path / "data").exists()  # nothing ran
 
 
@@ -586,7 +586,7 @@ def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monk
         painted = [["cascade=2d3d2d3d", "+painter_run.data.num_points=-5"]]
         assert job_settings_problem(config, painted, [], loader) == (
             "job 0 of the sweep: the Painter's run (the cascade's settings with painter_run's over them): data: "
-            "num_points must be >= 1, got -5")
+            "num_points must be an integer >= 1, got -5")
         with open_dict(config):
             config.hydra.launcher._target_ = "hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher"
         checked.clear()

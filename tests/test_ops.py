@@ -220,7 +220,7 @@ def test_fps_rejects_bad_input_naming_it():
         furthest_point_sample(good, 6)
     with pytest.raises(ValueError, match="num_samples must be an integer"):
         furthest_point_sample(good, 2.0)
-    with pytest.raises(ValueError, match="num_samples must be >= 0"):
+    with pytest.raises(ValueError, match="num_samples must be an integer >= 0"):
         furthest_point_sample(good, -1)
     with pytest.raises(ValueError, match="xyz has no points"):
         furthest_point_sample(torch.zeros(1, 0, 3), 0)
@@ -370,7 +370,7 @@ def test_ball_query_rejects_bad_input_naming_it():
         ball_query(xyz, centres, 0.0, 4)
     with pytest.raises(ValueError, match="radius must be a finite number > 0"):
         ball_query(xyz, centres, float("nan"), 4)
-    with pytest.raises(ValueError, match="k must be >= 1"):
+    with pytest.raises(ValueError, match="k must be an integer >= 1"):
         ball_query(xyz, centres, 0.1, 0)
     with pytest.raises(ValueError, match="centers contains NaN"):
         ball_query(xyz, torch.full((2, 3, 3), float("inf")), 0.1, 4)

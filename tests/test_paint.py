@@ -606,7 +606,7 @@ def test_cli_exit_status_tells_a_refused_setting_from_a_data_error(tiny_painter,
     from mtc.engine.build import ConfigError
 
     patch_loading(monkeypatch, tiny_painter, mixed_root)
-    for error, status in ((ConfigError("data: num_points must be >= 1, got -5"), 2),
+    for error, status in ((ConfigError("data: num_points must be an integer >= 1, got -5"), 2),
                           (DataError("image file is missing", "000001"), 1)):
         def refuse(cfg, error=error):
             raise error

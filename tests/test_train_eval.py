@@ -193,7 +193,7 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert f"1 weight tensor(s) hold NaN or infinite values, e.g. {name!r}" in (error := capsys.readouterr().err)
     assert "diverged.ckpt" in error and "Traceback" not in error
     for override, message in (("cascade=3d3d", "'cascade' is a group of the checkpoint's configuration"),
-                              ("data.num_points=-5", "data: num_points must be >= 1, got -5"),
+                              ("data.num_points=-5", "data: num_points must be an integer >= 1, got -5"),
                               ("data.batch_size=abc", "data.batch_size is a number in the checkpoint's")):
         assert main([checkpoint, override]) == 2  # tracebacks before
         assert message in (error := capsys.readouterr().err) and "Traceback" not in error, override
@@ -492,7 +492,7 @@ def test_evaluation_settings_are_refused_before_training(tmp_path, override, mes
     ("proposer.network.proposal_head.num_proposals=0", r"^proposer: a set abstraction needs num_points >= 1"),
     ("refiner.fusion_test=dl4", r"^refiner: Refiner: fusion_test must be one of"),
     ("recipe.optimizer.lr=-1", r"^recipe: the optimiser or its schedule refuses these settings: Invalid learning rate"),
-    ("data.num_points=0", r"^data: num_points must be >= 1, got 0$"),
+    ("data.num_points=0", r"^data: num_points must be an integer >= 1, got 0$"),
     ("data.eval_short_side=-5", r"^data: eval_short_side must be positive or None, got -5$"),  # inside the fit before
     ("data.max_depth=0", r"^data: max_depth must be positive, got 0"),
     ("data.label_version=v3", r"^data: label_version must be one of \['v1', 'v2'\], got 'v3'$"),

@@ -38,6 +38,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..checks import is_whole_number
 from ..io import unwritable_folder_problem
 from .values import TRAINING_ONLY_SETTINGS, UsageError, check_flag, parse_value, unused_setting
 
@@ -96,7 +97,7 @@ def _setting(settings: PaintSettings, key: str, text: str) -> None:
         settings.device = text
     elif key == "batch_size":
         value = parse_value(f"paint.{key}", text)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        if not is_whole_number(value, 1):
             raise UsageError(f"paint.batch_size={text}: must be an integer >= 1")
         settings.batch_size = value
     elif key == "overwrite":

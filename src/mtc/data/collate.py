@@ -19,6 +19,7 @@ from collections.abc import Sequence
 import torch
 from torch.utils.data import get_worker_info
 
+from ..checks import whole_number
 from . import batch as keys
 from .classes import SEG_IGNORE
 from .transforms import normalize_rgb_into
@@ -77,8 +78,7 @@ def _check_samples(samples: Sequence[dict]) -> None:
 
 def collate_scenes(samples: Sequence[dict], pad_multiple: int = DEFAULT_PAD_MULTIPLE) -> dict:
     """List of B samples -> one batch dict with exactly the keys, shapes and dtypes of mtc.data.batch."""
-    if pad_multiple < 1:
-        raise ValueError(f"pad_multiple must be >= 1, got {pad_multiple}")
+    whole_number(pad_multiple, "pad_multiple", 1)
     _check_samples(samples)
     count = len(samples)
     sizes = [tuple(s[SAMPLE_IMAGE_DEPTH].shape) for s in samples]
@@ -120,8 +120,7 @@ class SceneCollator:
     """``collate_scenes`` with a fixed ``pad_multiple``, as a picklable DataLoader ``collate_fn``."""
 
     def __init__(self, pad_multiple: int = DEFAULT_PAD_MULTIPLE):
-        if pad_multiple < 1:
-            raise ValueError(f"pad_multiple must be >= 1, got {pad_multiple}")
+        whole_number(pad_multiple, "pad_multiple", 1)
         self.pad_multiple = pad_multiple
 
     def __call__(self, samples: Sequence[dict]) -> dict:

@@ -52,6 +52,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, DistributedSampler
 
+from ..checks import whole_number
 from ..geometry import depth_to_pixel
 from . import batch as keys
 from .collate import SAMPLE_IMAGE_DEPTH, SAMPLE_IMAGE_RGB
@@ -194,12 +195,8 @@ class EvaluationSampler(DistributedSampler):
     """
 
     def __init__(self, num_samples: int, batch_size: int = 1):
-        if num_samples < 0:
-            raise ValueError(f"num_samples must be >= 0, got {num_samples}")
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        self.dataset_size = int(num_samples)
-        self.batch_size = int(batch_size)
+        self.dataset_size = whole_number(num_samples, "num_samples", 0)
+        self.batch_size = whole_number(batch_size, "batch_size", 1)
 
     num_replicas = property(lambda self: distributed_world()[0])
     rank = property(lambda self: distributed_world()[1])
@@ -235,10 +232,10 @@ class PreparedSample:
 def check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side) -> None:
     """ValueError naming the first bad one; the DataModule checks them too, when it is built (its
     datasets are made in setup, once the fit has begun)."""
-    if num_points < 1:
-        raise ValueError(f"num_points must be >= 1, got {num_points}")
-    if (seed is not None and seed < 0) or sampling_seed < 0:
-        raise ValueError(f"seed and sampling_seed must be >= 0, got {seed} and {sampling_seed}")
+    whole_number(num_points, "num_points", 1)
+    if seed is not None:
+        whole_number(seed, "seed", 0)
+    whole_number(sampling_seed, "sampling_seed", 0)
     if not max_depth > 0:
         raise ValueError(f"max_depth must be positive, got {max_depth}")
     if eval_short_side is not None and eval_short_side <= 0:

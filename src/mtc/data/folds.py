@@ -17,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+from ..checks import is_whole_number
+
 CONFIG_KEY = "data.held_out_fold"
 
 
@@ -28,9 +30,9 @@ class HeldOutFold:
     folds: int
 
     def __post_init__(self) -> None:
-        if isinstance(self.folds, bool) or not isinstance(self.folds, int) or self.folds < 2:
+        if not is_whole_number(self.folds, 2):
             raise ValueError(f"{CONFIG_KEY}.folds must be an integer >= 2, got {self.folds!r}")
-        if isinstance(self.index, bool) or not isinstance(self.index, int) or not 0 <= self.index < self.folds:
+        if not is_whole_number(self.index, 0) or self.index >= self.folds:
             raise ValueError(f"{CONFIG_KEY}.index must be an integer in [0, {self.folds}), got {self.index!r}")
 
     @classmethod

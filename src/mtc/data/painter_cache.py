@@ -48,6 +48,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..checks import is_whole_number
 from ..io import ARRAY_FILE_ERRORS, atomic_write
 from .errors import DataError
 from .sunrgbd import PainterInputs, scene_file_name
@@ -127,7 +128,7 @@ def _validated_meta(meta: dict, path: Path) -> dict:
     if meta.get("version") != FORMAT_VERSION:
         fail(f"has version {meta.get('version')!r}; this code reads version {FORMAT_VERSION}")
     channels = meta.get("num_channels")
-    if not isinstance(channels, int) or channels <= 0:
+    if not is_whole_number(channels, 1):
         fail(f"num_channels must be a positive integer, got {channels!r}")
     names = meta.get("channel_names")
     if not isinstance(names, list) or len(names) != channels:
@@ -135,7 +136,7 @@ def _validated_meta(meta: dict, path: Path) -> dict:
     if meta.get("dtype") not in STORED_DTYPES:
         fail(f"dtype must be one of {STORED_DTYPES}, got {meta.get('dtype')!r}")
     factor = meta.get("downsample")
-    if not isinstance(factor, int) or factor < 1:
+    if not is_whole_number(factor, 1):
         fail(f"downsample must be an integer >= 1, got {factor!r}")
     return meta
 

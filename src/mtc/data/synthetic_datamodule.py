@@ -6,6 +6,7 @@ import logging
 from collections.abc import Mapping
 from pathlib import Path
 
+from ..checks import is_whole_number
 from .datamodule import SUNRGBDDataModule
 from .errors import DataError
 
@@ -36,7 +37,7 @@ class SyntheticDataModule(SUNRGBDDataModule):
                              f"(known: {sorted(SYNTHESIS_DEFAULTS)})")
         for split in ("train", "val"):  # the writer would say num_train / num_val, not the key to change
             count = settings.get(split, SYNTHESIS_DEFAULTS[split])
-            if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+            if not is_whole_number(count, 1):
                 raise ValueError(f"data.synthesize.{split} must be a whole number of scenes >= 1, got {count!r}")
         self.synthesize = settings
 

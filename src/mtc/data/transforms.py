@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 import torch
 
+from ..checks import whole_number
 from ..geometry import flip_boxes_x, rotate_boxes_z, rotation_z, scale_boxes
 from ..geometry.calibration import MATLAB_PIXEL_OFFSET
 
@@ -145,8 +146,7 @@ def sample_point_indices(num_available: int, num_points: int, rng: np.random.Gen
     """
     if num_available <= 0:
         raise ValueError(f"cannot sample from an empty point cloud (num_available={num_available})")
-    if num_points <= 0:
-        raise ValueError(f"num_points must be positive, got {num_points}")
+    whole_number(num_points, "num_points", 1)
     if num_available >= num_points:
         return rng.choice(num_available, num_points, replace=False).astype(np.int64)
     extra = rng.integers(0, num_available, num_points - num_available)

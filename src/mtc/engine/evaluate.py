@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ..checks import is_whole_number, whole_number
 from ..data.batch import SCENE_ID
 from ..evaluation import RepeatedResult, evaluate_detections
 from ..evaluation.detection import EvaluationInputError, PRCurve, check_iou_thresholds
@@ -35,7 +36,7 @@ def check_seeds(seeds, key: str = "eval.seeds") -> list[int]:
     """The point-sampling seeds of an evaluation: one non-negative integer or a non-empty list of
     distinct ones (a repeated seed repeats its pass and shrinks the std); ValueError naming ``key``."""
     values = list(seeds) if isinstance(seeds, Sequence) and not isinstance(seeds, str) else [seeds]
-    if (not values or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in values)
+    if (not values or not all(is_whole_number(s, 0) for s in values)
             or len(set(values)) != len(values)):
         raise ValueError(f"{key} must be a non-negative integer or a non-empty list of distinct ones, e.g. "
                          f"{key}=[0,1,2], got {seeds!r}")
@@ -44,9 +45,7 @@ def check_seeds(seeds, key: str = "eval.seeds") -> list[int]:
 
 def check_count(value, key: str) -> int:
     """A number of scenes to draw (``eval.pictures``, ``viz.num_scenes``): an integer >= 0."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ValueError(f"{key} must be an integer >= 0, got {value!r}")
-    return value
+    return whole_number(value, key, minimum=0)
 
 
 def check_score_threshold(value, key: str = "viz.score_threshold") -> float | None:

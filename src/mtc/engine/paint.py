@@ -49,6 +49,7 @@ import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
+from ..checks import whole_number
 from ..data import batch as keys
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import DEFAULT_PAD_MULTIPLE, SAMPLE_IMAGE_RGB, padded_size
@@ -323,9 +324,8 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
     class_names = tuple(str(name) for name in stage.class_names)
     if not class_names:
         raise ValueError("the stage has no class_names: the painter cache needs one name per channel")
-    batch_size = int(batch_size if batch_size is not None else getattr(datamodule, "eval_batch_size", 1))
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    batch_size = whole_number(batch_size if batch_size is not None else getattr(datamodule, "eval_batch_size", 1),
+                              "batch_size", 1)
     device = torch.device(device)
     cache_dir = Path(cache_dir)
     if source is None:

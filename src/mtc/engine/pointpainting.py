@@ -58,6 +58,7 @@ import torch
 from omegaconf import DictConfig, open_dict
 from omegaconf.errors import ValidationError
 
+from ..checks import is_whole_number
 from .job_status import global_rank
 
 log = logging.getLogger(__name__)
@@ -153,7 +154,7 @@ def cross_fit_folds(cfg: DictConfig) -> int:
     value = cfg.painter.get(CROSS_FIT_KEY) if cfg.get("painter") is not None else None
     if value in (None, 0):
         return 0
-    if isinstance(value, bool) or not isinstance(value, int) or value < 2:
+    if not is_whole_number(value, 2):
         raise ConfigError(f"painter.{CROSS_FIT_KEY} must be null (the paper's painting) or an integer >= 2, "
                           f"got {value!r}")
     return value

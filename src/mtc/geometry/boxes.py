@@ -36,6 +36,8 @@ from typing import Callable, TypeVar
 import numpy as np
 import torch
 
+from ..checks import is_whole_number
+
 BOX_DIM = 7
 GEOMETRIC_FEATURE_DIM = 9
 
@@ -289,8 +291,9 @@ def first_points_in_boxes(points: torch.Tensor, boxes: torch.Tensor, limit: int,
     if points.dim() != 2 or boxes.dim() != 2:
         raise ValueError(f"first_points_in_boxes takes (N, 3+) points and (M, 7) boxes, got "
                          f"{tuple(points.shape)} and {tuple(boxes.shape)}")
-    if not isinstance(limit, int) or limit < 1:
+    if not is_whole_number(limit, 1):
         raise ValueError(f"first_points_in_boxes: limit must be a positive integer, got {limit!r}")
+    limit = int(limit)  # a numpy integer would reach the compiled kernel as another type
     if _one_scene_on_cpu(points, boxes):
         from ._cpu_kernels import first_points_in_boxes_kernel
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ..checks import whole_number
 from .boxes import BOX_DIM, accepts_numpy, box_corners
 
 __all__ = ["box3d_iou", "box3d_iou_aligned", "box3d_iou_upper_bound", "bev_intersection_area", "axis_aligned_iou",
@@ -245,9 +246,7 @@ _KERNELS = {"iou": _iou_from_prepared, "bev": _pair_bev_area}
 def _chunk_size(chunk_pairs: int | None, device: torch.device) -> int:
     if chunk_pairs is None:
         return DEFAULT_CHUNK_PAIRS if device.type == "cpu" else _GPU_CHUNK_PAIRS
-    if int(chunk_pairs) < 1:
-        raise ValueError(f"chunk_pairs must be >= 1, got {chunk_pairs}")
-    return int(chunk_pairs)
+    return whole_number(chunk_pairs, "chunk_pairs", 1)
 
 
 def _pairwise(kind: str, a: torch.Tensor, b: torch.Tensor, chunk_pairs: int | None) -> torch.Tensor:

@@ -52,6 +52,8 @@ import torchvision
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
+from ..checks import is_whole_number
+
 RESNET_BUILDERS = {
     18: (torchvision.models.resnet18, torchvision.models.ResNet18_Weights.IMAGENET1K_V1),
     34: (torchvision.models.resnet34, torchvision.models.ResNet34_Weights.IMAGENET1K_V1),
@@ -178,7 +180,7 @@ class ResNetBackbone(nn.Module):
             raise ValueError(f"backbone depth must be one of {sorted(RESNET_BUILDERS)}, got {depth!r}")
         if output_stride not in DILATED_STAGES:
             raise ValueError(f"output_stride must be one of {sorted(DILATED_STAGES)}, got {output_stride!r}")
-        if not isinstance(in_channels, int) or in_channels < 1:
+        if not is_whole_number(in_channels, 1):
             raise ValueError(f"in_channels must be a positive integer, got {in_channels!r}")
         if extra_channel_init not in EXTRA_CHANNEL_INITS:
             raise ValueError(f"extra_channel_init must be one of {EXTRA_CHANNEL_INITS}, got {extra_channel_init!r}")

@@ -43,6 +43,7 @@ import torch
 from pytorch_lightning.utilities.warnings import PossibleUserWarning
 from torch import nn
 
+from ..checks import is_whole_number
 from ..data import batch as keys
 from .detector import DetectionStage
 from .painting import paint_points
@@ -75,7 +76,7 @@ class CascadeModule(pl.LightningModule):
         super().__init__()
         if not stages:
             raise ValueError("a cascade needs at least one stage")
-        if not isinstance(recursions, int) or recursions < 1:
+        if not is_whole_number(recursions, 1):
             raise ValueError(f"cascade.recursions must be a positive integer, got {recursions!r}")
         if recursions > 1:
             if repaint_from not in stages or not isinstance(stages[repaint_from], SegmentationStage):

@@ -36,6 +36,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..checks import whole_number
 from ..data.classes import NUM_SEG_CLASSES
 from .backbones import ResNetBackbone
 from .deterministic import resize_bilinear
@@ -121,8 +122,7 @@ class DeepLabV3Plus(nn.Module):
                  low_level_channels: int = 48, aux_channels: int = 256, dropout: float = 0.1,
                  aspp_dilations: tuple[int, ...] | None = None):
         super().__init__()
-        if num_classes < 1:
-            raise ValueError(f"num_classes must be positive, got {num_classes}")
+        whole_number(num_classes, "num_classes", 1)
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {dropout}")
         self.backbone = backbone

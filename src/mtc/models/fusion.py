@@ -60,6 +60,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from ..checks import is_whole_number
 from ..geometry import BOX_DIM, GEOMETRIC_FEATURE_DIM, first_containing_box, geometric_features, points_in_boxes
 
 FUSION_MODES = ("fuse", "zeros", "drop")
@@ -122,9 +123,9 @@ def _check_inputs(points_xyz, point_pixels, point_valid, proposal_boxes, proposa
     if tuple(proposal_confidence.shape) != (batch, num_proposals):
         fail(f"proposal_confidence must be (B, K) = ({batch}, {num_proposals}), got shape "
              f"{tuple(proposal_confidence.shape)}")
-    if (len(image_hw) != 2 or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in image_hw)):
+    if len(image_hw) != 2 or not all(is_whole_number(s, 1) for s in image_hw):
         fail(f"image_hw must be two positive integers (H, W), got {image_hw!r}")
-    if not isinstance(points_per_proposal, int) or points_per_proposal < 1:
+    if not is_whole_number(points_per_proposal, 1):
         fail(f"points_per_proposal must be a positive integer, got {points_per_proposal!r}")
     if sampling not in FUSION_SAMPLINGS:
         fail(f"sampling must be one of {FUSION_SAMPLINGS}, got {sampling!r}")
@@ -325,7 +326,7 @@ class ProposalFusion(nn.Module):
         if eval_points_per_proposal is not None:  # None: the training's n
             counts["eval_points_per_proposal"] = eval_points_per_proposal
         for name, value in counts.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            if not is_whole_number(value, 1):
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         self.points_per_proposal = points_per_proposal
         self.eval_points_per_proposal = eval_points_per_proposal

@@ -76,6 +76,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ..checks import is_whole_number
 from ..data import batch as keys
 from ..data.classes import CLASS_NAMES, NUM_SEG_CLASSES
 from ..geometry import BOX_DIM, GEOMETRIC_FEATURE_DIM, enlarge_boxes, geometric_features
@@ -168,7 +169,7 @@ class Refiner(DetectionStage):
         super().__init__(postprocess, class_names, eval_iou_thresholds)
         for name, value in (("points_per_roi", points_per_roi), ("eval_points_per_roi", eval_points_per_roi),
                             ("eval_chunk_points", eval_chunk_points)):
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            if not is_whole_number(value, 1):
                 raise ValueError(f"Refiner: {name} must be a positive integer, got {value!r}")
         if enlarge_ratio <= 0 or enlarge_margin < 0:
             raise ValueError(f"Refiner: enlarge_ratio must be > 0 and enlarge_margin >= 0, got {enlarge_ratio}, "

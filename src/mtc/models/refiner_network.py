@@ -32,6 +32,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from ..checks import whole_number
 from ..data.classes import NUM_CLASSES
 from ..geometry import GEOMETRIC_FEATURE_DIM
 from .refiner_targets import RESIDUAL_DIM
@@ -58,9 +59,8 @@ class RefinerPointNet(nn.Module):
                  point_mlp: Sequence[int] = (128, 128, 1024), fc: Sequence[int] = (512, 512),
                  head_channels: int = 512, dropout: float = 0.1, input_norm: bool = True):
         super().__init__()
-        if in_channels < 1 or num_classes < 1:
-            raise ValueError(f"RefinerPointNet: in_channels ({in_channels}) and num_classes ({num_classes}) "
-                             "must be >= 1")
+        whole_number(in_channels, "RefinerPointNet: in_channels", 1)
+        whole_number(num_classes, "RefinerPointNet: num_classes", 1)
         if not point_mlp or not fc:
             raise ValueError("RefinerPointNet: point_mlp and fc need at least one layer each")
         if not 0.0 <= dropout < 1.0:

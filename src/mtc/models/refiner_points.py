@@ -31,6 +31,7 @@ from typing import NamedTuple
 
 import torch
 
+from ..checks import is_whole_number
 from ..geometry import first_points_in_boxes, points_in_boxes
 from .fusion import sampling_priorities
 
@@ -52,7 +53,7 @@ def _uniform(shape: tuple[int, ...], generator: torch.Generator | None, device: 
 def sample_roi_points(points_xyz: torch.Tensor, boxes: torch.Tensor, num_samples: int,
                       generator: torch.Generator | None = None) -> RoISample:
     """``num_samples`` points per box (module doc): (B, N, 3+) points, (B, K, 7) boxes -> :class:`RoISample`."""
-    if not isinstance(num_samples, int) or num_samples < 1:
+    if not is_whole_number(num_samples, 1):
         raise ValueError(f"sample_roi_points: num_samples must be a positive integer, got {num_samples!r}")
     batch, num_points = points_xyz.shape[:2]
     num_boxes = boxes.shape[1]

@@ -34,6 +34,7 @@ import torch
 
 from mtc.geometry import accepts_numpy
 
+from ..checks import is_whole_number
 from . import _cpu_kernels
 from .cuda_graphs import furthest_point_sample_graph
 
@@ -115,10 +116,8 @@ def resolve_backend(backend: str, device: torch.device, op: str, choices: tuple[
 
 def check_count(value, name: str, op: str, minimum: int) -> int:
     """A Python/numpy integer >= ``minimum`` (bools refused), or a ValueError naming it."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{op}: {name} must be an integer, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{op}: {name} must be >= {minimum}, got {value}")
+    if not is_whole_number(value, minimum):
+        raise ValueError(f"{op}: {name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
 

@@ -15,6 +15,7 @@ from typing import Callable, NamedTuple
 import cv2
 import numpy as np
 
+from ...checks import is_whole_number
 from ...geometry import Calibration
 from .appearance import ROOM_STYLES, Lighting, Material, object_materials, sample_material, texture, window_material
 from .render import ROOM, RayHits, cast_scene
@@ -92,7 +93,7 @@ def _as_rng(rng_or_seed) -> np.random.Generator:
 
 def _check_size(height: int, width: int) -> None:
     for name, value in (("height", height), ("width", width)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 16:
+        if not is_whole_number(value, 16):
             raise ValueError(f"{name} must be an integer >= 16 pixels, got {value!r}")
 
 

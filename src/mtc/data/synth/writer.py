@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
+from ...checks import whole_number
 from ..classes import CLASS_NAMES
 from ..errors import DataError
 from .scene import SynthObject, SynthScene, _check_size, generate_scene, scene_rng
@@ -100,12 +101,6 @@ def _init_worker() -> None:
     torch.set_num_threads(1)  # one process per core; the geometry calls are tiny
 
 
-def _check_count(name: str, value, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
-
-
 def _prepare_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"{out}: exists and is not a folder")
@@ -163,10 +158,10 @@ def generate_dataset(out_dir: str | Path, num_train: int, num_val: int, seed: in
     Also writes ``synth_meta.json`` (the parameters and object counts). Returns a summary dict.
     """
     # An empty split file is refused by the reader, and training validates on the val split.
-    num_train = _check_count("num_train", num_train, 1)
-    num_val = _check_count("num_val", num_val, 1)
-    seed = _check_count("seed", seed, 0)
-    num_workers = _check_count("num_workers", num_workers, 1)
+    num_train = whole_number(num_train, "num_train", 1)
+    num_val = whole_number(num_val, "num_val", 1)
+    seed = whole_number(seed, "seed", 0)
+    num_workers = whole_number(num_workers, "num_workers", 1)
     _check_size(height, width)
     # A link is written through: the dataset lands in its target, and the link stays a link.
     out = Path(out_dir).resolve() if Path(out_dir).is_symlink() else Path(out_dir)
