@@ -13,6 +13,8 @@ import importlib.util
 import shlex
 import shutil
 import string
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -413,6 +415,30 @@ def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_pa
         SPLIT_SCENES["val"]
     report = paint(GroundTruthStage(), module, cache, source="a third", progress=False)
     assert (report.written, report.skipped) == (4, 2)
+
+
+def test_a_second_painter_of_a_folder_is_refused_while_the_first_paints(mixed_root, tmp_path):
+    """Two painters of one folder each cleared or filled it under their own source, and it ended
+    with both networks' maps. A killed painter's lock goes with its process."""
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, cache, progress=False)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from mtc.data.painter_cache import painting_lock; "
+         "lock = painting_lock(sys.argv[1]); lock.__enter__(); print('held', flush=True); time.sleep(600)", str(cache)],
+        stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(DataError, match=rf"being painted by process {holder.pid} on .*: wait for it") as error:
+            paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
+        assert str(cache) in str(error.value)
+        assert len(list((cache / "probs").glob("*.npz"))) == 6 and meta_source(cache) == "GroundTruthStage head=dl3 at native size"
+    finally:
+        holder.kill()
+        holder.wait()
+    with pytest.warns(UserWarning, match="removed its 6 maps"):
+        report = paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
+    assert report.written == 6 and meta_source(cache) == "another network at native size"
 
 
 def test_maps_painted_at_another_resolution_are_another_source(mixed_root, tmp_path):

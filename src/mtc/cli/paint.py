@@ -23,6 +23,9 @@ painting itself:
     paint.overwrite=true       repaint scenes already in the cache (default: skip them, so an
                                interrupted painting resumes)
 
+One process paints a folder at a time: a second mtc-paint (or a training's painting) of a folder
+being painted is refused, naming the first (exit status 1).
+
 The splits, batch size and flag are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`); the folder, head and device are taken as written.
 

@@ -36,12 +36,19 @@ covers the native pixels around ``((j + 0.5) W / w - 0.5, (i + 0.5) H / h - 0.5)
 pixel-centre convention as :class:`mtc.data.transforms.ImageResize`; the reader samples it
 bilinearly (edge cells extend to the image border). Files are written atomically (temporary file
 then rename). The dequantised values are not renormalised: they sum to 1 within C/510 (uint8).
+
+One process paints a folder at a time (:func:`painting_lock`, ``CACHE/.painting.lock``): a second
+painter is refused, naming the first, rather than mixing its maps into, or clearing, the first's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
+import socket
+import time
 from pathlib import Path
 
 import cv2
@@ -58,6 +65,7 @@ FORMAT_VERSION = 1
 STORED_DTYPES = ("uint8", "float16")
 META_FILE = "meta.json"
 MAPS_DIR = "probs"
+LOCK_FILE = ".painting.lock"
 UINT8_SCALE = 255.0
 # Probabilities a writer accepts: in [-tol, 1 + tol], summing to 1 within tol (float16 softmax
 # outputs of 11 classes sum to 1 within ~3e-3).
@@ -164,6 +172,54 @@ def read_meta(root: str | Path) -> dict:
     if not isinstance(meta, dict):
         raise DataError("painter cache meta.json is not a JSON object", path=path)
     return _validated_meta(meta, path)
+
+
+log = logging.getLogger(__name__)
+
+
+@contextlib.contextmanager
+def painting_lock(root: str | Path):
+    """Held while this process paints the cache ``root``; DataError naming the holder if another
+    process holds it. Two painters of one folder (two ``mtc-paint ... paint.overwrite=true`` of
+    other checkpoints, or one beside a training's painting) each cleared or filled it under their
+    own source, and the folder ended with both networks' maps.
+
+    An advisory ``flock`` on ``root/.painting.lock``: the kernel lets it go when the holder exits,
+    however it exits, so a killed painting leaves no stale lock (the file stays; it holds only the
+    last holder's pid and host, for the message). Where the file system has no locks, or the folder
+    is read-only (a finished cache: nothing will be written), painting goes on unlocked."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: no flock
+        yield
+        return
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_FILE
+    try:
+        stream = open(path, "a+")
+    except OSError as error:
+        log.debug("painting %s without a lock: %s cannot be written (%s)", root, path, error)
+        yield
+        return
+    with stream:
+        try:
+            fcntl.flock(stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            stream.seek(0)
+            holder = stream.read().strip() or "another process"
+            raise DataError(f"the cache is being painted by {holder}: wait for it, or paint into another folder",
+                            path=root) from None
+        except OSError as error:  # ENOLCK: a file system without locks
+            log.warning("painting %s without a lock: %s cannot be locked (%s)", root, path, error)
+            yield
+            return
+        stream.seek(0)
+        stream.truncate()
+        stream.write(f"process {os.getpid()} on {socket.gethostname()} since "
+                     f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+        stream.flush()
+        yield
 
 
 class PainterCacheWriter:

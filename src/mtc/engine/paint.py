@@ -54,7 +54,7 @@ from ..data import batch as keys
 from ..data.classes import SEG_CLASS_NAMES
 from ..data.collate import DEFAULT_PAD_MULTIPLE, SAMPLE_IMAGE_RGB, padded_size
 from ..data.errors import DataError, first_few
-from ..data.painter_cache import META_FILE, PainterCacheWriter, read_meta
+from ..data.painter_cache import META_FILE, PainterCacheWriter, painting_lock, read_meta
 from ..data.sunrgbd import SPLITS, PainterInputs, scene_file_name
 from ..data.transforms import DEFAULT_MAX_DEPTH
 from .evaluate import move_batch
@@ -186,11 +186,21 @@ def _checked_scene_ids(scene_ids: Collection[str] | None, datasets: dict) -> set
     return wanted
 
 
-def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, overwrite: bool) -> PainterCacheWriter:
+@contextlib.contextmanager
+def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, overwrite: bool):
+    """The cache's writer, with the folder's painting lock held until the ``with`` block ends."""
     if cache_dir.exists() and not cache_dir.is_dir():
         raise DataError("the painter cache path exists but is not a folder", path=cache_dir)
     # The writer refuses a cache of another format (channels, names, dtype, downsampling) first.
     writer = PainterCacheWriter(cache_dir, len(class_names), list(class_names), source=source)
+    with painting_lock(cache_dir):
+        # Read under the lock: a painter that held it may have repainted the folder since.
+        writer.existing_source = str(read_meta(cache_dir).get("source", ""))
+        _take_over_other_source(writer, cache_dir, source, overwrite)
+        yield writer
+
+
+def _take_over_other_source(writer: PainterCacheWriter, cache_dir: Path, source: str, overwrite: bool) -> None:
     previous = writer.existing_source
     if previous and source and previous != source:
         message = (f"the cache was painted by {previous!r}, not by {source!r}: its maps would mix two "
@@ -202,8 +212,7 @@ def _open_writer(cache_dir: Path, class_names: tuple[str, ...], source: str, ove
         # source: a folder holds one network's maps (it kept the old source, and mixed both).
         removed = writer.clear()
         warnings.warn(f"{cache_dir}: {message}; removed its {removed} maps, repainting the chosen splits",
-                      stacklevel=3)
-    return writer
+                      stacklevel=5)
 
 
 def _scene_probabilities(probs: torch.Tensor, image_hw: tuple[int, int], native_hw: tuple[int, int]) -> np.ndarray:
@@ -344,25 +353,24 @@ def paint(stage, datamodule, cache_dir: str | Path, splits: Sequence[str] | str 
         source += f", padded to multiples of {pad_multiple}"
     datasets = {split: evaluation_dataset(datamodule, split) for split in chosen}  # fail before writing anything
     wanted = _checked_scene_ids(scene_ids, datasets)
-    writer = _open_writer(cache_dir, class_names, source, overwrite)
-
     report = PaintReport(cache_dir=cache_dir, channel_names=class_names)
     start = time.perf_counter()
     was_training = bool(getattr(stage, "training", False))
-    if hasattr(stage, "to"):
-        stage.to(device)
-    if hasattr(stage, "eval"):
-        stage.eval()
     done: set[str] = set()
     bar = _progress_bar() if progress else None
-    try:
-        with torch.no_grad(), (bar if bar is not None else contextlib.nullcontext()):
-            for split, dataset in datasets.items():
-                report.splits[split] = _paint_split(stage, dataset, writer, datamodule, device, head, batch_size,
-                                                    overwrite, done, bar, wanted)
-    finally:
-        if was_training and hasattr(stage, "train"):
-            stage.train()
+    with _open_writer(cache_dir, class_names, source, overwrite) as writer:
+        if hasattr(stage, "to"):
+            stage.to(device)
+        if hasattr(stage, "eval"):
+            stage.eval()
+        try:
+            with torch.no_grad(), (bar if bar is not None else contextlib.nullcontext()):
+                for split, dataset in datasets.items():
+                    report.splits[split] = _paint_split(stage, dataset, writer, datamodule, device, head,
+                                                        batch_size, overwrite, done, bar, wanted)
+        finally:
+            if was_training and hasattr(stage, "train"):
+                stage.train()
     report.seconds = time.perf_counter() - start
     return report
 
