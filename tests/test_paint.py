@@ -417,28 +417,104 @@ def test_a_cache_of_other_channels_names_or_source_is_refused(mixed_root, tmp_pa
     assert (report.written, report.skipped) == (4, 2)
 
 
-def test_a_second_painter_of_a_folder_is_refused_while_the_first_paints(mixed_root, tmp_path):
-    """Two painters of one folder each cleared or filled it under their own source, and it ended
-    with both networks' maps. A killed painter's lock goes with its process."""
-    cache = tmp_path / "cache"
-    module = datamodule(mixed_root)
-    paint(GroundTruthStage(), module, cache, progress=False)
+def hold_painting_lock(cache: Path) -> subprocess.Popen:
+    """Another process holding ``cache``'s painting lock until killed."""
     holder = subprocess.Popen(
         [sys.executable, "-c", "import sys, time; from mtc.data.painter_cache import painting_lock; "
          "lock = painting_lock(sys.argv[1]); lock.__enter__(); print('held', flush=True); time.sleep(600)", str(cache)],
         stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def paint_in_thread(*args, **kwargs):
+    """paint(*args, **kwargs) on a thread: (the thread, {"report": ..., "error": ...} once it ends)."""
+    import threading
+    import warnings
+
+    outcome = {}
+
+    def run():
+        try:
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                outcome["report"] = paint(*args, **kwargs)
+            outcome["warnings"] = [str(w.message) for w in caught]
+        except Exception as error:  # noqa: BLE001 - handed to the test
+            outcome["error"] = error
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread, outcome
+
+
+def test_a_second_painter_of_a_folder_waits_for_the_first(mixed_root, tmp_path, monkeypatch, caplog):
+    """Two painters of one folder each cleared or filled it under their own source, and it ended
+    with both networks' maps. The second now waits, then finds the folder as the first left it; a
+    killed painter's lock goes with its process."""
+    from mtc.data import painter_cache
+
+    monkeypatch.setattr(painter_cache, "LOCK_POLL_SECONDS", 0.05)
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, cache, progress=False)
+    holder = hold_painting_lock(cache)
     try:
-        assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(DataError, match=rf"being painted by process {holder.pid} on .*: wait for it") as error:
-            paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
-        assert str(cache) in str(error.value)
-        assert len(list((cache / "probs").glob("*.npz"))) == 6 and meta_source(cache) == "GroundTruthStage head=dl3 at native size"
+        with caplog.at_level("WARNING", logger="mtc.data.painter_cache"):
+            thread, outcome = paint_in_thread(GroundTruthStage(), module, cache, source="another network",
+                                              overwrite=True, progress=False)
+            thread.join(timeout=1.0)
+        assert thread.is_alive() and not outcome  # waiting, the first painter's maps untouched
+        assert f"is being painted by process {holder.pid} on " in caplog.text
+        assert len(list((cache / "probs").glob("*.npz"))) == 6 and meta_source(cache).startswith("GroundTruthStage")
     finally:
         holder.kill()
         holder.wait()
-    with pytest.warns(UserWarning, match="removed its 6 maps"):
-        report = paint(GroundTruthStage(), module, cache, source="another network", overwrite=True, progress=False)
-    assert report.written == 6 and meta_source(cache) == "another network at native size"
+    thread.join(timeout=60)
+    assert not thread.is_alive() and "error" not in outcome
+    assert outcome["report"].written == 6 and meta_source(cache) == "another network at native size"
+    assert any("removed its 6 maps" in message for message in outcome["warnings"])
+
+
+def test_painters_of_one_source_share_a_folder_one_after_the_other(mixed_root, tmp_path, monkeypatch):
+    """Jobs of one sweep with one painter.ckpt paint one folder: the second skips what the first painted."""
+    from mtc.data import painter_cache
+
+    monkeypatch.setattr(painter_cache, "LOCK_POLL_SECONDS", 0.05)
+    cache = tmp_path / "cache"
+    module = datamodule(mixed_root)
+    paint(GroundTruthStage(), module, cache, splits="val", progress=False)
+    holder = hold_painting_lock(cache)
+    thread, outcome = paint_in_thread(GroundTruthStage(), module, cache, progress=False)
+    thread.join(timeout=0.5)
+    assert thread.is_alive()
+    holder.kill()
+    holder.wait()
+    thread.join(timeout=60)
+    assert "error" not in outcome and (outcome["report"].written, outcome["report"].skipped) == (4, 2)
+
+
+def test_clearing_a_runs_own_cache_keeps_the_lock_of_the_painter_holding_it(tmp_path):
+    """A training clears its own cache (Painters retrained) under the lock. Removing the folder
+    removed the lock file too, and a second painter then locked a new one beside the first."""
+    import fcntl
+
+    from mtc.data.painter_cache import LOCK_FILE
+    from mtc.engine.pointpainting import PAINTED_MARKER, _fresh_cache
+
+    cache = tmp_path / "painted"
+    (cache / "probs").mkdir(parents=True)
+    (cache / "probs" / "000001.npz").write_bytes(b"old map")
+    (cache / PAINTED_MARKER).write_text("{}")
+    holder = hold_painting_lock(cache)
+    try:
+        _fresh_cache(cache)
+        assert [entry.name for entry in cache.iterdir()] == [LOCK_FILE]
+        with open(cache / LOCK_FILE) as stream, pytest.raises(BlockingIOError):
+            fcntl.flock(stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)  # still the holder's
+    finally:
+        holder.kill()
+        holder.wait()
 
 
 def test_maps_painted_at_another_resolution_are_another_source(mixed_root, tmp_path):

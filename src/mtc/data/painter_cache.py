@@ -38,7 +38,7 @@ bilinearly (edge cells extend to the image border). Files are written atomically
 then rename). The dequantised values are not renormalised: they sum to 1 within C/510 (uint8).
 
 One process paints a folder at a time (:func:`painting_lock`, ``CACHE/.painting.lock``): a second
-painter is refused, naming the first, rather than mixing its maps into, or clearing, the first's.
+painter waits for the first rather than mixing its maps into, or clearing, the first's.
 """
 
 from __future__ import annotations
@@ -146,7 +146,7 @@ def _validated_meta(meta: dict, path: Path) -> dict:
     factor = meta.get("downsample")
     if not is_whole_number(factor, 1):
         fail(f"downsample must be an integer >= 1, got {factor!r}")
-    return meta
+    return {**meta, "num_channels": int(channels), "downsample": int(factor)}  # numpy ints are not JSON
 
 
 def pinned_source(folder: str | Path | None, run_folder: str | Path | None, run_source: str | None) -> str | None:
@@ -177,23 +177,40 @@ def read_meta(root: str | Path) -> dict:
 log = logging.getLogger(__name__)
 
 
+# How often a painter waiting for another's lock tries again, and says it still waits.
+LOCK_POLL_SECONDS = 2.0
+LOCK_REPORT_SECONDS = 600.0
+_HELD_LOCKS: dict[str, int] = {}  # the folders this process holds the lock of, and how deep
+
+
 @contextlib.contextmanager
 def painting_lock(root: str | Path):
-    """Held while this process paints the cache ``root``; DataError naming the holder if another
-    process holds it. Two painters of one folder (two ``mtc-paint ... paint.overwrite=true`` of
-    other checkpoints, or one beside a training's painting) each cleared or filled it under their
-    own source, and the folder ended with both networks' maps.
+    """Held while this process paints the cache ``root``: a painter of a folder another process
+    paints waits for it, then finds the folder as that one left it (its maps, to skip if of the same
+    source; another source's, refused or cleared by ``overwrite``). Two painters at once (two
+    ``mtc-paint ... paint.overwrite=true`` of other checkpoints, or one beside a training's
+    painting) each cleared or filled the folder under their own source, and it ended with both
+    networks' maps. Re-entrant within a process (a training holds it over clearing its own cache
+    and painting it).
 
-    An advisory ``flock`` on ``root/.painting.lock``: the kernel lets it go when the holder exits,
-    however it exits, so a killed painting leaves no stale lock (the file stays; it holds only the
-    last holder's pid and host, for the message). Where the file system has no locks, or the folder
-    is read-only (a finished cache: nothing will be written), painting goes on unlocked."""
+    An advisory ``flock`` on ``root/.painting.lock``: the kernel releases it when the holder (and
+    its forked loader workers) exit, however they exit, so a killed painting leaves no stale lock
+    (the file stays, naming its last holder for the waiting message). Where the file system has no locks, or the folder is read-only
+    (a finished cache: nothing will be written), painting goes on unlocked."""
     try:
         import fcntl
     except ImportError:  # Windows: no flock
         yield
         return
     root = Path(root)
+    key = os.path.abspath(root)
+    if key in _HELD_LOCKS:
+        _HELD_LOCKS[key] += 1
+        try:
+            yield
+        finally:
+            _HELD_LOCKS[key] -= 1
+        return
     root.mkdir(parents=True, exist_ok=True)
     path = root / LOCK_FILE
     try:
@@ -203,15 +220,7 @@ def painting_lock(root: str | Path):
         yield
         return
     with stream:
-        try:
-            fcntl.flock(stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            stream.seek(0)
-            holder = stream.read().strip() or "another process"
-            raise DataError(f"the cache is being painted by {holder}: wait for it, or paint into another folder",
-                            path=root) from None
-        except OSError as error:  # ENOLCK: a file system without locks
-            log.warning("painting %s without a lock: %s cannot be locked (%s)", root, path, error)
+        if not _acquire(fcntl, stream, root):
             yield
             return
         stream.seek(0)
@@ -219,7 +228,38 @@ def painting_lock(root: str | Path):
         stream.write(f"process {os.getpid()} on {socket.gethostname()} since "
                      f"{time.strftime('%Y-%m-%d %H:%M:%S')}\n")
         stream.flush()
-        yield
+        _HELD_LOCKS[key] = 1
+        try:
+            yield
+        finally:
+            del _HELD_LOCKS[key]
+            fcntl.flock(stream.fileno(), fcntl.LOCK_UN)  # not only at close: a forked loader worker shares the file
+
+
+def _acquire(fcntl, stream, root: Path) -> bool:
+    """Take the lock on ``stream``, waiting for its holder; False where the file system has none."""
+    waited_since = reported_at = None
+    while True:
+        try:
+            fcntl.flock(stream.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            now = time.monotonic()
+            if reported_at is None or now - reported_at >= LOCK_REPORT_SECONDS:
+                stream.seek(0)
+                holder = stream.read().strip() or "another process"
+                waited = "" if waited_since is None else f" (waiting for {(now - waited_since) / 60:.0f} min)"
+                log.warning("%s is being painted by %s: waiting for it to finish%s", root, holder, waited)
+                waited_since = now if waited_since is None else waited_since
+                reported_at = now
+            time.sleep(LOCK_POLL_SECONDS)
+        except OSError as error:  # ENOLCK: a file system without locks
+            log.warning("painting %s without a lock: %s cannot be locked (%s)", root, root / LOCK_FILE, error)
+            return False
+        else:
+            if waited_since is not None:
+                log.info("%s: the other painting finished after %.0f s; painting", root,
+                         time.monotonic() - waited_since)
+            return True
 
 
 class PainterCacheWriter:

@@ -222,10 +222,19 @@ def trained_painter(cfg: DictConfig, run_dir: Path, train_fn, resuming: bool,
 
 def _fresh_cache(cache_dir: Path) -> None:
     """A run's own cache, about to be painted by Painters trained just now: the maps of the Painters
-    it held before go (they would be refused as another source, or worse, mixed)."""
-    if cache_dir.exists():
-        log.info("removing %s: painted by this folder's previous Painters", cache_dir)
-        shutil.rmtree(cache_dir)
+    it held before go (they would be refused as another source, or worse, mixed). Called under the
+    folder's painting lock, whose file stays: removed with the folder, it let a second painter lock
+    a new file while the first still painted."""
+    from ..data.painter_cache import LOCK_FILE
+
+    entries = [entry for entry in cache_dir.iterdir() if entry.name != LOCK_FILE] if cache_dir.is_dir() else []
+    if entries:
+        log.info("removing the contents of %s: painted by this folder's previous Painters", cache_dir)
+    for entry in entries:
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
+        else:
+            entry.unlink()
 
 
 def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
@@ -262,14 +271,17 @@ def prepare_painted_data(cfg: DictConfig, train_fn) -> DictConfig:
     painters = [source, *(checkpoint_source(path, "") for path in fold_checkpoints)]
 
     def paint_cache() -> int:
+        from ..data.painter_cache import painting_lock
+
         datamodule = build_datamodule(cfg)
         datamodule.prepare_data()
-        if retrained:
-            _fresh_cache(cache_dir)
-        if folds:
-            return _paint_cross_fitted(painter, source, fold_checkpoints, datamodule, cache_dir,
-                                       load_model, find_painter)
-        return _paint_and_log(painter, datamodule, cache_dir, source=source)
+        with painting_lock(cache_dir):  # over the clearing too: no other painter between it and the painting
+            if retrained:
+                _fresh_cache(cache_dir)
+            if folds:
+                return _paint_cross_fitted(painter, source, fold_checkpoints, datamodule, cache_dir,
+                                           load_model, find_painter)
+            return _paint_and_log(painter, datamodule, cache_dir, source=source)
 
     channels = paint_on_rank_zero(cache_dir, painters, paint_cache)
     return _painted_config(cfg, cache_dir, channels, checkpoint)
