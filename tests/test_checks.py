@@ -52,3 +52,25 @@ def test_a_fractional_point_count_or_seed_is_refused_by_name():
         check_sampling_settings(2000.5, 0, 0, 8.0, None)
     with pytest.raises(ValueError, match=r"^sampling_seed must be an integer >= 0, got 1.5$"):
         check_sampling_settings(2000, None, 1.5, 8.0, None)
+
+
+def test_a_numpy_channel_count_is_written_to_the_painter_cache_as_a_json_number(tmp_path):
+    import json
+
+    from mtc.data.painter_cache import PainterCacheWriter
+
+    PainterCacheWriter(tmp_path / "cache", np.int64(3), downsample=np.int32(2))
+    meta = json.loads((tmp_path / "cache" / "meta.json").read_text())
+    assert (meta["num_channels"], meta["downsample"]) == (3, 2)
+
+
+def test_the_datamodules_counts_refuse_bools_and_fractions():
+    from mtc.data.datamodule import SUNRGBDDataModule
+
+    for kwargs, match in (({"batch_size": True}, "batch_size"), ({"eval_batch_size": 2.5}, "eval_batch_size"),
+                          ({"num_workers": 1.5}, "num_workers")):
+        with pytest.raises(ValueError, match=rf"^{match} must be an integer >= \d, got"):
+            SUNRGBDDataModule("/nonexistent", **kwargs)
+    module = SUNRGBDDataModule("/nonexistent")
+    with pytest.raises(ValueError, match=r"^sampling_seed must be an integer >= 0, got 1.5$"):
+        module.set_sampling_seed(1.5)

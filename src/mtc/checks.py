@@ -3,8 +3,9 @@ a Python or numpy integer, never a bool, at least some minimum.
 
 A bool is an ``int`` to Python, so ``isinstance(value, int)`` alone lets ``cascade.recursions=true``
 through as 1; a numpy integer is not an ``int``, so the same test refuses a count taken from an
-array. Every such check in mtc goes through :func:`is_whole_number`; each caller still raises the
-error of its layer (a ValueError, a ConfigError, a UsageError, a DataError naming the file).
+array. The counts of mtc's settings and public functions are checked with :func:`is_whole_number`
+(or :func:`whole_number`, for a plain ValueError); each caller still raises the error of its layer
+(a ValueError, a ConfigError, a UsageError, a DataError naming the file).
 """
 
 from __future__ import annotations

@@ -26,6 +26,7 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader
 
+from ..checks import whole_number
 from .collate import DEFAULT_PAD_MULTIPLE, SceneCollator
 from .dataset import EpochSampler, EvaluationSampler, SUNRGBDDataset, check_sampling_settings
 from .errors import DataError
@@ -92,10 +93,10 @@ class SUNRGBDDataModule(pl.LightningDataModule):
                  persistent_workers: bool = False, drop_last: bool = False, eval_batch_size: int | None = None,
                  held_out_fold: HeldOutFold | Mapping | None = None):
         super().__init__()
-        if batch_size < 1 or (eval_batch_size is not None and eval_batch_size < 1):
-            raise ValueError(f"batch sizes must be >= 1, got {batch_size} and {eval_batch_size}")
-        if num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        whole_number(batch_size, "batch_size", 1)
+        if eval_batch_size is not None:
+            whole_number(eval_batch_size, "eval_batch_size", 1)
+        whole_number(num_workers, "num_workers", 0)
         check_sampling_settings(num_points, seed, sampling_seed, max_depth, eval_short_side)
         self.root = Path(root)
         self.label_version = check_label_version(label_version)  # the same: the reader is made in setup
@@ -168,9 +169,7 @@ class SUNRGBDDataModule(pl.LightningDataModule):
     def set_sampling_seed(self, seed: int) -> None:
         """Point-sampling seed of val / test (the paper evaluates seeds 0..4); it holds for every
         val / test dataloader made afterwards (each makes its own workers)."""
-        if seed < 0:
-            raise ValueError(f"sampling_seed must be >= 0, got {seed}")
-        self.sampling_seed = int(seed)
+        self.sampling_seed = whole_number(seed, "sampling_seed", 0)
         for name in ("val", _TRAIN_EVALUATION):
             if name in self.datasets:
                 self.datasets[name].sampling_seed = self.sampling_seed
@@ -197,9 +196,8 @@ class SUNRGBDDataModule(pl.LightningDataModule):
         """The next training loader starts in ``epoch`` after its first ``batches_done`` batches (of
         this rank), if the trainer resumes in that epoch; a resumed run calls it before asking for
         the loader (:class:`mtc.engine.resume.DataPosition`)."""
-        if epoch < 0 or batches_done < 0:
-            raise ValueError(f"resume_training: epoch and batches_done must be >= 0, got {epoch}, {batches_done}")
-        self._resume_at = (int(epoch), int(batches_done))
+        self._resume_at = (whole_number(epoch, "resume_training: epoch", 0),
+                           whole_number(batches_done, "resume_training: batches_done", 0))
 
     def training_order(self) -> dict[str, int]:
         """What fixes which scenes each training batch of an epoch holds, besides the epoch and the

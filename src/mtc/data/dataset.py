@@ -115,8 +115,7 @@ class EpochSampler(DistributedSampler):
 
     def __init__(self, num_samples: int, shuffle: bool = True, seed: int = 0, num_replicas: int | None = None,
                  rank: int | None = None):
-        if num_samples < 0:
-            raise ValueError(f"num_samples must be >= 0, got {num_samples}")
+        whole_number(num_samples, "num_samples", 0)
         if (num_replicas is None) != (rank is None):
             raise ValueError("EpochSampler: give both num_replicas and rank, or neither (the process group's)")
         if num_replicas is not None and not 0 <= rank < num_replicas:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..checks import whole_number
 from ..data import batch as keys
 from ..data.classes import NUM_SEG_CLASSES, SEG_IGNORE
 from ..data.transforms import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB
@@ -259,8 +260,7 @@ def write_segmentation_pictures(batches: Iterable[Mapping], stage_names: Sequenc
     Batches are drawn from the iterable only until ``max_scenes`` scenes are written. A scene id
     met twice is written twice (the later picture wins). Returns the written paths in order.
     """
-    if max_scenes < 0:
-        raise ValueError(f"max_scenes must be >= 0, got {max_scenes}")
+    whole_number(max_scenes, "max_scenes", 0)
     out_dir = Path(out_dir)
     written: list[Path] = []
     if max_scenes == 0:
