@@ -24,7 +24,7 @@ painting itself:
                                interrupted painting resumes)
 
 One process paints a folder at a time: a second mtc-paint (or a training's painting) of a folder
-being painted is refused, naming the first (exit status 1).
+being painted waits for the first, naming it, then finds the folder as the first left it.
 
 The splits, batch size and flag are written as mtc-train's overrides are (Hydra's grammar,
 :mod:`mtc.cli.values`); the folder, head and device are taken as written.
