@@ -3,11 +3,12 @@
 # lanes side by side, which keeps both cores busy also through the single-threaded parts of a step
 # (collation, NMS, AP; not measured against one 2-thread run), then its report.
 #   scripts/benchmark_cpu.sh [SWEEP_DIR]      (default outputs/train/multiruns/benchmark_cpu_<time>)
-# The lanes are balanced by measured cost, 1 thread each on the idle 2-core CPU of the development
-# machines: a training of 3d ~5.5 min, 3d3d ~9.5, 3d2d3d ~20, 2d3d2d3d ~37 (its Painter, the painting,
-# the cascade, and the evaluation of its 2d3d_x3 variant included):
-#   lane a: 3d and 3d3d over seeds 0-2, 3d2d3d seeds 0, 1, then 2d3d2d3d seed 2      (~2 h)
-#   lane b: 3d2d3d seed 2, then 2d3d2d3d (+ its 2d3d_x3 variant) seeds 0, 1         (~1 h 35 min)
+# The lanes are balanced by measured cost, 1 thread each on an idle 2-core CPU. A training of 3d,
+# 3d3d, 3d2d3d, 2d3d2d3d (its Painter, the painting, the cascade and the evaluation of its 2d3d_x3
+# variant included) takes ~5.5, 9.5, 20 and 37 min on the Zen 3 VM; 4.3, 7, 13 and 21 on the Zen 5 one
+# (2026-12-24: the whole script 1 h 26 min):
+#   lane a: 3d and 3d3d over seeds 0-2, 3d2d3d seeds 0, 1, then 2d3d2d3d seed 2      (Zen 3 ~2 h, Zen 5 1 h 25 min)
+#   lane b: 3d2d3d seed 2, then 2d3d2d3d (+ its 2d3d_x3 variant) seeds 0, 1         (~1 h 35 min, 1 h 0 min)
 # Both lanes write their jobs into the one SWEEP_DIR, which mtc-report reads (its rows follow the
 # preset's row order; the job folders' prefixes a-e only keep the lanes' job numbers apart).
 set -euo pipefail

@@ -6,7 +6,7 @@
 # train rooms x 6 epochs; the Painter of a 2d3d2d3d gets the same). 200 validation rooms, 4x the main
 # job's, so that the evaluation of one training is steadier than the spread between trainings. Two
 # 1-thread lanes side by side make better use of 2 cores than one 2-thread run (scripts/benchmark_cpu.sh
-# runs them, ~2 h on an idle 2-core CPU; mtc-report DIR then makes the table):
+# runs them, ~2 h on the idle 2-core Zen 3 VM, 1 h 26 min on the Zen 5 one; mtc-report DIR then makes the table):
 #   OMP_NUM_THREADS=1 mtc-train -m experiment=synthetic_benchmark_cpu hydra.sweep.dir=DIR
 # runs all 12 one after the other instead.
 defaults:
