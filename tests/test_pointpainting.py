@@ -270,13 +270,6 @@ def test_a_torchrun_launch_is_told_from_the_earlier_ones(monkeypatch, caplog):
     with caplog.at_level("WARNING", logger="mtc.engine.pointpainting"):
         assert launch_id(0) == launch_id(3) == "torchrun none restart 2"
     assert "pass --rdzv-id" in caplog.text
-    caplog.clear()
-    monkeypatch.setenv("SLURM_JOB_ID", "77")  # torchrun inside a SLURM job: its job step tells them apart
-    monkeypatch.setenv("SLURM_STEP_ID", "0")
-    monkeypatch.setenv("SLURM_RESTART_COUNT", "1")
-    with caplog.at_level("WARNING", logger="mtc.engine.pointpainting"):
-        assert launch_id(0) == launch_id(3) == "torchrun slurm 77.0 requeue 1 restart 2"
-    assert "rdzv" not in caplog.text
 
 
 def test_a_waiting_rank_gives_up_when_rank_zeros_heartbeat_stops(tmp_path, monkeypatch):

@@ -293,9 +293,8 @@ def launch_id(rank: int) -> str:
 
     * torchrun: its run id and restart count (an elastic restart is a launch of its own). Static
       rendezvous gives every launch the run id ``none`` (torchrun's default ``--rdzv-id``): on one
-      node the ranks are then told by their parent, torchrun's agent; across nodes by the SLURM job
-      where torchrun runs inside one (its job, step and requeue count, as below), and otherwise
-      nothing tells the launches apart, which a warning says (pass ``--rdzv-id``).
+      node the ranks are then told by their parent, torchrun's agent; across nodes nothing tells
+      the launches apart, which a warning says (pass ``--rdzv-id``).
     * SLURM: the job, the step and the requeue count (a requeued job keeps its id).
     * Lightning's own launcher: rank 0's process id (its children's parent).
     """
@@ -304,21 +303,14 @@ def launch_id(rank: int) -> str:
         if run_id == "none":
             if os.environ.get("LOCAL_WORLD_SIZE") == os.environ.get("WORLD_SIZE"):
                 run_id = f"agent {os.getppid()}"
-            elif os.environ.get("SLURM_JOB_ID"):
-                run_id = _slurm_launch(requeue_word="requeue")  # torchrun's own restart count follows
             elif rank == 0:
                 log.warning("torchrun without --rdzv-id (static rendezvous): the ranks cannot tell the painting "
                             "marker of an earlier launch of the same Painters from this one's; pass --rdzv-id=<job id>")
         return f"torchrun {run_id} restart {os.environ.get('TORCHELASTIC_RESTART_COUNT', '0')}"
     if os.environ.get("SLURM_JOB_ID"):
-        return _slurm_launch()
+        return (f"slurm {os.environ['SLURM_JOB_ID']}.{os.environ.get('SLURM_STEP_ID', '')} "
+                f"restart {os.environ.get('SLURM_RESTART_COUNT', '0')}")
     return f"pid {os.getpid() if rank == 0 else os.getppid()}"
-
-
-def _slurm_launch(requeue_word: str = "restart") -> str:
-    """The SLURM job step this process runs in, and its requeue count (a requeued job keeps its id)."""
-    return (f"slurm {os.environ['SLURM_JOB_ID']}.{os.environ.get('SLURM_STEP_ID', '')} "
-            f"{requeue_word} {os.environ.get('SLURM_RESTART_COUNT', '0')}")
 
 
 def heartbeat_path(cache_dir: Path) -> Path:
