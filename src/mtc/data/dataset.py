@@ -115,14 +115,13 @@ class EpochSampler(DistributedSampler):
 
     def __init__(self, num_samples: int, shuffle: bool = True, seed: int = 0, num_replicas: int | None = None,
                  rank: int | None = None):
-        whole_number(num_samples, "num_samples", 0)
+        # Not DistributedSampler.__init__: it would ask torch.distributed for the world now, and the
+        # attributes it sets mean per-rank counts; this class keeps the dataset size.
+        self.dataset_size = whole_number(num_samples, "num_samples", 0)
         if (num_replicas is None) != (rank is None):
             raise ValueError("EpochSampler: give both num_replicas and rank, or neither (the process group's)")
         if num_replicas is not None and not 0 <= rank < num_replicas:
             raise ValueError(f"EpochSampler: rank {rank} outside [0, {num_replicas})")
-        # Not DistributedSampler.__init__: it would ask torch.distributed for the world now, and the
-        # attributes it sets mean per-rank counts; this class keeps the dataset size.
-        self.dataset_size = int(num_samples)
         self.shuffle = shuffle
         self.seed = seed
         self._world = None if num_replicas is None else (int(num_replicas), int(rank))
