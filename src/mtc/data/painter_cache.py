@@ -60,6 +60,8 @@ from ..io import ARRAY_FILE_ERRORS, atomic_write
 from .errors import DataError
 from .sunrgbd import PainterInputs, scene_file_name
 
+log = logging.getLogger(__name__)
+
 FORMAT_NAME = "mtc-painter-cache"
 FORMAT_VERSION = 1
 STORED_DTYPES = ("uint8", "float16")
@@ -172,9 +174,6 @@ def read_meta(root: str | Path) -> dict:
     if not isinstance(meta, dict):
         raise DataError("painter cache meta.json is not a JSON object", path=path)
     return _validated_meta(meta, path)
-
-
-log = logging.getLogger(__name__)
 
 
 # How often a painter waiting for another's lock tries again, and says it still waits.
