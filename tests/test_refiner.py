@@ -565,6 +565,50 @@ def test_dl3_features_are_sampled_bilinearly_at_the_exact_pixel():
     torch.testing.assert_close(sampled, expected, rtol=0, atol=1e-5)
 
 
+@pytest.mark.parametrize("train", ["aux", "dl3_features"])
+def test_fusion_test_zeros_withholds_the_2d_input_in_evaluation_only(train):
+    stage = refiner(SEG, fusion_train=train, fusion_test="zeros", fusion_dropout=0.0)
+    batch = with_segmentation(with_proposals(camera_batch()))
+    rois = stage.eval().roi_features(batch)
+    width = 128 if train == "dl3_features" else NUM_SEG_CLASSES
+    assert rois.fused_source == "zeros" and rois.features.shape[-1] == 9 + width
+    assert not rois.features[..., 9:].any() and rois.features[..., :9].any()
+    # The geometric part is what the fused evaluation sees (the same seeded draws).
+    fused = refiner(SEG, fusion_train=train, fusion_test=train, fusion_dropout=0.0).eval().roi_features(batch)
+    torch.testing.assert_close(rois.features[..., :9], fused.features[..., :9], rtol=0, atol=0)
+    assert fused.features[..., 9:].any()
+    # Training still fuses fusion_train; a zeros evaluation needs no 2D stage in the batch.
+    assert stage.train().roi_features(batch).features[..., 9:].any()
+    assert not stage.eval()(with_proposals(camera_batch()))["refined_iou"].isnan().any()
+
+
+def test_fusion_test_gt_fuses_the_one_hot_ground_truth_at_the_nearest_pixel():
+    stage = refiner(SEG, fusion_train="aux", fusion_test="gt", fusion_dropout=0.0).eval()
+    batch = with_proposals(camera_batch())  # no 2D stage needed: the oracle reads seg_gt
+    seg_gt = batch["seg_gt"]
+    assert (seg_gt == 255).any() and (seg_gt < NUM_SEG_CLASSES).any()
+    rois = stage.roi_features(batch)
+    assert rois.fused_source == "gt"
+    labels = seg_gt.clone()
+    one_hot = torch.zeros(seg_gt.shape[0], NUM_SEG_CLASSES, HEIGHT, WIDTH)
+    for label in range(NUM_SEG_CLASSES):
+        one_hot[:, label] = (labels == label).float()
+    expected = drawn(nearest_reference(one_hot, batch["point_pixels"]), rois.point_index)
+    fused = rois.features[..., 9:]
+    torch.testing.assert_close(fused, expected, rtol=0, atol=0)
+    per_point = fused.sum(-1)
+    assert ((per_point == 0) | (per_point == 1)).all() and (per_point == 1).any()
+    ignored = {**batch, "seg_gt": seg_gt.clone()}
+    ignored["seg_gt"][0] = 255  # scene 0 unlabelled: its points read zeros, scene 1 is unchanged
+    again = stage.roi_features(ignored).features[..., 9:]
+    assert not again[0].any() and fused[0].any()
+    torch.testing.assert_close(again[1], fused[1], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="has no \\['seg_gt'\\]"):
+        stage({key: value for key, value in batch.items() if key != "seg_gt"})
+    with pytest.raises(ValueError, match="trained the Refiner on DL3 features"):
+        Refiner(tiny_network(137), segmentation_stage=SEG, fusion_train="dl3_features", fusion_test="gt")
+
+
 def test_fusion_dropout_zeroes_exactly_the_chosen_scenes():
     stage = refiner(SEG, fusion_train="aux", fusion_dropout=0.5).train()
     batch = with_segmentation(with_proposals(camera_batch(batch=4)))

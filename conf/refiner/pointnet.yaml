@@ -26,7 +26,8 @@ enlarge_margin: 0.0             # metres added on each side (LiDAR-RCNN enlarges
 positive_iou: 0.25              # 3D IoU with the matched GT from which a proposal gets class and box targets
 segmentation_stage: null        # 2D-to-3D fusion: null (3D only) | seg3dto2d | painter
 fusion_train: aux               # fused in training: aux | dl3 | dl3_features (Table 2)
-fusion_test: dl3+aux            # fused in evaluation: aux | dl3 | dl3+aux | dl3_features (with dl3_features in training)
+fusion_test: dl3+aux            # fused in evaluation: aux | dl3 | dl3+aux | dl3_features (with dl3_features in training);
+                                # diagnostics: zeros (no 2D input, as a fusion-dropped scene) | gt (the one-hot GT segmentation)
 fusion_dropout: 0.5             # share of each training batch's scenes fused with zeros (sample-level dropout)
 num_seg_classes: 11             # channels of the fused probabilities (background + 10 classes)
 dl3_feature_channels: 128       # channels of the fused DL3 features

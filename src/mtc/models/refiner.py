@@ -38,6 +38,11 @@ Per proposal (all vectorised over (B, K)):
    Points off the image read zeros. **Fusion dropout** (supplement): in training the 2D values of a
    random ``fusion_dropout`` share of the batch's scenes are zeroed -- exactly half of an even batch,
    see :func:`mtc.models.painting.fusion_dropout_mask`. Gradients flow into the 2D stage.
+   Two evaluation-only diagnostics of what the 2D input is worth to a trained Refiner (no retraining:
+   ``mtc-eval CKPT refiner.fusion_test=zeros``): ``zeros`` fuses zeros, what a dropped scene gets in
+   training -- the Refiner without its 2D input; ``gt`` fuses the one-hot ground-truth segmentation
+   (``seg_gt``; ignored pixels read zeros) at the nearest pixel -- the Refiner with a perfect 2D stage.
+   ``zeros`` goes with every ``fusion_train``; ``gt`` with the probability sources.
 4. **PointNet** (:class:`mtc.models.refiner_network.RefinerPointNet`) -> residuals, C + 1 class
    logits, IoU logit. Residuals are LiDAR-RCNN's, in the proposal's canonical frame
    (:mod:`mtc.models.refiner_targets`, heading modulo pi).
@@ -98,7 +103,10 @@ RAW = "refiner"
 
 DL3_FEATURES_SOURCE = "dl3_features"
 FUSION_TRAIN_SOURCES = ("aux", "dl3", DL3_FEATURES_SOURCE)
-FUSION_TEST_SOURCES = PROBABILITY_SOURCES + (DL3_FEATURES_SOURCE,)  # aux, dl3, dl3+aux, dl3_features
+# Evaluation-only diagnostics (module doc): the 2D input withheld, or the ground truth in its place.
+ZEROS_SOURCE = "zeros"
+GT_SOURCE = "gt"
+FUSION_TEST_SOURCES = PROBABILITY_SOURCES + (DL3_FEATURES_SOURCE, ZEROS_SOURCE, GT_SOURCE)
 SCORE_MODES = ("class_iou", "class", "iou", "objectness_iou")
 # RoI points per chunk of the evaluation PointNet (its 1024-wide layer: 1 GB of float32 a chunk). On
 # the 2-core CPU, one scene x 256 RoIs x 4096 points ran in 8.0-8.2 s and 3.3 GB peak in chunks of
@@ -180,7 +188,11 @@ class Refiner(DetectionStage):
             raise ValueError(f"Refiner: fusion_train must be one of {FUSION_TRAIN_SOURCES}, got {fusion_train!r}")
         if fusion_test not in FUSION_TEST_SOURCES:
             raise ValueError(f"Refiner: fusion_test must be one of {FUSION_TEST_SOURCES}, got {fusion_test!r}")
-        if (fusion_train == DL3_FEATURES_SOURCE) != (fusion_test == DL3_FEATURES_SOURCE):
+        features_train, features_test = fusion_train == DL3_FEATURES_SOURCE, fusion_test == DL3_FEATURES_SOURCE
+        if fusion_test != ZEROS_SOURCE and features_train != features_test:
+            if fusion_test == GT_SOURCE:
+                raise ValueError(f"Refiner: fusion_test={GT_SOURCE!r} fuses class probabilities (the one-hot ground "
+                                 f"truth), but fusion_train={fusion_train!r} trained the Refiner on DL3 features")
             raise ValueError(f"Refiner: fusion_train={fusion_train!r} and fusion_test={fusion_test!r} fuse different "
                              f"channels; {DL3_FEATURES_SOURCE!r} must be used in both or neither (Table 2)")
         if not 0.0 <= fusion_dropout <= 1.0:
@@ -260,6 +272,11 @@ class Refiner(DetectionStage):
 
     def _fusion_maps(self, batch: dict, source: str) -> torch.Tensor:
         """(B, N, F) values of ``source`` at every scene point (zeros off the image)."""
+        if source == ZEROS_SOURCE:
+            points = batch[keys.POINTS]
+            return points.new_zeros(*points.shape[:2], self.fused_channels)
+        if source == GT_SOURCE:
+            return self._ground_truth_maps(batch)
         stage_keys = segmentation_keys(self.segmentation_stage)
         needed = [stage_keys.dl3_features] if source == DL3_FEATURES_SOURCE else [stage_keys.dl3_logits,
                                                                                     stage_keys.aux_logits]
@@ -289,6 +306,25 @@ class Refiner(DetectionStage):
             raise ValueError(f"Refiner: {stage_keys.dl3_logits} must be (B, {self.num_seg_classes}, H, W), got "
                              f"{tuple(logits.shape)}: set refiner.num_seg_classes")
         return nearest_pixel_values(head_probabilities(logits, batch[stage_keys.aux_logits], source), pixels)
+
+    def _ground_truth_maps(self, batch: dict) -> torch.Tensor:
+        """(B, N, C) one-hot ``seg_gt`` at every point's nearest pixel: zeros off the image and on
+        ignored pixels (overlaps, no depth, padding), which a 2D stage would not have labelled either."""
+        missing = [key for key in (keys.SEG_GT, keys.POINT_PIXELS) if key not in batch]
+        if missing:
+            raise ValueError(f"Refiner: fusion_test={GT_SOURCE!r} fuses the ground-truth segmentation, but the batch "
+                             f"has no {missing}")
+        seg_gt, pixels, points = batch[keys.SEG_GT], batch[keys.POINT_PIXELS], batch[keys.POINTS]
+        if seg_gt.dim() != 3 or seg_gt.shape[0] != points.shape[0]:
+            raise ValueError(f"Refiner: seg_gt must be (B, H, W) with B = {points.shape[0]}, got {tuple(seg_gt.shape)}")
+        if tuple(pixels.shape) != (*points.shape[:2], 2):
+            raise ValueError(f"Refiner: point_pixels must be (B, N, 2) = ({points.shape[0]}, {points.shape[1]}, 2), "
+                             f"got {tuple(pixels.shape)}")
+        classes = self.num_seg_classes
+        # Every label outside 0..C-1 (the ignore value 255) becomes an extra class whose channel is dropped.
+        labels = torch.where((seg_gt >= 0) & (seg_gt < classes), seg_gt, torch.full_like(seg_gt, classes))
+        one_hot = F.one_hot(labels, classes + 1)[..., :classes].permute(0, 3, 1, 2).to(points.dtype)
+        return nearest_pixel_values(one_hot, pixels)
 
     def _generator(self, generator: torch.Generator | None, batch: dict) -> torch.Generator | None:
         if generator is not None or self.training:
