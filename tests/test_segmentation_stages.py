@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -227,6 +229,48 @@ def test_seg3dto2d_loss_trains_the_proposer_through_the_fusion_map():
 # ------------------------------------------------------------------------------------------
 # CascadeModule
 # ------------------------------------------------------------------------------------------
+
+def test_cascade_logs_each_stages_gradient_norm_before_clipping(tmp_path):
+    """train/<stage>/grad_norm and train/grad_norm: the norms the clipping compares, measured before it."""
+    import pytorch_lightning as pl
+    from pytorch_lightning.callbacks import Callback
+
+    class Record(Callback):
+        def __init__(self):
+            self.expected, self.logged = [], []
+
+        def on_after_backward(self, trainer, module):  # before Lightning clips
+            # In float64: a float32 norm of the 2D stage's 10^7 values is off by up to 0.2 %.
+            self.expected.append({name: torch.linalg.vector_norm(torch.cat(
+                [p.grad.double().flatten() for p in stage.parameters() if p.grad is not None])).item()
+                for name, stage in module.stages.items()})
+
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_index):
+            self.logged.append({key: float(value) for key, value in trainer.logged_metrics.items()
+                                if "grad_norm" in key})
+
+    torch.manual_seed(0)
+    cascade = CascadeModule({"proposer": proposer(), "seg3dto2d": seg3dto2d()},
+                            optimizer=lambda groups: torch.optim.AdamW(groups, lr=1e-3))
+    record = Record()
+    trainer = pl.Trainer(max_epochs=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+                         gradient_clip_val=1e-3, callbacks=[record], default_root_dir=tmp_path)
+    batches = [camera_batch(seed) for seed in range(3)]
+    trainer.fit(cascade, train_dataloaders=torch.utils.data.DataLoader(batches, batch_size=None))
+    assert len(record.expected) == len(record.logged) == 3
+    for expected, logged in zip(record.expected, record.logged):
+        total = math.sqrt(sum(value ** 2 for value in expected.values()))
+        assert total > 1e-2  # far above the clipping norm: a clipped gradient's norm would be 1e-3
+        assert logged["train/grad_norm_step"] == pytest.approx(total, rel=1e-4)
+        for name, value in expected.items():
+            assert logged[f"train/{name}/grad_norm_step"] == pytest.approx(value, rel=1e-4)
+    epoch = {key: float(value) for key, value in trainer.logged_metrics.items() if key.endswith("grad_norm_epoch")}
+    assert epoch["train/grad_norm_epoch"] == pytest.approx(
+        sum(math.sqrt(sum(v ** 2 for v in step.values())) for step in record.expected) / 3, rel=1e-4)
+    assert epoch["train/seg3dto2d/grad_norm_epoch"] == pytest.approx(
+        sum(step["seg3dto2d"] for step in record.expected) / 3, rel=1e-4)
+
 
 def test_cascade_total_loss_is_the_sum_of_the_stage_losses_and_groups_decay_by_modality():
     torch.manual_seed(0)

@@ -13,7 +13,11 @@ the config group of the same name). Every step:
 Logged per stage under its cascade name: ``<split>/<name>/<loss>`` every step (``train/loss`` is
 the total; in training as ``..._step``, the rank's own, and ``..._epoch``, the mean over every
 rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of
-the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``).
+the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``). Each optimiser step also
+logs the gradients' 2-norm before clipping, ``train/<name>/grad_norm`` per stage and
+``train/grad_norm`` over all of them -- the norm ``trainer.gradient_clip_val`` is compared with --
+as ``..._step`` and, averaged over the epoch's optimiser steps, ``..._epoch``: how often clipping
+engages, and whose gradients it is that engage it.
 
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
 ``repaint_from`` (Seg3Dto2D) repaints the points with its class probabilities (head
@@ -97,6 +101,10 @@ class CascadeModule(pl.LightningModule):
         # This rank's sums over the epoch's training batches: loss x batch size per key, and scenes.
         self._epoch_loss_sums: dict[str, torch.Tensor] = {}
         self._epoch_scenes = 0
+        # This epoch's sums of the gradient norms over its optimiser steps (the same on every rank:
+        # the gradients are reduced before the optimiser step), and the steps.
+        self._epoch_grad_norm_sums: dict[str, torch.Tensor] = {}
+        self._epoch_optimizer_steps = 0
 
     def __getitem__(self, name: str) -> Stage:
         return self.stages[name]
@@ -202,6 +210,30 @@ class CascadeModule(pl.LightningModule):
 
     def _reset_epoch_losses(self) -> None:
         self._epoch_loss_sums, self._epoch_scenes = {}, 0
+        self._epoch_grad_norm_sums, self._epoch_optimizer_steps = {}, 0
+
+    def gradient_norms(self) -> dict[str, torch.Tensor]:
+        """``{"train/<stage>/grad_norm": 2-norm of that stage's gradients, ..., "train/grad_norm": of
+        all}``; stages without gradients are left out (no entry at all when none has any)."""
+        norms = {}
+        for name, stage in self.stages.items():
+            grads = [p.grad for p in stage.parameters() if p.grad is not None]
+            if grads:
+                norms[f"train/{name}/grad_norm"] = torch.nn.utils.get_total_norm(grads).detach().float()
+        if norms:
+            # The stages partition the parameters, so their norms make up the whole one.
+            norms["train/grad_norm"] = torch.linalg.vector_norm(torch.stack(list(norms.values())))
+        return norms
+
+    def on_before_optimizer_step(self, optimizer) -> None:
+        # Lightning calls this after the backward (and AMP's unscaling) and before it clips.
+        norms = self.gradient_norms()
+        if not norms:
+            return
+        self.log_dict({f"{key}_step": value for key, value in norms.items()}, on_step=True, on_epoch=False)
+        for key, value in norms.items():
+            self._epoch_grad_norm_sums[key] = self._epoch_grad_norm_sums.get(key, 0) + value
+        self._epoch_optimizer_steps += 1
 
     def on_train_start(self) -> None:
         self._reset_epoch_losses()  # a fit resumed mid-epoch skips on_train_epoch_start
@@ -228,6 +260,9 @@ class CascadeModule(pl.LightningModule):
                            + [torch.tensor(float(self._epoch_scenes), device=self.device)])
         total = self.trainer.strategy.reduce(sums, reduce_op="sum")
         self._log_reduced({f"{name}_epoch": float(value) for name, value in zip(names, total[:-1] / total[-1])})
+        if self._epoch_optimizer_steps:  # every rank's gradients are the same: no reduction
+            self._log_reduced({f"{name}_epoch": float(value) / self._epoch_optimizer_steps
+                               for name, value in self._epoch_grad_norm_sums.items()})
         self._reset_epoch_losses()
 
     def on_train_epoch_end(self) -> None:

@@ -4,8 +4,8 @@ Training curves: ``<job>/csv/version_*/metrics.csv`` (Lightning's CSVLogger). A 
 a new version; versions are read in order and a later version's value for an epoch replaces an
 earlier one's. Per epoch a metric is the mean of its logged values in that epoch (epoch-level
 ``*_epoch`` columns are used instead of ``*_step`` ones). The metrics drawn are the losses and the
-headline figures (``loss``, ``mAP``, ``AP@t``, ``mIoU`` as the last part of the name), not the
-per-class ones.
+headline figures (``loss``, ``grad_norm``, ``mAP``, ``AP@t``, ``mIoU`` as the last part of the name),
+not the per-class ones.
 
 PR curves: ``pr_curves.npz`` holds, for IoU 0.25 and 0.5 (those evaluated), ``recall@<t>/<class>``
 and ``precision@<t>/<class>`` along the ranked detections, ``scores/<class>``, plus
@@ -32,7 +32,7 @@ __all__ = ["CURVE_IOU_THRESHOLDS", "read_training_curves", "write_training_curve
            "load_pr_curves", "draw_pr_curves"]
 
 CURVE_IOU_THRESHOLDS: tuple[float, ...] = (0.25, 0.5)
-_PLOTTED = re.compile(r"^(train|val)/(.+/)?(loss|mAP|mIoU|AP@[0-9.]+)$")
+_PLOTTED = re.compile(r"^(train|val)/(.+/)?(loss|grad_norm|mAP|mIoU|AP@[0-9.]+)$")
 
 
 def _version_number(path: Path) -> int:
