@@ -10,6 +10,7 @@ crop and resize). A small real Painter checks that the maps do not depend on the
 from __future__ import annotations
 
 import importlib.util
+import os
 import shlex
 import shutil
 import string
@@ -515,6 +516,47 @@ def test_clearing_a_runs_own_cache_keeps_the_lock_of_the_painter_holding_it(tmp_
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_a_folder_whose_lock_cannot_be_written_or_taken_paints_unlocked(tmp_path, monkeypatch, caplog):
+    """A read-only cache folder (a finished cache) or a file system without locks (ENOLCK) paints
+    without the lock, and says so, rather than failing; nothing is left registered as held. (The
+    tests run as root, which a read-only folder does not stop: the refusal is simulated.)"""
+    import builtins
+    import errno
+    import fcntl
+
+    from mtc.data import painter_cache
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    key = os.path.abspath(cache)  # how painting_lock registers a folder it holds
+    real_open = builtins.open
+
+    def read_only_folder(path, *args, **kwargs):
+        if Path(path).name == painter_cache.LOCK_FILE:
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+
+    with monkeypatch.context() as patch, caplog.at_level("DEBUG", logger="mtc.data.painter_cache"):
+        patch.setattr(builtins, "open", read_only_folder)
+        with painter_cache.painting_lock(cache):
+            assert key not in painter_cache._HELD_LOCKS
+    assert "without a lock" in caplog.text and "cannot be written" in caplog.text
+    assert not (cache / painter_cache.LOCK_FILE).exists()
+
+    def no_locks(fd, operation):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    caplog.clear()
+    with monkeypatch.context() as patch, caplog.at_level("WARNING", logger="mtc.data.painter_cache"):
+        patch.setattr(fcntl, "flock", no_locks)
+        with painter_cache.painting_lock(cache):
+            assert key not in painter_cache._HELD_LOCKS
+    assert f"painting {cache} without a lock: {cache / painter_cache.LOCK_FILE} cannot be locked" in caplog.text
+    with painter_cache.painting_lock(cache):  # with locks back, the folder locks as any other
+        assert painter_cache._HELD_LOCKS[key] == 1
+    assert key not in painter_cache._HELD_LOCKS
 
 
 def test_maps_painted_at_another_resolution_are_another_source(mixed_root, tmp_path):
