@@ -625,12 +625,26 @@ def test_fusion_dropout_zeroes_exactly_the_chosen_scenes():
     assert stage.eval().roi_features(batch).fusion_kept.all()
 
 
-def test_gradients_reach_the_fused_2d_predictions():
-    stage = refiner(SEG, fusion_train="aux", fusion_dropout=0.0).train()
+@pytest.mark.parametrize("fusion_gradient", [True, False])
+def test_gradients_reach_the_fused_2d_predictions_unless_detached(fusion_gradient):
+    stage = refiner(SEG, fusion_train="aux", fusion_dropout=0.0, fusion_gradient=fusion_gradient).train()
     batch = with_segmentation(with_proposals(camera_batch()))
     batch[f"{SEG}_aux_logits"].requires_grad_(True)
-    stage.compute_loss({**batch, **stage(batch)})["loss"].backward()
-    assert batch[f"{SEG}_aux_logits"].grad.abs().sum() > 0
+    batch["proposal_boxes"].requires_grad_(True)
+    output = stage(batch)
+    stage.compute_loss({**batch, **output})["loss"].backward()
+    reached = batch[f"{SEG}_aux_logits"].grad
+    assert (reached is not None and reached.abs().sum() > 0) == fusion_gradient
+    assert batch["proposal_boxes"].grad.abs().sum() > 0  # the geometric features' path stays either way
+    if not fusion_gradient:  # detached, not zeroed: the values fused are the same
+        fused = refiner(SEG, fusion_train="aux", fusion_dropout=0.0).train()
+        torch.manual_seed(0)
+        a = fused.roi_features(batch).features
+        torch.manual_seed(0)
+        b = stage.roi_features(batch).features
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="fusion_gradient must be true or false"):
+        refiner(SEG, fusion_gradient="no")
 
 
 # ------------------------------------------------------------------------------------------

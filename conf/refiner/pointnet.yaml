@@ -29,6 +29,7 @@ fusion_train: aux               # fused in training: aux | dl3 | dl3_features (T
 fusion_test: dl3+aux            # fused in evaluation: aux | dl3 | dl3+aux | dl3_features (with dl3_features in training);
                                 # diagnostics: zeros (no 2D input, as a fusion-dropped scene) | gt (the one-hot GT segmentation)
 fusion_dropout: 0.5             # share of each training batch's scenes fused with zeros (sample-level dropout)
+fusion_gradient: true           # the Refiner's loss trains the 2D stage through what it fuses (end to end); false: detached
 num_seg_classes: 11             # channels of the fused probabilities (background + 10 classes)
 dl3_feature_channels: 128       # channels of the fused DL3 features
 score_mode: objectness_iou      # detection score: objectness_iou (Proposer objectness x IoU estimate) | class_iou (P(fg) x IoU) | class | iou

@@ -37,7 +37,10 @@ Per proposal (all vectorised over (B, K)):
    feature map interpolated bilinearly at the exact pixel (then in both training and evaluation).
    Points off the image read zeros. **Fusion dropout** (supplement): in training the 2D values of a
    random ``fusion_dropout`` share of the batch's scenes are zeroed -- exactly half of an even batch,
-   see :func:`mtc.models.painting.fusion_dropout_mask`. Gradients flow into the 2D stage.
+   see :func:`mtc.models.painting.fusion_dropout_mask`. Gradients flow into the 2D stage (the
+   paper trains end to end); ``fusion_gradient=false`` detaches the fused values, so the Refiner's
+   loss no longer trains the 2D stage (nor, through its fusion map, the Proposer) -- the frozen-2D
+   practice of PointPainting and ImVoteNet, as an ablation.
    Two evaluation-only diagnostics of what the 2D input is worth to a trained Refiner (no retraining:
    ``mtc-eval CKPT refiner.fusion_test=zeros``): ``zeros`` fuses zeros, what a dropped scene gets in
    training -- the Refiner without its 2D input; ``gt`` fuses the one-hot ground-truth segmentation
@@ -151,6 +154,7 @@ class Refiner(DetectionStage):
             ``painter``), or None for the 3D-only Refiner.
         fusion_train / fusion_test: what is fused in training / evaluation (module doc, Table 2).
         fusion_dropout: share of each training batch's scenes fused with zeros instead.
+        fusion_gradient: whether the Refiner's loss reaches the 2D stage through what it fuses.
         num_seg_classes / dl3_feature_channels: channels of the fused probabilities / DL3 features.
         score_mode: the detection score (module doc).
         box_weight / cls_weight / iou_weight: weights of Eq. 4's terms (the paper: 1, 1, 1).
@@ -169,6 +173,7 @@ class Refiner(DetectionStage):
                  points_per_roi: int = 512, eval_points_per_roi: int = 512, enlarge_ratio: float = 1.2,
                  enlarge_margin: float = 0.0, positive_iou: float = 0.25, segmentation_stage: str | None = None,
                  fusion_train: str = "aux", fusion_test: str = "dl3+aux", fusion_dropout: float = 0.5,
+                 fusion_gradient: bool = True,
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
                  score_mode: str = "objectness_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
                  iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
@@ -197,6 +202,8 @@ class Refiner(DetectionStage):
                              f"channels; {DL3_FEATURES_SOURCE!r} must be used in both or neither (Table 2)")
         if not 0.0 <= fusion_dropout <= 1.0:
             raise ValueError(f"Refiner: fusion_dropout must be in [0, 1], got {fusion_dropout}")
+        if not isinstance(fusion_gradient, bool):
+            raise ValueError(f"Refiner: fusion_gradient must be true or false, got {fusion_gradient!r}")
         if score_mode not in SCORE_MODES:
             raise ValueError(f"Refiner: score_mode must be one of {SCORE_MODES}, got {score_mode!r}")
         if network.num_classes != len(class_names):
@@ -212,6 +219,7 @@ class Refiner(DetectionStage):
         self.fusion_train = fusion_train
         self.fusion_test = fusion_test
         self.fusion_dropout = float(fusion_dropout)
+        self.fusion_gradient = fusion_gradient
         self.num_seg_classes = int(num_seg_classes)
         self.dl3_feature_channels = int(dl3_feature_channels)
         self.score_mode = score_mode
@@ -351,6 +359,8 @@ class Refiner(DetectionStage):
         source, kept = self.fused_source(), None
         if source is not None:
             values = self._fusion_maps(batch, source)  # (B, N, F)
+            if not self.fusion_gradient:
+                values = values.detach()
             fused = torch.gather(values, 1, flat_index[..., None].expand(-1, -1, values.shape[-1]))
             # The width named, not -1: with K = 0 proposals an empty tensor cannot infer it.
             fused = fused.view(batch_size, num_proposals, num_samples, values.shape[-1]).to(proposals.dtype)
