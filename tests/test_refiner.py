@@ -461,6 +461,33 @@ def test_evaluation_is_deterministic():
         assert torch.equal(first[key], second[key]), key
 
 
+@pytest.mark.parametrize("input_norm, normalised", [(True, 20), ("geometric", 9), (False, 0)])
+def test_input_norm_covers_all_the_geometric_or_none_of_the_features(input_norm, normalised):
+    torch.manual_seed(0)
+    network = RefinerPointNet(20, point_mlp=(16, 16, 32), fc=(32, 32), head_channels=32, input_norm=input_norm)
+    seen = {}
+    network.point_mlp.register_forward_pre_hook(lambda module, args: seen.update(x=args[0]))
+    features = torch.randn(6, 40, 20) * 3 + 5  # far from zero mean and unit variance
+    network.train()(features)
+    x, raw = seen["x"], features.transpose(1, 2)
+    mean, std = x.mean((0, 2)), x.std((0, 2), unbiased=False)
+    # BatchNorm (affine at its initial identity) in training: each covered channel at mean 0, std 1.
+    torch.testing.assert_close(mean[:normalised], torch.zeros(normalised), atol=1e-4, rtol=0)
+    torch.testing.assert_close(std[:normalised], torch.ones(normalised), atol=1e-3, rtol=0)
+    torch.testing.assert_close(x[:, normalised:], raw[:, normalised:], atol=0, rtol=0)  # the rest raw
+    norms = [m for m in network.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    assert (norms[0].num_features == normalised) if normalised else norms[0].num_features == 16
+    if input_norm is True:  # the default keeps its weights' names and shapes (checkpoints load)
+        assert network.state_dict()["input_norm.running_mean"].shape == (20,)
+
+
+def test_input_norm_refuses_other_values():
+    with pytest.raises(ValueError, match="input_norm must be true, false or 'geometric', got 'fused'"):
+        RefinerPointNet(20, input_norm="fused")
+    with pytest.raises(ValueError, match="normalises the 9 geometric features, but in_channels=4"):
+        RefinerPointNet(4, input_norm="geometric")
+
+
 def test_evaluation_runs_the_pointnet_in_chunks_that_give_what_one_call_gives():
     whole = refiner(SEG).eval()
     chunked = refiner(SEG, eval_chunk_points=48 * 5).eval()  # 5 RoIs of 48 points a chunk

@@ -10,7 +10,7 @@ network:
   fc: [512, 512]                # shared fully connected layers after the max pool
   head_channels: 512            # the hidden layer of each head (box residuals, class, IoU)
   dropout: 0.1                  # before each head's output layer (supplement)
-  input_norm: true              # BatchNorm of the raw per-point features (LiDAR-RCNN's pre_bn)
+  input_norm: true              # BatchNorm of the raw per-point features (LiDAR-RCNN's pre_bn): true | geometric (the 9 geometric only) | false
 postprocess:                    # NMS + per-class expansion of the refined boxes, as the Proposer's
   _target_: mtc.models.postprocess.ProposalPostprocess
   nms_iou: 0.25

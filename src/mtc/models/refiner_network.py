@@ -4,6 +4,7 @@ Layout (LiDAR-RCNN's ``PointNet``, at the widths of the MTC-RCNN brief)::
 
     (R, n, F) point features
       -> [BatchNorm over F]                   input_norm; the raw features mix metres and probabilities
+                                              (input_norm=geometric: over the 9 geometric ones only)
       -> shared MLP  point_mlp = [128, 128, 1024]   1x1 Conv1d + BatchNorm (+ ReLU, except the last layer)
       -> max pool over the n points
       -> shared FC   fc = [512, 512]                Linear + ReLU
@@ -16,6 +17,11 @@ Design choices:
   point of every RoI of the batch, thousands of samples even for one proposal. The last point layer
   has no ReLU before the max pool (LiDAR-RCNN: "should not put a relu"), so pooled features can be
   negative.
+* **Input BatchNorm** (LiDAR-RCNN's ``pre_bn``) puts metres and probabilities on one scale. A fused
+  class probability that is nearly constant over the batch's points -- an object class's, early in
+  training, std 0.01-0.05 on the CPU benchmark's 3d2d3d -- is then scaled up by as much as 100, noise
+  included. ``input_norm=geometric`` normalises the 9 geometric features and passes the fused ones
+  on raw (an ablation; the default normalises all, as LiDAR-RCNN).
 * **No normalisation in the FC layers and heads**: the number of non-empty RoIs in a batch varies and
   can be 1, where BatchNorm over RoIs is undefined in training.
 * **Dropout 0.1 before the output layer of each head** (supplement: "before each box parameter
@@ -52,12 +58,13 @@ class RefinerPointNet(nn.Module):
         fc: widths of the shared fully connected layers after the pool.
         head_channels: width of the one hidden layer of each head.
         dropout: rate of the dropout before each head's output layer.
-        input_norm: BatchNorm the raw input features first.
+        input_norm: BatchNorm the raw input features first: True (all of them), ``"geometric"`` (the
+            first 9, the geometric ones; the fused channels after them pass raw) or False.
     """
 
     def __init__(self, in_channels: int = GEOMETRIC_FEATURE_DIM, num_classes: int = NUM_CLASSES,
                  point_mlp: Sequence[int] = (128, 128, 1024), fc: Sequence[int] = (512, 512),
-                 head_channels: int = 512, dropout: float = 0.1, input_norm: bool = True):
+                 head_channels: int = 512, dropout: float = 0.1, input_norm: bool | str = True):
         super().__init__()
         whole_number(in_channels, "RefinerPointNet: in_channels", 1)
         whole_number(num_classes, "RefinerPointNet: num_classes", 1)
@@ -67,7 +74,17 @@ class RefinerPointNet(nn.Module):
             raise ValueError(f"RefinerPointNet: dropout must be in [0, 1), got {dropout}")
         self.in_channels = int(in_channels)
         self.num_classes = int(num_classes)
-        self.input_norm = nn.BatchNorm1d(self.in_channels) if input_norm else nn.Identity()
+        if not (isinstance(input_norm, bool) or input_norm == "geometric"):
+            raise ValueError(f"RefinerPointNet: input_norm must be true, false or 'geometric', got {input_norm!r}")
+        if input_norm == "geometric" and self.in_channels < GEOMETRIC_FEATURE_DIM:
+            raise ValueError(f"RefinerPointNet: input_norm='geometric' normalises the {GEOMETRIC_FEATURE_DIM} geometric "
+                             f"features, but in_channels={self.in_channels}")
+        # The leading channels the input BatchNorm covers; the rest pass on raw.
+        if input_norm == "geometric":
+            self.normalised_channels = GEOMETRIC_FEATURE_DIM
+        else:
+            self.normalised_channels = self.in_channels if input_norm else 0
+        self.input_norm = nn.BatchNorm1d(self.normalised_channels) if self.normalised_channels else nn.Identity()
         layers: list[nn.Module] = []
         width = self.in_channels
         for index, out in enumerate(point_mlp):
@@ -93,7 +110,12 @@ class RefinerPointNet(nn.Module):
         if features.dim() != 3 or features.shape[-1] != self.in_channels:
             raise ValueError(f"RefinerPointNet expects (R, n, {self.in_channels}) point features, got "
                              f"{tuple(features.shape)}")
-        x = self.point_mlp(self.input_norm(features.transpose(1, 2)))  # (R, width, n)
+        x = features.transpose(1, 2)  # (R, F, n)
+        if 0 < self.normalised_channels < self.in_channels:
+            x = torch.cat([self.input_norm(x[:, :self.normalised_channels]), x[:, self.normalised_channels:]], 1)
+        else:
+            x = self.input_norm(x)
+        x = self.point_mlp(x)  # (R, width, n)
         pooled = self.shared(x.amax(-1))
         return {"residuals": self.box_head(pooled), "class_logits": self.class_head(pooled),
                 "iou_logits": self.iou_head(pooled)[:, 0]}
