@@ -18,9 +18,9 @@ Design choices:
   has no ReLU before the max pool (LiDAR-RCNN: "should not put a relu"), so pooled features can be
   negative.
 * **Input BatchNorm** (LiDAR-RCNN's ``pre_bn``) puts metres and probabilities on one scale. A fused
-  class probability that is nearly constant over the batch's points -- an object class's, early in
-  training, std 0.01-0.05 on the CPU benchmark's 3d2d3d -- is then scaled up by as much as 100, noise
-  included. ``input_norm=geometric`` normalises the 9 geometric features and passes the fused ones
+  class probability that is nearly constant over the batch's points -- an object class's of weak 2D
+  maps: variances 0.00007-0.017 in the CPU benchmark's 3d2d3d -- is then scaled up by 8 to 110, its
+  noise included (docs/results.md, "Why the fused Refiner is below its own Proposer"). ``input_norm=geometric`` normalises the 9 geometric features and passes the fused ones
   on raw (an ablation; the default normalises all, as LiDAR-RCNN).
 * **No normalisation in the FC layers and heads**: the number of non-empty RoIs in a batch varies and
   can be 1, where BatchNorm over RoIs is undefined in training.
