@@ -654,6 +654,13 @@ def test_bad_folders_and_the_cli(tmp_path, table1_sweep, capsys):
     (tmp_path / "empty").mkdir()
     assert main([str(tmp_path / "empty")]) == 2
     assert "is not a multirun folder" in capsys.readouterr().err
+    # A single run of a painted cascade: its painter/ run was taken for the sweep's one job.
+    run = tmp_path / "runs" / "2026-12-25_02-57-29"
+    write_job(run.parent, run.name, ["cascade=2d3d2d3d"])
+    write_job(run, "painter", ["cascade=2d"])
+    assert main([str(run)]) == 2
+    assert f"{run} is a single run, not a multirun folder: its tables are in {run / 'evaluation'}" in \
+        capsys.readouterr().err
     failed_only = tmp_path / "failed"
     write_job(failed_only, 0, ["seed=0"], status={"status": "failed", "error": "boom"})
     assert main([str(failed_only)]) == 2

@@ -278,6 +278,11 @@ def load_sweep(path: str | Path) -> Sweep:
     if not path.is_dir():
         raise SweepError(f"{path} is not a folder: give the sweep folder of a multirun "
                          f"(outputs/<task>/multiruns/<time>)")
+    if _is_job_folder(path):
+        # A single run: its painter/ subfolder (a painted cascade's Painter run) looks like a job,
+        # and was reported as the whole "sweep".
+        raise SweepError(f"{path} is a single run, not a multirun folder: its tables are in {path / 'evaluation'}; "
+                         f"give the folder that holds a multirun's jobs (outputs/<task>/multiruns/<time>)")
     # Hidden folders are not jobs (scripts/benchmark_cpu.sh prepares the data in .prepare/).
     folders = [child for child in path.iterdir()
                if _is_job_folder(child) and child.name != "report" and not child.name.startswith(".")]
