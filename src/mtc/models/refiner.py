@@ -293,13 +293,7 @@ class Refiner(DetectionStage):
             raise ValueError(f"the Refiner fuses the {self.segmentation_stage!r} stage's predictions ({source}), but "
                              f"the batch has no {missing}: put the {self.segmentation_stage} stage before the "
                              "refiner in cascade.stages, or set refiner.segmentation_stage=null")
-        pixels = batch[keys.POINT_PIXELS]
-        points = batch[keys.POINTS]
-        if tuple(pixels.shape) != (*points.shape[:2], 2):
-            raise ValueError(f"Refiner: point_pixels must be (B, N, 2) = ({points.shape[0]}, {points.shape[1]}, 2), "
-                             f"got {tuple(pixels.shape)}")
-        if not torch.isfinite(pixels).all():
-            raise ValueError("Refiner: point_pixels holds NaN or infinite values")
+        pixels = self._checked_pixels(batch)
         if source == DL3_FEATURES_SOURCE:
             features = batch[stage_keys.dl3_features]
             image_hw = tuple(int(s) for s in batch[keys.IMAGE].shape[-2:]) if keys.IMAGE in batch else None
@@ -315,6 +309,17 @@ class Refiner(DetectionStage):
                              f"{tuple(logits.shape)}: set refiner.num_seg_classes")
         return nearest_pixel_values(head_probabilities(logits, batch[stage_keys.aux_logits], source), pixels)
 
+    @staticmethod
+    def _checked_pixels(batch: dict) -> torch.Tensor:
+        """The batch's ``point_pixels``, refused unless (B, N, 2) for its (B, N) points and finite."""
+        pixels, points = batch[keys.POINT_PIXELS], batch[keys.POINTS]
+        if tuple(pixels.shape) != (*points.shape[:2], 2):
+            raise ValueError(f"Refiner: point_pixels must be (B, N, 2) = ({points.shape[0]}, {points.shape[1]}, 2), "
+                             f"got {tuple(pixels.shape)}")
+        if not torch.isfinite(pixels).all():
+            raise ValueError("Refiner: point_pixels holds NaN or infinite values")
+        return pixels
+
     def _ground_truth_maps(self, batch: dict) -> torch.Tensor:
         """(B, N, C) one-hot ``seg_gt`` at every point's nearest pixel: zeros off the image and on
         ignored pixels (overlaps, no depth, padding), which a 2D stage would not have labelled either."""
@@ -322,12 +327,9 @@ class Refiner(DetectionStage):
         if missing:
             raise ValueError(f"Refiner: fusion_test={GT_SOURCE!r} fuses the ground-truth segmentation, but the batch "
                              f"has no {missing}")
-        seg_gt, pixels, points = batch[keys.SEG_GT], batch[keys.POINT_PIXELS], batch[keys.POINTS]
+        seg_gt, pixels, points = batch[keys.SEG_GT], self._checked_pixels(batch), batch[keys.POINTS]
         if seg_gt.dim() != 3 or seg_gt.shape[0] != points.shape[0]:
             raise ValueError(f"Refiner: seg_gt must be (B, H, W) with B = {points.shape[0]}, got {tuple(seg_gt.shape)}")
-        if tuple(pixels.shape) != (*points.shape[:2], 2):
-            raise ValueError(f"Refiner: point_pixels must be (B, N, 2) = ({points.shape[0]}, {points.shape[1]}, 2), "
-                             f"got {tuple(pixels.shape)}")
         classes = self.num_seg_classes
         # Every label outside 0..C-1 (the ignore value 255) becomes an extra class whose channel is dropped.
         labels = torch.where((seg_gt >= 0) & (seg_gt < classes), seg_gt, torch.full_like(seg_gt, classes))
