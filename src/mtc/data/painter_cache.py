@@ -194,8 +194,9 @@ def painting_lock(root: str | Path):
 
     An advisory ``flock`` on ``root/.painting.lock``: the kernel releases it when the holder (and
     its forked loader workers) exit, however they exit, so a killed painting leaves no stale lock
-    (the file stays, naming its last holder for the waiting message). Where the file system has no locks, or the folder is read-only
-    (a finished cache: nothing will be written), painting goes on unlocked."""
+    (the file stays, naming its last holder for the waiting message). Where the file system has no
+    locks, or the folder is read-only (a finished cache: nothing will be written), painting goes on
+    unlocked."""
     try:
         import fcntl
     except ImportError:  # Windows: no flock

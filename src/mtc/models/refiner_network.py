@@ -20,8 +20,9 @@ Design choices:
 * **Input BatchNorm** (LiDAR-RCNN's ``pre_bn``) puts metres and probabilities on one scale. A fused
   class probability that is nearly constant over the batch's points -- an object class's of weak 2D
   maps: variances 0.00007-0.017 in the CPU benchmark's 3d2d3d -- is then scaled up by 8 to 110, its
-  noise included (docs/results.md, "Why the fused Refiner is below its own Proposer"). ``input_norm=geometric`` normalises the 9 geometric features and passes the fused ones
-  on raw (an ablation; the default normalises all, as LiDAR-RCNN).
+  noise included (docs/results.md, "Why the fused Refiner is below its own Proposer").
+  ``input_norm=geometric`` normalises the 9 geometric features and passes the fused ones on raw
+  (an ablation; the default normalises all, as LiDAR-RCNN).
 * **No normalisation in the FC layers and heads**: the number of non-empty RoIs in a batch varies and
   can be 1, where BatchNorm over RoIs is undefined in training.
 * **Dropout 0.1 before the output layer of each head** (supplement: "before each box parameter
