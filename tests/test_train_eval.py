@@ -219,18 +219,29 @@ def test_mtc_eval_rejects_bad_input(trained_run, tmp_path, capsys):
     assert "root folder does not exist" in error and "data.root=PATH" in error and "Traceback" not in error
 
 
-def test_overrides_of_stages_a_cascade_lacks_are_found():
+def test_overrides_that_change_nothing_are_found():
     from omegaconf import OmegaConf
 
-    from mtc.engine.build import absent_stages_message, overrides_of_absent_stages
+    from mtc.engine.build import overrides_that_change_nothing
 
     cfg = OmegaConf.create({"cascade": {"name": "3d2d", "stages": ["proposer", "seg3dto2d"]}})
     overrides = ["refiner.fusion_test=dl3", "+refiner.x=1", "seg3dto2d.fusion.mode=zeros", "refiner=pointnet",
                  "painter.ckpt=p.ckpt", "cascade.recursions=2", "data.root=/d"]
-    assert overrides_of_absent_stages(cfg, overrides) == ["refiner.fusion_test=dl3", "+refiner.x=1"]
-    assert absent_stages_message(cfg, ["refiner.fusion_test=dl3", "+refiner.x=1"]) == (
+    assert overrides_that_change_nothing(cfg, overrides) == [
         "refiner.fusion_test=dl3, +refiner.x=1: cascade 3d2d has no such stage (its stages: proposer, seg3dto2d), "
-        "so this changes nothing")
+        "so this changes nothing"]
+    # A Refiner fusing no 2D stage: its fusion keys are read by nothing, its other keys are.
+    cfg = OmegaConf.create({"cascade": {"name": "3d3d", "stages": ["proposer", "refiner"]},
+                            "refiner": {"segmentation_stage": None}})
+    overrides = ["refiner.fusion_test=zeros", "refiner.fusion_gradient=false", "refiner.score_mode=class",
+                 "seg3dto2d.fusion.mode=zeros"]
+    assert overrides_that_change_nothing(cfg, overrides) == [
+        "seg3dto2d.fusion.mode=zeros: cascade 3d3d has no such stage (its stages: proposer, refiner), so this "
+        "changes nothing",
+        "refiner.fusion_test=zeros, refiner.fusion_gradient=false: the Refiner of cascade 3d3d fuses no 2D stage "
+        "(refiner.segmentation_stage is null), so this changes nothing"]
+    cfg.refiner.segmentation_stage = "seg3dto2d"
+    assert overrides_that_change_nothing(cfg, overrides[:3]) == []
 
 
 def test_unreadable_checkpoints_say_why_without_advising_an_unsafe_load(tmp_path):
@@ -612,7 +623,7 @@ def trained_cascades(tmp_path_factory):
 
 
 @pytest.mark.parametrize("cascade", CASCADES)
-def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained_cascades, cascade):
+def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained_cascades, cascade, capsys):
     from mtc.cli.eval import main
 
     tmp_path, headline = trained_cascades[cascade]
@@ -651,6 +662,12 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
     assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "eval.seeds=[0,1]", f"eval.output_dir={out}",
                  "eval.device=cpu"]) == 0
     assert json.loads((out / "metrics.json").read_text())["runs"] == before["runs"]
+    if cascade == "3d3d":  # its Refiner has no 2D input: the diagnostic would print the stored table as its own
+        assert main([str(tmp_path / "run" / "checkpoints" / "last.ckpt"), "refiner.fusion_test=zeros",
+                     f"eval.output_dir={tmp_path / 'zeros'}"]) == 2
+        assert ("mtc-eval: error: refiner.fusion_test=zeros: the Refiner of cascade 3d3d fuses no 2D stage"
+                in capsys.readouterr().err)
+        assert not (tmp_path / "zeros").exists()
     if detectors:
         reread = load_detections(out / DETECTIONS_FILE)
         assert reread.scene_ids == detections.scene_ids

@@ -105,12 +105,7 @@ def _setting(settings: dict, key: str, check, default):
 def main(argv: list[str] | None = None) -> int:
     from ..data.datamodule import EVALUATION_SPLITS
     from ..data.errors import DataError
-    from ..engine.build import (
-        ConfigError,
-        absent_stages_message,
-        build_datamodule,
-        overrides_of_absent_stages,
-    )
+    from ..engine.build import ConfigError, build_datamodule, overrides_that_change_nothing
     from ..engine.checkpoint import CheckpointError, load_model
     from ..engine.evaluate import check_count, check_score_threshold, check_seeds, evaluate_model, write_pictures
     from ..engine.figures import cascade_painter, figure_writer_problem, write_cascade_figures
@@ -155,9 +150,10 @@ def main(argv: list[str] | None = None) -> int:
     if "eval.device" not in settings:
         device = run_evaluation_device(cfg)
     apply_run_torch_flags(cfg)
-    absent = overrides_of_absent_stages(cfg, overrides)
-    if absent:  # they would leave the table as it was, and the user thinking it measured them
-        print(f"mtc-eval: error: {absent_stages_message(cfg, absent)}", file=sys.stderr)
+    ineffective = overrides_that_change_nothing(cfg, overrides)
+    if ineffective:  # they would leave the table as it was, and the user thinking it measured them
+        for message in ineffective:
+            print(f"mtc-eval: error: {message}", file=sys.stderr)
         return 2
     stored_viz = cfg.get("viz") or {}  # the run's own figure settings are the defaults
     try:

@@ -15,15 +15,15 @@ def main(cfg: DictConfig) -> float | None:
     from hydra.types import RunMode
 
     from ..data.errors import DataError
-    from ..engine.build import ConfigError, absent_stages_message, overrides_of_absent_stages
+    from ..engine.build import ConfigError, overrides_that_change_nothing
     from ..engine.checkpoint import CheckpointError
     from ..engine.logging import quiet_library_notices
     from ..engine.train import train
 
     quiet_library_notices()
-    absent = overrides_of_absent_stages(cfg, list(HydraConfig.get().overrides.task))
-    if absent:  # presets may set keys of stages a row lacks; a command line that does so is likely a slip
-        logging.getLogger("mtc-train").warning(absent_stages_message(cfg, absent))
+    # Presets may set keys of stages a row lacks; a command line that does so is likely a slip.
+    for message in overrides_that_change_nothing(cfg, list(HydraConfig.get().overrides.task)):
+        logging.getLogger("mtc-train").warning(message)
     try:
         return train(cfg, refuse_earlier_run=HydraConfig.get().mode != RunMode.MULTIRUN)
     except (ConfigError, CheckpointError, DataError) as error:

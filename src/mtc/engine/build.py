@@ -73,10 +73,34 @@ def overrides_of_absent_stages(cfg: DictConfig, overrides: list[str]) -> list[st
     return absent
 
 
-def absent_stages_message(cfg: DictConfig, absent: list[str]) -> str:
-    """What mtc-eval (an error) and mtc-train (a warning) say of :func:`overrides_of_absent_stages`."""
-    return (f"{', '.join(absent)}: cascade {cfg.cascade.name} has no such stage "
-            f"(its stages: {', '.join(cfg.cascade.stages)}), so this changes nothing")
+# The Refiner's keys that only say how it fuses a 2D stage (mtc.models.refiner): they change nothing
+# when refiner.segmentation_stage is null.
+REFINER_FUSION_KEYS = ("fusion_train", "fusion_test", "fusion_dropout", "fusion_gradient", "num_seg_classes",
+                       "dl3_feature_channels")
+
+
+def overrides_of_unfused_refiner(cfg: DictConfig, overrides: list[str]) -> list[str]:
+    """The ``refiner.<fusion key>=value`` overrides of a Refiner that fuses no 2D stage
+    (``mtc-eval 3d3d.ckpt refiner.fusion_test=zeros`` would print the stored table as the diagnostic's)."""
+    if "refiner" not in cfg.cascade.stages or OmegaConf.select(cfg, "refiner.segmentation_stage") is not None:
+        return []
+    return [override for override in overrides
+            if override_key(override) in {f"refiner.{key}" for key in REFINER_FUSION_KEYS}]
+
+
+def overrides_that_change_nothing(cfg: DictConfig, overrides: list[str]) -> list[str]:
+    """What mtc-eval (an error) and mtc-train (a warning) say of the overrides that would leave the run
+    as it was: one line per reason, each naming its overrides."""
+    messages = []
+    absent = overrides_of_absent_stages(cfg, overrides)
+    if absent:
+        messages.append(f"{', '.join(absent)}: cascade {cfg.cascade.name} has no such stage "
+                        f"(its stages: {', '.join(cfg.cascade.stages)}), so this changes nothing")
+    unfused = overrides_of_unfused_refiner(cfg, overrides)
+    if unfused:
+        messages.append(f"{', '.join(unfused)}: the Refiner of cascade {cfg.cascade.name} fuses no 2D stage "
+                        "(refiner.segmentation_stage is null), so this changes nothing")
+    return messages
 
 
 def recipe_kwargs(cfg: DictConfig) -> dict:
