@@ -606,6 +606,34 @@ def test_training_curves_resume_versions_and_pngs(table1_sweep):
         read_training_curves(job)
 
 
+def test_a_log_axis_draws_a_geometric_fall_as_a_straight_line_and_the_labels_keep_apart():
+    from mtc.report.charts import SERIES_COLOURS, Series, _log_ticks, line_chart
+
+    def line_rows(image, columns):  # the middle row of the first series' colour in each pixel column
+        mask = (np.abs(image.astype(int) - SERIES_COLOURS[0]).sum(-1) < 60)
+        return [np.flatnonzero(mask[:, column]).mean() for column in columns]
+
+    fall = [Series("job 0", [0, 1, 2], [1000.0, 100.0, 10.0])]
+    for log_y in (True, False):
+        image = line_chart(fall, "", "epoch", "grad_norm", log_y=log_y)
+        width = image.shape[1]
+        left, right = 58, width - 12  # the plot's frame (line_chart's margins), the x range padded by 5 %
+        columns = [round(left + (right - left) * (0.05 + 0.9 * t)) for t in (0.02, 0.5, 0.98)]
+        first, middle, last = line_rows(image, columns)
+        # On the log axis 100 lies halfway between 1000 and 10; on a linear one it lies near 10.
+        assert (abs(middle - (first + last) / 2) < 3) == log_y, (log_y, first, middle, last)
+    np.testing.assert_allclose(_log_ticks(0.9, 4.1), [1, 2, 3, 4])  # decades when the axis spans three or more
+    np.testing.assert_allclose(10 ** _log_ticks(1.0, 2.0), [10, 20, 50, 100])  # 2s and 5s inside them
+    assert len(_log_ticks(0.1, 0.2)) == 2  # inside one decade: its ends
+    # Zero and negative values cannot be drawn on a log axis: skipped, not a crash or a NaN axis.
+    assert (line_chart([Series("a", [0, 1, 2], [0.0, -1.0, 5.0])], "t", "x", "y", log_y=True) < 250).any()
+    # The title and the y axis's name are on lines of their own, whatever their lengths.
+    inked_rows = [set(np.flatnonzero((chart[:40] < 200).any(axis=(1, 2))))
+                  for chart in (line_chart(fall, "a long title " * 5, "epoch", ""),
+                                line_chart(fall, "", "epoch", "a_long_y_axis_name", log_y=True))]
+    assert inked_rows[0] and inked_rows[1] and not inked_rows[0] & inked_rows[1]
+
+
 def test_pr_curves_round_trip_and_are_drawn(tmp_path):
     unit = [0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0]
     preds = [{"boxes": np.array([unit, [4.4, 0, 0.5, 1, 1, 1, 0]]), "scores": np.array([0.9, 0.8]),

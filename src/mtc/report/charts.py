@@ -38,6 +38,17 @@ def _ticks(low: float, high: float, count: int = 5, integer: bool = False) -> np
     return np.arange(math.ceil(low / step) * step, high + step * 1e-6, step)
 
 
+def _log_ticks(low: float, high: float) -> np.ndarray:
+    """Tick positions, in log10 units, for a log axis spanning [low, high] (log10 units): the decades,
+    with the 2s and 5s between them when the axis spans less than three decades."""
+    decades = np.arange(math.floor(low), math.ceil(high) + 1)
+    mantissas = (1.0, 2.0, 5.0) if high - low < 3 else (1.0,)
+    ticks = np.log10([m * 10.0 ** d for d in decades for m in mantissas])
+    ticks = ticks[(ticks >= low - 1e-9) & (ticks <= high + 1e-9)]
+    # An axis inside one decade (a 1.2 to 1.8 curve) still gets ticks: its two ends.
+    return ticks if len(ticks) >= 2 else np.array([low, high])
+
+
 def _text(image, text, origin, scale=0.4, colour=(0, 0, 0)) -> None:
     cv2.putText(image, text, (int(origin[0]), int(origin[1])), FONT, scale, colour, 1, cv2.LINE_AA)
 
@@ -55,37 +66,51 @@ def _limits(values: np.ndarray, fixed: tuple[float, float] | None) -> tuple[floa
 
 def line_chart(series: Sequence[Series], title: str, x_label: str, y_label: str,
                x_range: tuple[float, float] | None = None, y_range: tuple[float, float] | None = None,
-               size: tuple[int, int] = (360, 480), integer_x: bool = False) -> np.ndarray:
+               size: tuple[int, int] = (360, 480), integer_x: bool = False, log_y: bool = False) -> np.ndarray:
     """An (H, W, 3) uint8 chart of ``series`` (ranges: fixed, or the data's with a 5 % margin;
-    ``integer_x``: x ticks at whole numbers only, e.g. epochs)."""
+    ``integer_x``: x ticks at whole numbers only, e.g. epochs; ``log_y``: a logarithmic y axis, for a
+    figure that falls by orders of magnitude, such as a gradient norm; values <= 0 are not drawn)."""
+    if log_y and y_range is not None and min(y_range) <= 0:
+        raise ValueError(f"line_chart: a log y axis needs a positive y_range, got {y_range}")
     height, width = size
     image = np.full((height, width, 3), 255, np.uint8)
-    left, right, top, bottom = 58, 12, 28, 44
+    # The title and the y axis's name take a line each above the plot: on one line a long name ran
+    # into the title.
+    left, right, top, bottom = 58, 12, 40, 44
     legend_rows = min(len(series), 8)
     bottom += 14 * ((legend_rows + 1) // 2)
+
+    def y_values(values) -> np.ndarray:
+        values = np.asarray(values, np.float64)
+        if not log_y:
+            return values
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(values > 0, np.log10(np.where(values > 0, values, 1.0)), np.nan)
+
     xs = np.concatenate([np.asarray(s.x, np.float64) for s in series]) if series else np.zeros(0)
-    ys = np.concatenate([np.asarray(s.y, np.float64) for s in series]) if series else np.zeros(0)
-    (x0, x1), (y0, y1) = _limits(xs, x_range), _limits(ys, y_range)
+    ys = np.concatenate([y_values(s.y) for s in series]) if series else np.zeros(0)
+    fixed_y = None if y_range is None else tuple(float(v) for v in y_values(y_range))
+    (x0, x1), (y0, y1) = _limits(xs, x_range), _limits(ys, fixed_y)
     plot_w, plot_h = width - left - right, height - top - bottom
 
     def to_pixel(x, y):
         return (left + (np.asarray(x) - x0) / (x1 - x0) * plot_w, top + (1 - (np.asarray(y) - y0) / (y1 - y0)) * plot_h)
 
-    _text(image, title[:70], (left, 18), 0.45)
-    for value in _ticks(y0, y1):
+    _text(image, title[:70], (left, 16), 0.45)
+    for value in _log_ticks(y0, y1) if log_y else _ticks(y0, y1):
         _, py = to_pixel(x0, value)
         cv2.line(image, (left, int(py)), (width - right, int(py)), (230, 230, 230), 1)
-        _text(image, f"{value:.3g}", (4, py + 4), 0.35)
+        _text(image, f"{10 ** value:.6g}" if log_y else f"{value:.3g}", (4, py + 4), 0.35)  # 1000, not 1e+03
     for value in _ticks(x0, x1, integer=integer_x):
         px, _ = to_pixel(value, y0)
         cv2.line(image, (int(px), top), (int(px), top + plot_h), (230, 230, 230), 1)
         _text(image, f"{value:.3g}", (px - 10, top + plot_h + 14), 0.35)
     cv2.rectangle(image, (left, top), (left + plot_w, top + plot_h), (0, 0, 0), 1)
     _text(image, x_label, (left + plot_w // 2 - 4 * len(x_label), top + plot_h + 30), 0.4)
-    _text(image, y_label[:14], (4, top - 8), 0.35)
+    _text(image, (y_label + " (log scale)" if log_y else y_label)[:40], (4, top - 8), 0.35)
     for index, line in enumerate(series):
         colour = SERIES_COLOURS[index % len(SERIES_COLOURS)]
-        x, y = np.asarray(line.x, np.float64), np.asarray(line.y, np.float64)
+        x, y = np.asarray(line.x, np.float64), y_values(line.y)
         keep = np.isfinite(x) & np.isfinite(y)
         px, py = to_pixel(x[keep], y[keep])
         points = np.stack([px, py], 1).round().astype(np.int32)

@@ -82,7 +82,10 @@ def write_training_curves(settings: Mapping[str, Mapping[str, Mapping[str, dict[
             series = [Series(f"job {job}", sorted(curves[metric]), [curves[metric][e] for e in sorted(curves[metric])])
                       for job, curves in jobs.items() if metric in curves]
             if series:
-                panels.append(line_chart(series, label, "epoch", metric.rpartition("/")[2], integer_x=True))
+                name = metric.rpartition("/")[2]
+                # A gradient norm falls by orders of magnitude in the first epochs (1,800 to 20 on the
+                # CPU benchmark's Proposer): on a linear axis every later epoch is a flat line at 0.
+                panels.append(line_chart(series, label, "epoch", name, integer_x=True, log_y=name == "grad_norm"))
         if panels:
             figure = grid(panels, columns=min(len(panels), 3))
             written.append(save_png(Path(folder) / _file_name(metric), figure))
