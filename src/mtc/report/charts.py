@@ -39,8 +39,8 @@ def _ticks(low: float, high: float, count: int = 5, integer: bool = False) -> np
 
 
 def _log_ticks(low: float, high: float) -> np.ndarray:
-    """Tick positions, in log10 units, for a log axis spanning [low, high] (log10 units): the decades,
-    with the 2s and 5s between them when the axis spans less than three decades."""
+    """Tick positions on a log axis spanning [low, high], both in log10 units: the decades, with the
+    2s and 5s between them when the axis spans less than three decades."""
     decades = np.arange(math.floor(low), math.ceil(high) + 1)
     mantissas = (1.0, 2.0, 5.0) if high - low < 3 else (1.0,)
     ticks = np.log10([m * 10.0 ** d for d in decades for m in mantissas])

@@ -83,8 +83,8 @@ def write_training_curves(settings: Mapping[str, Mapping[str, Mapping[str, dict[
                       for job, curves in jobs.items() if metric in curves]
             if series:
                 name = metric.rpartition("/")[2]
-                # A gradient norm falls by orders of magnitude in the first epochs (1,800 to 20 on the
-                # CPU benchmark's Proposer): on a linear axis every later epoch is a flat line at 0.
+                # A gradient norm falls by orders of magnitude in the first epochs (1,800 to 20 for the
+                # Proposer of the CPU recipe): on a linear axis every later epoch is a flat line at 0.
                 panels.append(line_chart(series, label, "epoch", name, integer_x=True, log_y=name == "grad_norm"))
         if panels:
             figure = grid(panels, columns=min(len(panels), 3))
