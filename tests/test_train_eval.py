@@ -676,6 +676,52 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
                 assert all(np.array_equal(ours[key], theirs[key]) for key in ("boxes", "scores", "labels"))
 
 
+def test_gradient_diagnostics_weigh_each_loss_term_and_read_adams_steps(trained_run, tmp_path):
+    import importlib.util
+
+    from mtc.engine.build import build_datamodule
+    from mtc.engine.checkpoint import load_model
+
+    spec = importlib.util.spec_from_file_location(
+        "gradient_diagnostics", Path(__file__).resolve().parents[1] / "scripts" / "gradient_diagnostics.py")
+    diagnostics = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(diagnostics)
+    run, _, _ = trained_run
+    checkpoint = run / "run" / "checkpoints" / "last.ckpt"
+    model, cfg = load_model(checkpoint)
+    datamodule = build_datamodule(cfg)
+    datamodule.setup("fit")
+    batch = next(iter(datamodule.train_dataloader()))
+    torch.manual_seed(0)
+    rows = diagnostics.term_gradients(model, batch)
+    # Each term's weight in the loss, found by autograd: VoteNet's weights times its x10 scale.
+    weights = {key: row["weight"] for (stage, key), row in rows.items() if stage == "proposer"}
+    assert weights == pytest.approx({"loss": 1.0, "vote": 10.0, "objectness": 5.0, "box": 10.0, "centre": 10.0,
+                                     "heading_cls": 1.0, "heading_res": 10.0, "size_cls": 1.0, "size_res": 10.0,
+                                     "semantic": 1.0})
+    assert ("proposer", "positive_ratio") not in rows  # logged, not a term of the loss
+    # The whole loss's row is the norm a plain backward gives (the figure train/proposer/grad_norm logs).
+    model.zero_grad()
+    torch.manual_seed(0)
+    model.compute_losses(model.run_stages(batch))["proposer"]["loss"].backward()
+    expected = torch.nn.utils.get_total_norm([p.grad for p in model.stages["proposer"].parameters()
+                                              if p.grad is not None])
+    assert rows[("proposer", "loss")]["norms"]["proposer"] == pytest.approx(float(expected), rel=1e-4)
+    # Adam's last steps: doubling the first moments doubles every ratio, hence the median.
+    steps = diagnostics.adam_steps(checkpoint)
+    assert list(steps) == ["proposer"] and 0 < steps["proposer"] < 2
+    state = torch.load(checkpoint, map_location="cpu", weights_only=True)
+    for moments in state["optimizer_states"][0]["state"].values():
+        moments["exp_avg"] *= 2
+    torch.save(state, tmp_path / "doubled.ckpt")
+    assert diagnostics.adam_steps(tmp_path / "doubled.ckpt")["proposer"] == pytest.approx(2 * steps["proposer"],
+                                                                                           rel=1e-5)
+    del state["optimizer_states"]
+    torch.save(state, tmp_path / "weights_only.ckpt")
+    with pytest.raises(ValueError, match=r"weights_only.ckpt: holds 0 optimiser states"):
+        diagnostics.adam_steps(tmp_path / "weights_only.ckpt")
+
+
 def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):
     from mtc.engine.build import build_model
     from mtc.engine.checkpoint import CheckpointError
