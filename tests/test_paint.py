@@ -467,6 +467,7 @@ def test_a_second_painter_of_a_folder_waits_for_the_first(mixed_root, tmp_path, 
             thread.join(timeout=1.0)
         assert thread.is_alive() and not outcome  # waiting, the first painter's maps untouched
         assert f"is being painted by process {holder.pid} on " in caplog.text
+        assert "if that process hangs, stop it, or paint another folder (mtc-paint's paint.out" in caplog.text
         assert len(list((cache / "probs").glob("*.npz"))) == 6 and meta_source(cache).startswith("GroundTruthStage")
     finally:
         holder.kill()

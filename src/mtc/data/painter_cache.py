@@ -248,7 +248,10 @@ def _acquire(fcntl, stream, root: Path) -> bool:
                 stream.seek(0)
                 holder = stream.read().strip() or "another process"
                 waited = "" if waited_since is None else f" (waiting for {(now - waited_since) / 60:.0f} min)"
-                log.warning("%s is being painted by %s: waiting for it to finish%s", root, holder, waited)
+                # A holder that hangs holds the lock for as long as it lives: say what ends the wait.
+                log.warning("%s is being painted by %s: waiting for it to finish%s; if that process hangs, stop "
+                            "it, or paint another folder (mtc-paint's paint.out, a training's data.painter_cache_dir)",
+                            root, holder, waited)
                 waited_since = now if waited_since is None else waited_since
                 reported_at = now
             time.sleep(LOCK_POLL_SECONDS)
