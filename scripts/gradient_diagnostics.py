@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 
 from mtc.engine.build import build_datamodule, build_model, compose_run
 from mtc.engine.checkpoint import load_model, read_checkpoint
@@ -94,7 +95,7 @@ def terms_main(args, parser) -> None:
 
         root = os.environ.get("MTC_ROOT") or os.getcwd()
         cfg = compose_run(args.init, root_dir=root, output_dir=tempfile.mkdtemp(prefix="gradient_diagnostics_"))
-        if cfg.data.get("painter_cache_dir"):
+        if OmegaConf.select(cfg, "cascade.painter"):  # painted by a Painter trained first (mtc.engine.pointpainting)
             parser.error(f"--init {' '.join(args.init)}: cascade {cfg.cascade.name} is painted, and its paint "
                          "needs a trained Painter: give a checkpoint of the cascade instead")
         pl.seed_everything(int(cfg.seed), verbose=False)

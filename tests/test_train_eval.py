@@ -676,7 +676,7 @@ def test_every_cascade_trains_evaluates_and_round_trips_through_mtc_eval(trained
                 assert all(np.array_equal(ours[key], theirs[key]) for key in ("boxes", "scores", "labels"))
 
 
-def test_gradient_diagnostics_weigh_each_loss_term_and_read_adams_steps(trained_run, tmp_path):
+def test_gradient_diagnostics_weigh_each_loss_term_and_read_adams_steps(trained_run, tmp_path, capsys):
     import importlib.util
 
     from mtc.engine.build import build_datamodule
@@ -720,6 +720,10 @@ def test_gradient_diagnostics_weigh_each_loss_term_and_read_adams_steps(trained_
     torch.save(state, tmp_path / "weights_only.ckpt")
     with pytest.raises(ValueError, match=r"weights_only.ckpt: holds 0 optimiser states"):
         diagnostics.adam_steps(tmp_path / "weights_only.ckpt")
+    # An untrained painted cascade has no paint to train on: refused, not run on unpainted points.
+    with pytest.raises(SystemExit):
+        diagnostics.main(["terms", "--init", "cascade=2d3d2d3d"])
+    assert "cascade 2d3d2d3d is painted, and its paint needs a trained Painter" in capsys.readouterr().err
 
 
 def test_a_stage_starts_from_another_runs_checkpoint(trained_run, tmp_path):
