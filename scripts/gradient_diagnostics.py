@@ -22,7 +22,6 @@ constant sign and size, less as the second moments remember larger gradients tha
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 from pathlib import Path
@@ -32,7 +31,8 @@ import torch
 from omegaconf import OmegaConf
 
 from mtc.engine.build import build_datamodule, build_model, compose_run
-from mtc.engine.checkpoint import load_model, read_checkpoint
+from mtc.engine.checkpoint import config_from_checkpoint, load_model, model_with_weights, read_checkpoint
+from mtc.engine.resolvers import run_root
 
 
 def term_gradients(model, batch: dict) -> dict[tuple[str, str], dict]:
@@ -58,9 +58,8 @@ def term_gradients(model, batch: dict) -> dict[tuple[str, str], dict]:
             norms = {}
             for name, group in parameters.items():
                 present = [by_parameter[id(p)] for p in group if by_parameter[id(p)] is not None]
-                if present:
-                    norms[name] = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g)
-                                                                              for g in present])))
+                if present:  # as train/<stage>/grad_norm is computed (CascadeModule.on_before_optimizer_step)
+                    norms[name] = float(torch.nn.utils.get_total_norm(present))
             rows[(stage_name, key)] = {"value": float(value.detach()), "weight": weight, "norms": norms}
     return rows
 
@@ -93,8 +92,7 @@ def terms_main(args, parser) -> None:
     else:
         import pytorch_lightning as pl
 
-        root = os.environ.get("MTC_ROOT") or os.getcwd()
-        cfg = compose_run(args.init, root_dir=root, output_dir=tempfile.mkdtemp(prefix="gradient_diagnostics_"))
+        cfg = compose_run(args.init, root_dir=run_root(), output_dir=tempfile.mkdtemp(prefix="gradient_diagnostics_"))
         if OmegaConf.select(cfg, "cascade.painter"):  # painted by a Painter trained first (mtc.engine.pointpainting)
             parser.error(f"--init {' '.join(args.init)}: cascade {cfg.cascade.name} is painted, and its paint "
                          "needs a trained Painter: give a checkpoint of the cascade instead")
@@ -126,26 +124,24 @@ def adam_steps(path: Path) -> dict[str, float]:
         raise ValueError(f"{path}: holds {len(states)} optimiser states, not one (a checkpoint mtc-train wrote "
                          "during a fit has its optimiser's)")
     state, groups = states[0]["state"], states[0]["param_groups"]
-    model, _ = load_model(path)
+    model = model_with_weights(config_from_checkpoint(checkpoint), checkpoint["state_dict"], str(path))
     optimizer = model.configure_optimizers()
     optimizer = optimizer["optimizer"] if isinstance(optimizer, dict) else optimizer
     names = {id(p): name for name, p in model.named_parameters()}
     order = [(names[id(p)], p) for group in optimizer.param_groups for p in group["params"]]
-    stored_order = [index for group in groups for index in group["params"]]
-    if len(stored_order) != len(order):
-        raise ValueError(f"{path}: its optimiser holds {len(stored_order)} parameters, the model has {len(order)}")
+    stored = [(index, group) for group in groups for index in group["params"]]
+    if len(stored) != len(order):
+        raise ValueError(f"{path}: its optimiser holds {len(stored)} parameters, the model has {len(order)}")
     steps: dict[str, list[torch.Tensor]] = {}
-    for slot, index in enumerate(stored_order):
+    for (name, parameter), (index, group) in zip(order, stored):
         if index not in state:
             continue  # a parameter that never had a gradient
         moments = state[index]
         if "exp_avg_sq" not in moments:
             raise ValueError(f"{path}: its optimiser is not Adam's (no exp_avg_sq)")
-        name, parameter = order[slot]
         if moments["exp_avg"].shape != parameter.shape:
             raise ValueError(f"{path}: optimiser slot {index} is {tuple(moments['exp_avg'].shape)}, "
                              f"its parameter {name} {tuple(parameter.shape)}")
-        group = next(g for g in groups if index in g["params"])
         beta1, beta2 = group["betas"]
         step = float(moments["step"])
         first = moments["exp_avg"].abs() / (1 - beta1 ** step)
@@ -164,15 +160,15 @@ def main(argv: list[str] | None = None) -> None:
     adam = commands.add_parser("adam", help="each stage's last AdamW step, in units of the learning rate")
     adam.add_argument("checkpoints", nargs="+", type=Path)
     args = parser.parse_args(argv)
-    if args.command == "terms":
-        terms_main(args, terms)
-        return
-    for path in args.checkpoints:
-        try:
+    try:  # a checkpoint, configuration or data the user can fix: one line, not a traceback
+        if args.command == "terms":
+            terms_main(args, terms)
+            return
+        for path in args.checkpoints:
             steps = adam_steps(path)
-        except ValueError as error:
-            sys.exit(f"gradient_diagnostics: error: {error}")
-        print(f"{path}: " + ", ".join(f"{stage} {value:.4f}" for stage, value in steps.items()))
+            print(f"{path}: " + ", ".join(f"{stage} {value:.4f}" for stage, value in steps.items()))
+    except ValueError as error:  # CheckpointError, ConfigError and DataError are ValueErrors
+        sys.exit(f"gradient_diagnostics: error: {error}")
 
 
 if __name__ == "__main__":

@@ -84,8 +84,8 @@ def overrides_of_unfused_refiner(cfg: DictConfig, overrides: list[str]) -> list[
     (``mtc-eval 3d3d.ckpt refiner.fusion_test=zeros`` would print the stored table as the diagnostic's)."""
     if "refiner" not in cfg.cascade.stages or OmegaConf.select(cfg, "refiner.segmentation_stage") is not None:
         return []
-    return [override for override in overrides
-            if override_key(override) in {f"refiner.{key}" for key in REFINER_FUSION_KEYS}]
+    fusion_keys = {f"refiner.{key}" for key in REFINER_FUSION_KEYS}
+    return [override for override in overrides if override_key(override) in fusion_keys]
 
 
 def overrides_that_change_nothing(cfg: DictConfig, overrides: list[str]) -> list[str]:
