@@ -82,10 +82,7 @@ def line_chart(series: Sequence[Series], title: str, x_label: str, y_label: str,
 
     def y_values(values) -> np.ndarray:
         values = np.asarray(values, np.float64)
-        if not log_y:
-            return values
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(values > 0, np.log10(np.where(values > 0, values, 1.0)), np.nan)
+        return np.log10(np.where(values > 0, values, np.nan)) if log_y else values  # NaN: not drawn
 
     xs = np.concatenate([np.asarray(s.x, np.float64) for s in series]) if series else np.zeros(0)
     ys = np.concatenate([y_values(s.y) for s in series]) if series else np.zeros(0)
