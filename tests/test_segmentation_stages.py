@@ -272,6 +272,45 @@ def test_cascade_logs_each_stages_gradient_norm_before_clipping(tmp_path):
         sum(step["seg3dto2d"] for step in record.expected) / 3, rel=1e-4)
 
 
+@pytest.mark.parametrize("scope", ["global", "stage"])
+def test_gradient_clipping_scales_all_stages_together_or_each_stage_alone(tmp_path, scope):
+    """recipe.gradient_clip_scope: one norm over the cascade's gradients (the paper's), or one per stage."""
+    import pytorch_lightning as pl
+
+    clip = 1e-3  # far below every stage's norm, so clipping acts on every stage in both scopes
+    clipped = {}
+
+    class RecordingSGD(torch.optim.SGD):
+        def step(self, closure=None):
+            loss = closure()  # Lightning's closure runs the step, the backward and the clipping
+            clipped.update({name: torch.nn.utils.get_total_norm(
+                [p.grad for p in stage.parameters() if p.grad is not None]).item()
+                for name, stage in cascade.stages.items()})
+            super().step()
+            return loss
+
+    torch.manual_seed(0)
+    cascade = CascadeModule({"proposer": proposer(), "seg3dto2d": seg3dto2d()}, gradient_clip_scope=scope,
+                            optimizer=lambda groups: RecordingSGD(groups, lr=1e-6))
+    trainer = pl.Trainer(max_steps=1, limit_val_batches=0, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False, accelerator="cpu",
+                         gradient_clip_val=clip, default_root_dir=tmp_path)
+    trainer.fit(cascade, train_dataloaders=torch.utils.data.DataLoader([camera_batch(0)], batch_size=None))
+    before = {name: float(trainer.logged_metrics[f"train/{name}/grad_norm_step"]) for name in clipped}
+    assert min(before.values()) > 10 * clip
+    if scope == "stage":
+        assert clipped == pytest.approx({name: clip for name in clipped}, rel=1e-3)
+    else:  # one factor for all: the stages keep their ratios and the whole gradient has the clipping norm
+        assert math.sqrt(sum(value ** 2 for value in clipped.values())) == pytest.approx(clip, rel=1e-3)
+        assert clipped["proposer"] / clipped["seg3dto2d"] == pytest.approx(
+            before["proposer"] / before["seg3dto2d"], rel=1e-3)
+
+
+def test_an_unknown_gradient_clip_scope_is_refused():
+    with pytest.raises(ValueError, match="gradient_clip_scope must be one of"):
+        CascadeModule({"proposer": proposer()}, gradient_clip_scope="per_stage")
+
+
 def test_cascade_total_loss_is_the_sum_of_the_stage_losses_and_groups_decay_by_modality():
     torch.manual_seed(0)
     optimizer = lambda groups: torch.optim.AdamW(groups, lr=1e-3)  # noqa: E731

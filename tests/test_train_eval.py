@@ -607,6 +607,16 @@ def test_unknown_stage_list_is_a_config_error(tmp_path):
         build_model(cfg)
 
 
+def test_the_gradient_clip_scope_reaches_the_cascade_and_an_unknown_one_is_a_config_error(tmp_path):
+    from mtc.engine.build import ConfigError, build_model
+
+    assert build_model(compose_train(tmp_path, TINY)).gradient_clip_scope == "global"  # the paper's
+    per_stage = compose_train(tmp_path, TINY + ["recipe.gradient_clip_scope=stage"])
+    assert build_model(per_stage).gradient_clip_scope == "stage"
+    with pytest.raises(ConfigError, match=r"^recipe.gradient_clip_scope=stages: must be one of global, stage$"):
+        build_model(compose_train(tmp_path, TINY + ["recipe.gradient_clip_scope=stages"]))
+
+
 CASCADES = ("2d", "3d2d", "3d3d", "3d2d3d", "2d3d", "2d3d2d3d")
 
 

@@ -18,6 +18,10 @@ recipe:
     _partial_: true
     milestones: [160, 210]
     gamma: 0.1
+  # What trainer.gradient_clip_val's norm is taken over: global (the paper's: all the cascade's
+  # gradients together) or stage (each stage's on its own, so the Proposer's large norm does not
+  # also scale the later stages' down; docs/results.md).
+  gradient_clip_scope: global
 trainer:
   max_epochs: 240
   gradient_clip_val: 10

@@ -10,7 +10,7 @@ from hydra.utils import instantiate
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from ..cli.values import override_key
-from ..models.cascade import CascadeModule
+from ..models.cascade import GRADIENT_CLIP_SCOPES, CascadeModule
 
 # The stage kinds a cascade is made of; each is built from the config group of the same name.
 STAGE_GROUPS = ("painter", "proposer", "seg3dto2d", "refiner")
@@ -119,7 +119,12 @@ def recipe_kwargs(cfg: DictConfig) -> dict:
             scheduler(trial)
     except (ValueError, TypeError) as error:
         raise ConfigError(f"recipe: the optimiser or its schedule refuses these settings: {error}") from error
-    return {"optimizer": optimizer, "scheduler": scheduler, "weight_decay": weight_decay}
+    # .get: the configurations stored in checkpoints from before the key clip globally.
+    clip_scope = recipe.get("gradient_clip_scope", "global")
+    if clip_scope not in GRADIENT_CLIP_SCOPES:
+        raise ConfigError(f"recipe.gradient_clip_scope={clip_scope}: must be one of {', '.join(GRADIENT_CLIP_SCOPES)}")
+    return {"optimizer": optimizer, "scheduler": scheduler, "weight_decay": weight_decay,
+            "gradient_clip_scope": clip_scope}
 
 
 def cascade_stage_names(cfg: DictConfig) -> list[str]:

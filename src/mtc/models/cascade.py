@@ -31,7 +31,10 @@ checkpoint evaluates at any depth: ``mtc-eval CKPT cascade.recursions=2``. It ne
 points (the Proposer must read the paint it is given).
 
 The optimiser gets one parameter group per modality over all stages (weight decay 0.01 for 3D,
-1e-4 for 2D: supplement). The run's configuration is stored in every checkpoint
+1e-4 for 2D: supplement). Gradient-norm clipping (``trainer.gradient_clip_val``) acts on the norm of
+all the cascade's gradients together, as the paper's (``gradient_clip_scope="global"``), or on each
+stage's on its own (``"stage"``): the Proposer's norm is tens to thousands where the later stages'
+is about 1, so with one global norm it is the Proposer's that sets every stage's scale factor. The run's configuration is stored in every checkpoint
 (``checkpoint["mtc_config"]``) as plain containers, so checkpoints load with ``weights_only=True``.
 """
 
@@ -47,6 +50,8 @@ import torch
 from pytorch_lightning.utilities.warnings import PossibleUserWarning
 from torch import nn
 
+from pytorch_lightning.utilities.enums import GradClipAlgorithmType
+
 from ..checks import is_whole_number
 from ..data import batch as keys
 from .detector import DetectionStage
@@ -56,6 +61,9 @@ from .stage import DEFAULT_WEIGHT_DECAY, RECURSION_PASS, Stage, batch_size, conf
 
 # Added by a recursive forward: (boxes, scores, class probabilities) of every pass, concatenated over K.
 ENSEMBLE_CANDIDATES = "cascade_candidates"
+
+# What trainer.gradient_clip_val's norm is taken over: all the cascade's gradients, or each stage's.
+GRADIENT_CLIP_SCOPES = ("global", "stage")
 
 _HUSHED_SYNC_ADVICE: set[str] = set()
 
@@ -76,10 +84,12 @@ class CascadeModule(pl.LightningModule):
     def __init__(self, stages: Mapping[str, Stage], optimizer: Callable[..., torch.optim.Optimizer] | None = None,
                  scheduler: Callable[..., Any] | None = None, weight_decay: dict[str, float] | None = None,
                  name: str = "cascade", recursions: int = 1, repaint_from: str | None = None,
-                 repaint_head: str = "dl3+aux"):
+                 repaint_head: str = "dl3+aux", gradient_clip_scope: str = "global"):
         super().__init__()
         if not stages:
             raise ValueError("a cascade needs at least one stage")
+        if gradient_clip_scope not in GRADIENT_CLIP_SCOPES:
+            raise ValueError(f"gradient_clip_scope must be one of {GRADIENT_CLIP_SCOPES}, got {gradient_clip_scope!r}")
         if not is_whole_number(recursions, 1):
             raise ValueError(f"cascade.recursions must be a positive integer, got {recursions!r}")
         if recursions > 1:
@@ -96,6 +106,7 @@ class CascadeModule(pl.LightningModule):
         self.optimizer_factory = optimizer
         self.scheduler_factory = scheduler
         self.weight_decay = dict(DEFAULT_WEIGHT_DECAY if weight_decay is None else weight_decay)
+        self.gradient_clip_scope = gradient_clip_scope
         self.name = name
         self.mtc_config: dict | None = None
         # This rank's sums over the epoch's training batches: loss x batch size per key, and scenes.
@@ -234,6 +245,19 @@ class CascadeModule(pl.LightningModule):
         for key, value in norms.items():
             self._epoch_grad_norm_sums[key] = self._epoch_grad_norm_sums.get(key, 0) + value
         self._epoch_optimizer_steps += 1
+
+    def configure_gradient_clipping(self, optimizer, gradient_clip_val=None, gradient_clip_algorithm=None) -> None:
+        # Lightning calls this after the backward (DDP's all-reduce and AMP's unscaling included), so
+        # every rank clips the same gradients by the same factors.
+        algorithm = GradClipAlgorithmType(gradient_clip_algorithm or GradClipAlgorithmType.NORM)
+        if self.gradient_clip_scope == "global" or not gradient_clip_val or algorithm != GradClipAlgorithmType.NORM:
+            # Clipping by value is per element: its scope changes nothing.
+            self.clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)
+            return
+        for stage in self.stages.values():
+            grads = [p for p in stage.parameters() if p.grad is not None]
+            if grads:
+                torch.nn.utils.clip_grad_norm_(grads, float(gradient_clip_val))
 
     def on_train_start(self) -> None:
         self._reset_epoch_losses()  # a fit resumed mid-epoch skips on_train_epoch_start
