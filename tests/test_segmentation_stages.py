@@ -311,6 +311,23 @@ def test_an_unknown_gradient_clip_scope_is_refused():
         CascadeModule({"proposer": proposer()}, gradient_clip_scope="per_stage")
 
 
+def test_clipping_each_stage_refuses_gradients_still_scaled_for_a_fused_optimiser():
+    """Under a loss scale (16-mixed), a fused optimiser unscales inside its step: Lightning refuses
+    to clip before it, and so does the per-stage clipping, rather than clip scaled gradients."""
+    from types import SimpleNamespace
+
+    cascade = CascadeModule({"proposer": proposer()}, gradient_clip_scope="stage")
+    for p in cascade.parameters():
+        p.grad = torch.ones_like(p)
+    fused = torch.optim.AdamW(cascade.parameters(), fused=True)
+    cascade.trainer = SimpleNamespace(precision_plugin=SimpleNamespace(scaler=object()))
+    with pytest.raises(RuntimeError, match="unscales the gradients inside its step"):
+        cascade.configure_gradient_clipping(fused, 10.0, "norm")
+    cascade.trainer = SimpleNamespace(precision_plugin=SimpleNamespace())  # no loss scale: clipped
+    cascade.configure_gradient_clipping(fused, 10.0, "norm")
+    assert torch.nn.utils.get_total_norm([p.grad for p in cascade.parameters()]).item() == pytest.approx(10.0, rel=1e-4)
+
+
 def test_cascade_total_loss_is_the_sum_of_the_stage_losses_and_groups_decay_by_modality():
     torch.manual_seed(0)
     optimizer = lambda groups: torch.optim.AdamW(groups, lr=1e-3)  # noqa: E731

@@ -254,6 +254,13 @@ class CascadeModule(pl.LightningModule):
             # Clipping by value is per element: its scope changes nothing.
             self.clip_gradients(optimizer, gradient_clip_val, gradient_clip_algorithm)
             return
+        if getattr(self.trainer.precision_plugin, "scaler", None) is not None and getattr(
+                optimizer, "_step_supports_amp_scaling", False):
+            # Lightning's own clipping refuses this too: such an optimiser (a fused one) unscales the
+            # gradients inside its step, so they would be clipped while still multiplied by the loss scale.
+            raise RuntimeError(f"recipe.gradient_clip_scope=stage: {type(optimizer).__name__} unscales the gradients "
+                               "inside its step (a fused optimiser), so they cannot be clipped before it; "
+                               "use a non-fused optimiser or precision without a loss scale (32, bf16-mixed)")
         for stage in self.stages.values():
             grads = [p for p in stage.parameters() if p.grad is not None]
             if grads:
