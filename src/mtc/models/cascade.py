@@ -15,8 +15,8 @@ the total; in training as ``..._step``, the rank's own, and ``..._epoch``, the m
 rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's own metrics (3D AP of
 the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``). Each optimiser step also
 logs the gradients' 2-norm before clipping, ``train/<name>/grad_norm`` per stage and
-``train/grad_norm`` over all of them -- the norm ``trainer.gradient_clip_val`` is compared with --
-as ``..._step`` and, averaged over the epoch's optimiser steps, ``..._epoch``: how often clipping
+``train/grad_norm`` over all of them -- the norms ``trainer.gradient_clip_val`` is compared with
+(the latter's, or with ``gradient_clip_scope="stage"`` each stage's) -- as ``..._step`` and, averaged over the epoch's optimiser steps, ``..._epoch``: how often clipping
 engages, and whose gradients it is that engage it.
 
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
