@@ -16,8 +16,9 @@ rank's batches), and ``<split>/<name>/<metric>`` every epoch from the stage's ow
 the 3D stages on ``val``; mIoU of every 2D head on ``train`` and ``val``). Each optimiser step also
 logs the gradients' 2-norm before clipping, ``train/<name>/grad_norm`` per stage and
 ``train/grad_norm`` over all of them -- the norms ``trainer.gradient_clip_val`` is compared with
-(the latter's, or with ``gradient_clip_scope="stage"`` each stage's) -- as ``..._step`` and, averaged over the epoch's optimiser steps, ``..._epoch``: how often clipping
-engages, and whose gradients it is that engage it.
+(the latter, or with ``gradient_clip_scope="stage"`` each stage's) -- as ``..._step`` and, averaged
+over the epoch's optimiser steps, ``..._epoch``: how often clipping engages, and whose gradients it
+is that engage it.
 
 **Recursion** (§3.5, ``recursions = k > 1``; evaluation only): after a pass, the 2D stage named by
 ``repaint_from`` (Seg3Dto2D) repaints the points with its class probabilities (head
@@ -34,7 +35,8 @@ The optimiser gets one parameter group per modality over all stages (weight deca
 1e-4 for 2D: supplement). Gradient-norm clipping (``trainer.gradient_clip_val``) acts on the norm of
 all the cascade's gradients together, as the paper's (``gradient_clip_scope="global"``), or on each
 stage's on its own (``"stage"``): the Proposer's norm is tens to thousands where the later stages'
-is about 1, so with one global norm it is the Proposer's that sets every stage's scale factor. The run's configuration is stored in every checkpoint
+is about 1, so with one global norm it is the Proposer's that sets every stage's scale factor
+(what each scope trains to: docs/results.md). The run's configuration is stored in every checkpoint
 (``checkpoint["mtc_config"]``) as plain containers, so checkpoints load with ``weights_only=True``.
 """
 
@@ -47,10 +49,9 @@ from typing import Any
 
 import pytorch_lightning as pl
 import torch
+from pytorch_lightning.utilities.enums import GradClipAlgorithmType
 from pytorch_lightning.utilities.warnings import PossibleUserWarning
 from torch import nn
-
-from pytorch_lightning.utilities.enums import GradClipAlgorithmType
 
 from ..checks import is_whole_number
 from ..data import batch as keys
@@ -262,9 +263,9 @@ class CascadeModule(pl.LightningModule):
                                "inside its step (a fused optimiser), so they cannot be clipped before it; "
                                "use a non-fused optimiser or precision without a loss scale (32, bf16-mixed)")
         for stage in self.stages.values():
-            grads = [p for p in stage.parameters() if p.grad is not None]
-            if grads:
-                torch.nn.utils.clip_grad_norm_(grads, float(gradient_clip_val))
+            with_gradients = [p for p in stage.parameters() if p.grad is not None]
+            if with_gradients:
+                torch.nn.utils.clip_grad_norm_(with_gradients, float(gradient_clip_val))
 
     def on_train_start(self) -> None:
         self._reset_epoch_losses()  # a fit resumed mid-epoch skips on_train_epoch_start
