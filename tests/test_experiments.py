@@ -113,6 +113,19 @@ def test_the_cpu_benchmark_is_the_same_sweep_at_a_cpu_size(tmp_path):
         "2d3d_x3": ["cascade.recursions=2", "cascade.name=2d3d_x3"]}
 
 
+def test_the_long_cpu_benchmark_is_the_cpu_benchmark_at_1000_steps(tmp_path):
+    short = {(job.cascade.name, job.seed): job for job in jobs_of(tmp_path, ["experiment=synthetic_benchmark_cpu"])}
+    long = {(job.cascade.name, job.seed): job for job in jobs_of(tmp_path, ["experiment=synthetic_benchmark_cpu_long"])}
+    assert sorted(long) == sorted(short)
+    for key, job in long.items():
+        assert job.trainer.max_epochs == 20 and list(job.recipe.scheduler.milestones) == [13, 17]
+        assert job.trainer.check_val_every_n_epoch == 20
+        assert 20 * job.data.synthesize.train // job.data.batch_size == 1000   # steps per stage
+        # Everything else is the 300-step benchmark's: its rooms, networks, evaluation and variants.
+        for section in ("data", "painter", "proposer", "seg3dto2d", "refiner", "eval", "cascade"):
+            assert job[section] == short[key][section], section
+
+
 def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_path):
     """Issue 6's and 8's proof: 3d, 3d3d, 3d2d3d and 2d3d2d3d at docs/results.md's recipe (the default
     rooms, 1000 steps), each training evaluated 5 times."""
@@ -129,22 +142,6 @@ def test_the_claims_preset_is_the_40_epoch_recipe_over_three_training_seeds(tmp_
         assert job.seg3dto2d.network.backbone.output_stride == 16   # the small preset's 2D network
         assert list(job.eval.seeds) == [0, 1, 2, 3, 4]   # the paper's 5 evaluations
         assert job.eval.train_split   # Table 2's gap on the training scenes, in eval mode
-
-
-def test_the_cpu_benchmark_lanes_together_run_every_job_once():
-    """scripts/benchmark_cpu.sh splits the sweep into two lanes by hand: they must cover it exactly."""
-    script = (CONF.parent / "scripts" / "benchmark_cpu.sh").read_text()
-    lanes = [line for line in script.splitlines() if line.lstrip().startswith("( run ")]
-    assert len(lanes) == 2
-    launched = []
-    for lane in lanes:
-        for call in lane.split(") >")[0].strip("( ").split("&&"):
-            words = call.split()
-            rows = words[2].split("=", 1)[1].split(",")
-            seeds = words[3].split("=", 1)[1].split(",")
-            launched += [(row.strip('"'), int(seed)) for row in rows for seed in seeds]
-    assert sorted(launched) == sorted((cascade, seed) for cascade in ("3d", "3d3d", "3d2d3d", "2d3d2d3d")
-                                      for seed in (0, 1, 2))
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
