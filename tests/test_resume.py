@@ -346,6 +346,7 @@ def test_last_checkpoint_holds_the_weights_the_run_ends_with(tmp_path):
     model, _ = fit(tmp_path, tmp_path / "run", ["trainer.max_epochs=3", "trainer.check_val_every_n_epoch=2"])
     checkpoint = torch.load(tmp_path / "run" / "checkpoints" / "last.ckpt", weights_only=True)
     assert checkpoint["global_step"] == 3 * STEPS_PER_EPOCH
+    assert checkpoint["optimizer_states"] and checkpoint["loops"]   # the whole state, resumable
     final = model.state_dict()
     assert checkpoint["state_dict"].keys() == final.keys()
     for key, value in checkpoint["state_dict"].items():

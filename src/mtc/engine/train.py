@@ -191,7 +191,9 @@ def save_final_last_checkpoint(trainer: pl.Trainer) -> None:
         saved_step = trainer.strategy.broadcast(saved_step)
         if saved_step != trainer.global_step:
             log.info("saving %s at step %d (it held step %s)", path, trainer.global_step, saved_step)
-            trainer.save_checkpoint(path)
+            # The whole state, as ModelCheckpoint writes it. Said outright, since Lightning otherwise
+            # logs "`weights_only` was not set, defaulting to `False`", which reads like an unsafe load.
+            trainer.save_checkpoint(path, weights_only=False)
         return
 
 
