@@ -32,13 +32,13 @@ train() {  # train CASCADE SEED: one training, skipped when its folder holds a c
     rm -rf "$job_dir"
     # -m with one job: the job's .hydra/hydra.yaml keeps the preset's sweep (the report's row order).
     OMP_NUM_THREADS=1 mtc-train -m "experiment=$experiment" "$rows=$cascade" "seed=$seed" "${extra[@]}" \
-        hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=${cascade}_seed${seed}"
+        hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=${cascade}_seed${seed}" ||
+        { echo "$job_dir: failed (its status.json says why)"; return 1; }
 }
 lane() {  # lane CASCADE:SEED ...: the trainings one after another; a failed one does not stop the lane
     local status=0 job
     for job in "$@"; do
-        train "${job%%:*}" "${job##*:}" || {
-            echo "$sweep_dir/${job%%:*}_seed${job##*:}: failed (its status.json says why)"; status=1; }
+        train "${job%%:*}" "${job##*:}" || status=1
     done
     return $status
 }
