@@ -5,7 +5,7 @@
 # own Proposers (docs/results.md, "Why the fused Refiner is below its own Proposer at 300 steps");
 # at 1000 that deficit is gone (3d2d3d: +0.5 +- 1.4 mAP over 3 seeds), so this is the CPU benchmark
 # nearest the paper's regime. About
-# 3.5 h of two 1-thread lanes on the 2-core Zen 5 VM; the script resumes where a stopped run left off:
+# 2 h 45 min of two 1-thread lanes on the 2-core Zen 5 VM; the script resumes where a stopped run left off:
 #   scripts/benchmark_cpu.sh outputs/train/multiruns/benchmark_cpu_long synthetic_benchmark_cpu_long
 defaults:
   - synthetic_benchmark_cpu
