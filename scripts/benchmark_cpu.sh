@@ -24,7 +24,9 @@ extra=("${@:3}")
 rows="+experiment/rows/benchmark@_global_"
 
 train() {  # train CASCADE SEED: one training, skipped when its folder holds a completed one
-    local cascade=$1 seed=$2 job_dir="$sweep_dir/${1}_seed${2}"
+    local cascade=$1 seed=$2
+    local name="${cascade}_seed${seed}"
+    local job_dir="$sweep_dir/$name"
     if grep -qs '"status": *"completed"' "$job_dir/status.json"; then
         echo "$job_dir: completed before, skipped"
         return 0
@@ -32,7 +34,7 @@ train() {  # train CASCADE SEED: one training, skipped when its folder holds a c
     rm -rf "$job_dir"
     # -m with one job: the job's .hydra/hydra.yaml keeps the preset's sweep (the report's row order).
     OMP_NUM_THREADS=1 mtc-train -m "experiment=$experiment" "$rows=$cascade" "seed=$seed" "${extra[@]}" \
-        hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=${cascade}_seed${seed}" ||
+        hydra.sweep.dir="$sweep_dir" "hydra.sweep.subdir=$name" ||
         { echo "$job_dir: failed (its status.json says why)"; return 1; }
 }
 lane() {  # lane CASCADE:SEED ...: the trainings one after another; a failed one does not stop the lane
