@@ -8,8 +8,8 @@
 #     EXPERIMENT  synthetic_benchmark_cpu (default, 300 steps per stage) or synthetic_benchmark_cpu_long
 #     OVERRIDE    extra overrides for every training (e.g. recipe.optimizer.betas=[0.9,0.99])
 # Each training writes SWEEP_DIR/<cascade>_seed<S>. Run again with the same arguments, the script
-# skips the trainings whose status.json says completed and starts the others afresh (a killed
-# training's folder is removed first), so a benchmark longer than a sitting is stopped with Ctrl-C
+# skips the trainings whose status.json says completed and whose evaluation/metrics.json exists, and
+# starts the others afresh (a killed training's folder is removed first), so a benchmark longer than a sitting is stopped with Ctrl-C
 # and resumed later. mtc-report reads SWEEP_DIR (its rows follow the preset's row order).
 # The lanes are balanced by measured cost, 1 thread each on an idle 2-core CPU. A training of 3d,
 # 3d3d, 3d2d3d, 2d3d2d3d (its Painter, the painting, the cascade and the evaluation of its 2d3d_x3
@@ -27,7 +27,8 @@ train() {  # train CASCADE SEED: one training, skipped when its folder holds a c
     local cascade=$1 seed=$2
     local name="${cascade}_seed${seed}"
     local job_dir="$sweep_dir/$name"
-    if grep -qs '"status": *"completed"' "$job_dir/status.json"; then
+    # mtc-report's rule for a completed job: status.json says so and the evaluation is there.
+    if grep -qs '"status": *"completed"' "$job_dir/status.json" && [ -s "$job_dir/evaluation/metrics.json" ]; then
         echo "$job_dir: completed before, skipped"
         return 0
     fi

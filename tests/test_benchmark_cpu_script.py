@@ -1,5 +1,5 @@
 """scripts/benchmark_cpu.sh: its two lanes run the 12 trainings into SWEEP_DIR/<cascade>_seed<S>, and a
-rerun resumes: completed trainings are skipped, the others (failed, killed) start afresh. Here with a
+rerun resumes: completed trainings are skipped, the others (failed, killed, unevaluated) start afresh. Here with a
 stand-in mtc-train and mtc-report on PATH, which record their arguments and write a status.json, so the
 script's own logic is what is tested, in a second."""
 
@@ -24,6 +24,9 @@ with open(os.environ["CALLS"], "a") as calls:
     calls.write(json.dumps(args) + "\n")
 failed = folder.name == os.environ.get("FAIL")
 (folder / "status.json").write_text(json.dumps({"status": "failed" if failed else "completed"}, indent=2))
+if not failed:
+    (folder / "evaluation").mkdir(exist_ok=True)
+    (folder / "evaluation" / "metrics.json").write_text("{}")
 sys.exit(1 if failed else 0)
 '''
 
@@ -67,8 +70,11 @@ def test_the_lanes_run_every_training_once_then_a_rerun_only_redoes_the_unfinish
     # A killed training: its folder says running and holds a stale file, which must not survive.
     (sweep / "2d3d2d3d_seed0" / "status.json").write_text('{"status": "running"}')
     (sweep / "2d3d2d3d_seed0" / "stale.ckpt").write_text("x")
+    # Completed by its status.json but without the evaluation mtc-report reads: trained again too.
+    (sweep / "3d_seed2" / "evaluation" / "metrics.json").unlink()
     second = run()
     assert second.returncode == 0, second.stderr
-    assert sorted(call[-1].split("=", 1)[1] for call in _trainings_run(tmp_path)) == ["2d3d2d3d_seed0", "3d3d_seed1"]
+    assert sorted(call[-1].split("=", 1)[1] for call in _trainings_run(tmp_path)) == [
+        "2d3d2d3d_seed0", "3d3d_seed1", "3d_seed2"]
     assert not (sweep / "2d3d2d3d_seed0" / "stale.ckpt").exists()
     assert "3d_seed0: completed before, skipped" in (sweep / "lane_a.log").read_text()
