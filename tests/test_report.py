@@ -634,6 +634,19 @@ def test_a_log_axis_draws_a_geometric_fall_as_a_straight_line_and_the_labels_kee
     assert inked_rows[0] and inked_rows[1] and not inked_rows[0] & inked_rows[1]
 
 
+def test_tick_labels_stay_apart_on_a_narrow_axis_and_zero_reads_0():
+    from mtc.report.charts import _tick_labels, _ticks
+
+    # Three trainings' mAP within 0.002 of each other: at 3 significant digits 0.1465 read 0.147.
+    ticks = _ticks(0.1457, 0.1476)
+    labels = _tick_labels(ticks)
+    assert len(ticks) >= 3 and len(set(labels)) == len(labels), labels
+    assert [float(label) for label in labels] == pytest.approx(list(ticks))
+    assert _tick_labels(_ticks(0.0, 19.0, integer=True)) == ["0", "5", "10", "15"]  # no digits added where none are needed
+    # The tick at zero of an axis across it is 0, not a float residue such as 5.55e-17 or -0.
+    assert "0" in _tick_labels(_ticks(-0.31, 0.52)) and "0" in _tick_labels(_ticks(-0.3, 0.3, count=6))
+
+
 def test_pr_curves_round_trip_and_are_drawn(tmp_path):
     unit = [0.0, 0.0, 0.5, 1.0, 1.0, 1.0, 0.0]
     preds = [{"boxes": np.array([unit, [4.4, 0, 0.5, 1, 1, 1, 0]]), "scores": np.array([0.9, 0.8]),

@@ -35,7 +35,18 @@ def _ticks(low: float, high: float, count: int = 5, integer: bool = False) -> np
         step = max(step, 1.0)
     magnitude = 10 ** math.floor(math.log10(step)) if step > 0 else 1.0
     step = min((m * magnitude for m in (1, 2, 2.5, 5, 10) if m * magnitude >= step), default=magnitude)
-    return np.arange(math.ceil(low / step) * step, high + step * 1e-6, step)
+    # Whole multiples of the step, so the tick at zero is 0 and not a float residue (5.6e-17).
+    return np.arange(math.ceil(low / step), math.floor(high / step + 1e-6) + 1) * step + 0.0
+
+
+def _tick_labels(ticks: np.ndarray) -> list[str]:
+    """The linear axis's tick labels at 3 significant digits, or as many more as keep them apart: on
+    a narrow axis (a 0.1458 to 0.1476 mAP) 0.1465 and 0.147 would both read 0.147."""
+    for digits in range(3, 10):
+        labels = [f"{value:.{digits}g}" for value in ticks]
+        if len(set(labels)) == len(labels):
+            break
+    return labels
 
 
 def _log_ticks(low: float, high: float) -> np.ndarray:
@@ -94,14 +105,17 @@ def line_chart(series: Sequence[Series], title: str, x_label: str, y_label: str,
         return (left + (np.asarray(x) - x0) / (x1 - x0) * plot_w, top + (1 - (np.asarray(y) - y0) / (y1 - y0)) * plot_h)
 
     _text(image, title[:70], (left, 16), 0.45)
-    for value in _log_ticks(y0, y1) if log_y else _ticks(y0, y1):
+    y_ticks = _log_ticks(y0, y1) if log_y else _ticks(y0, y1)
+    y_labels = [f"{10 ** value:.6g}" for value in y_ticks] if log_y else _tick_labels(y_ticks)  # 1000, not 1e+03
+    for value, label in zip(y_ticks, y_labels):
         _, py = to_pixel(x0, value)
         cv2.line(image, (left, int(py)), (width - right, int(py)), (230, 230, 230), 1)
-        _text(image, f"{10 ** value:.6g}" if log_y else f"{value:.3g}", (4, py + 4), 0.35)  # 1000, not 1e+03
-    for value in _ticks(x0, x1, integer=integer_x):
+        _text(image, label, (4, py + 4), 0.35)
+    x_ticks = _ticks(x0, x1, integer=integer_x)
+    for value, label in zip(x_ticks, _tick_labels(x_ticks)):
         px, _ = to_pixel(value, y0)
         cv2.line(image, (int(px), top), (int(px), top + plot_h), (230, 230, 230), 1)
-        _text(image, f"{value:.3g}", (px - 10, top + plot_h + 14), 0.35)
+        _text(image, label, (px - 10, top + plot_h + 14), 0.35)
     cv2.rectangle(image, (left, top), (left + plot_w, top + plot_h), (0, 0, 0), 1)
     _text(image, x_label, (left + plot_w // 2 - 4 * len(x_label), top + plot_h + 30), 0.4)
     _text(image, (y_label + " (log scale)" if log_y else y_label)[:40], (4, top - 8), 0.35)
