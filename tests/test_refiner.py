@@ -309,6 +309,32 @@ def test_outputs_have_the_documented_shapes_and_ranges():
     assert stage.roi_features(batch).features.shape[2] == 48  # eval_points_per_roi
 
 
+def test_class_source_labels_the_refined_boxes_with_either_head_or_both():
+    stage = refiner().eval()
+    batch = with_proposals(camera_batch())
+    own = stage(batch)
+    proposal = batch["proposal_class_probs"]
+    by_head = own[RAW]["class_logits"][..., :-1].softmax(-1)
+    valid = own[RAW]["roi_valid"]
+    assert valid.any()
+    torch.testing.assert_close(own["refined_class_probs"][valid], by_head[valid])  # the default: the Refiner's head
+    outputs = {}
+    for source in ("proposer", "product"):
+        other = refiner(class_source=source).eval()
+        other.load_state_dict(stage.state_dict())
+        outputs[source] = other(batch)
+        # Only the labels change: boxes, IoU and confidence are the default's, bit for bit.
+        for key in ("refined_boxes", "refined_iou", "refined_confidence"):
+            torch.testing.assert_close(outputs[source][key], own[key], rtol=0, atol=0)
+    torch.testing.assert_close(outputs["proposer"]["refined_class_probs"], proposal)
+    product = by_head * proposal
+    torch.testing.assert_close(outputs["product"]["refined_class_probs"][valid],
+                               (product / product.sum(-1, keepdim=True))[valid])
+    assert not torch.allclose(outputs["product"]["refined_class_probs"][valid], by_head[valid])
+    with pytest.raises(ValueError, match="class_source must be one of"):
+        refiner(class_source="vote")
+
+
 def test_loss_is_finite_and_the_box_term_vanishes_without_gt():
     stage = refiner().train()
     batch = with_proposals(camera_batch())

@@ -64,6 +64,12 @@ estimate alone. objectness_iou is the default because it measured best on every 
 (synthetic, CPU recipe; mAP): 3d3d 17.1 vs 16.6 (class_iou), 16.0 (class), 16.6 (iou); 3d2d3d 16.8 vs
 15.3, 14.7, 15.3 (docs/results.md).
 
+**Class** (``class_source``, evaluation-time: the loss always trains the class head): ``refiner``
+(default) labels each refined box with the Refiner's class head, P(class | object) over the C object
+classes; ``proposer`` keeps the Proposer's class probabilities; ``product`` their normalised product
+(both must agree). The Refiner's head sees the RoI's points and their 2D classes, the Proposer's the
+whole vote cluster: on the synthetic rooms the Refiner relabels toilets as chairs (docs/results.md).
+
 **Loss** (Eq. 4): ``box_weight * L_box + cls_weight * L_cls + iou_weight * L_iou`` over the non-empty
 RoIs: ``L_box`` the sum over the 7 residuals of smooth-L1 (Eq. 5), averaged over the positive RoIs
 (zero, with finite gradients, when there is none); ``L_cls`` cross-entropy over C + 1 classes (every
@@ -111,6 +117,7 @@ ZEROS_SOURCE = "zeros"
 GT_SOURCE = "gt"
 FUSION_TEST_SOURCES = PROBABILITY_SOURCES + (DL3_FEATURES_SOURCE, ZEROS_SOURCE, GT_SOURCE)
 SCORE_MODES = ("class_iou", "class", "iou", "objectness_iou")
+CLASS_SOURCES = ("refiner", "proposer", "product")
 # RoI points per chunk of the evaluation PointNet (its 1024-wide layer: 1 GB of float32 a chunk). On
 # the 2-core CPU, one scene x 256 RoIs x 4096 points ran in 8.0-8.2 s and 3.3 GB peak in chunks of
 # 2^18, against 11.9-13.8 s and 10.0 GB in one call (the same outputs).
@@ -157,6 +164,7 @@ class Refiner(DetectionStage):
         fusion_gradient: whether the Refiner's loss reaches the 2D stage through what it fuses.
         num_seg_classes / dl3_feature_channels: channels of the fused probabilities / DL3 features.
         score_mode: the detection score (module doc).
+        class_source: whose class probabilities label the refined boxes (module doc).
         box_weight / cls_weight / iou_weight: weights of Eq. 4's terms (the paper: 1, 1, 1).
         smooth_l1_beta: the smooth-L1 transition point of Eq. 5.
         eval_sampling_seed: seeds the point draws of every evaluation-mode forward pass.
@@ -175,7 +183,8 @@ class Refiner(DetectionStage):
                  fusion_train: str = "aux", fusion_test: str = "dl3+aux", fusion_dropout: float = 0.5,
                  fusion_gradient: bool = True,
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
-                 score_mode: str = "objectness_iou", box_weight: float = 1.0, cls_weight: float = 1.0,
+                 score_mode: str = "objectness_iou", class_source: str = "refiner", box_weight: float = 1.0,
+                 cls_weight: float = 1.0,
                  iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
                  eval_chunk_points: int = EVAL_CHUNK_POINTS, class_names: Sequence[str] = CLASS_NAMES,
                  eval_iou_thresholds: Sequence[float] | None = None):
@@ -206,6 +215,8 @@ class Refiner(DetectionStage):
             raise ValueError(f"Refiner: fusion_gradient must be true or false, got {fusion_gradient!r}")
         if score_mode not in SCORE_MODES:
             raise ValueError(f"Refiner: score_mode must be one of {SCORE_MODES}, got {score_mode!r}")
+        if class_source not in CLASS_SOURCES:
+            raise ValueError(f"Refiner: class_source must be one of {CLASS_SOURCES}, got {class_source!r}")
         if network.num_classes != len(class_names):
             raise ValueError(f"Refiner: the network predicts {network.num_classes} classes (+ background) but "
                              f"{len(class_names)} class names are given: set refiner.network.num_classes")
@@ -223,6 +234,7 @@ class Refiner(DetectionStage):
         self.num_seg_classes = int(num_seg_classes)
         self.dl3_feature_channels = int(dl3_feature_channels)
         self.score_mode = score_mode
+        self.class_source = class_source
         self.loss_weights = {"box": float(box_weight), "cls": float(cls_weight), "iou": float(iou_weight)}
         self.smooth_l1_beta = float(smooth_l1_beta)
         self.eval_sampling_seed = int(eval_sampling_seed)
@@ -408,8 +420,14 @@ class Refiner(DetectionStage):
         refined_iou = torch.where(valid, torch.sigmoid(iou_logits), torch.zeros_like(iou_logits))
         confidence = {"class_iou": foreground * refined_iou, "class": foreground, "iou": refined_iou,
                       "objectness_iou": batch[PROPOSAL_OBJECTNESS].to(dtype) * refined_iou}[self.score_mode]
-        refined_class_probs = torch.where(valid[..., None], class_logits[..., :-1].softmax(-1),
-                                          batch[PROPOSAL_CLASS_PROBS].to(dtype))
+        proposal_probs = batch[PROPOSAL_CLASS_PROBS].to(dtype)
+        refiner_probs = class_logits[..., :-1].softmax(-1)
+        if self.class_source == "proposer":
+            refiner_probs = proposal_probs
+        elif self.class_source == "product":
+            product = refiner_probs * proposal_probs
+            refiner_probs = product / product.sum(-1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+        refined_class_probs = torch.where(valid[..., None], refiner_probs, proposal_probs)
         return {
             REFINED_BOXES: torch.where(valid[..., None], decode_residuals(residuals, proposals), proposals),
             REFINED_CLASS_PROBS: refined_class_probs,
