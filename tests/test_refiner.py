@@ -753,3 +753,7 @@ def test_configs_build_and_name_every_argument():
             fill_input_widths(OmegaConf.create({"data": {}}), "refiner", node)
             stage = instantiate(node)
             assert isinstance(stage, Refiner) and stage.network.in_channels == 9
+            assert stage.class_source == "product"  # the configs' labels (docs/results.md)
+            # A checkpoint's stored configuration from before the key: evaluated as it was then.
+            del node["class_source"]
+            assert instantiate(node).class_source == "refiner"
