@@ -9,8 +9,9 @@
 #     OVERRIDE    extra overrides for every training (e.g. recipe.optimizer.betas=[0.9,0.99])
 # Each training writes SWEEP_DIR/<cascade>_seed<S>. Run again with the same arguments, the script
 # skips the trainings whose status.json says completed and whose evaluation/metrics.json exists, and
-# starts the others afresh (a killed training's folder is removed first), so a benchmark longer than a sitting is stopped with Ctrl-C
-# and resumed later. mtc-report reads SWEEP_DIR (its rows follow the preset's row order).
+# starts the others afresh (a killed training's folder is removed first), so a benchmark longer than
+# a sitting is stopped with Ctrl-C and resumed later. mtc-report reads SWEEP_DIR (its rows follow the
+# preset's row order).
 # The lanes are balanced by measured cost, 1 thread each on an idle 2-core CPU. A training of 3d,
 # 3d3d, 3d2d3d, 2d3d2d3d (its Painter, the painting, the cascade and the evaluation of its 2d3d_x3
 # variant included) takes 4.3, 7, 13 and 21 min at 300 steps on the Zen 5 VM (the whole benchmark:

@@ -1,7 +1,7 @@
 """scripts/benchmark_cpu.sh: its two lanes run the 12 trainings into SWEEP_DIR/<cascade>_seed<S>, and a
-rerun resumes: completed trainings are skipped, the others (failed, killed, unevaluated) start afresh. Here with a
-stand-in mtc-train and mtc-report on PATH, which record their arguments and write a status.json, so the
-script's own logic is what is tested, in a second."""
+rerun resumes: completed trainings are skipped, the others (failed, killed, unevaluated) start afresh.
+Here with a stand-in mtc-train and mtc-report on PATH, which record their arguments and write a
+status.json (and an evaluation), so the script's own logic is what is tested, in a second."""
 
 from __future__ import annotations
 

@@ -189,9 +189,9 @@ class Refiner(DetectionStage):
                  fusion_gradient: bool = True,
                  num_seg_classes: int = NUM_SEG_CLASSES, dl3_feature_channels: int = 128,
                  score_mode: str = "objectness_iou", class_source: str = "refiner", box_weight: float = 1.0,
-                 cls_weight: float = 1.0,
-                 iou_weight: float = 1.0, smooth_l1_beta: float = 1.0, eval_sampling_seed: int = 0,
-                 eval_chunk_points: int = EVAL_CHUNK_POINTS, class_names: Sequence[str] = CLASS_NAMES,
+                 cls_weight: float = 1.0, iou_weight: float = 1.0, smooth_l1_beta: float = 1.0,
+                 eval_sampling_seed: int = 0, eval_chunk_points: int = EVAL_CHUNK_POINTS,
+                 class_names: Sequence[str] = CLASS_NAMES,
                  eval_iou_thresholds: Sequence[float] | None = None):
         super().__init__(postprocess, class_names, eval_iou_thresholds)
         for name, value in (("points_per_roi", points_per_roi), ("eval_points_per_roi", eval_points_per_roi),
@@ -426,13 +426,15 @@ class Refiner(DetectionStage):
         confidence = {"class_iou": foreground * refined_iou, "class": foreground, "iou": refined_iou,
                       "objectness_iou": batch[PROPOSAL_OBJECTNESS].to(dtype) * refined_iou}[self.score_mode]
         proposal_probs = batch[PROPOSAL_CLASS_PROBS].to(dtype)
-        refiner_probs = class_logits[..., :-1].softmax(-1)
+        head_probs = class_logits[..., :-1].softmax(-1)
         if self.class_source == "proposer":
-            refiner_probs = proposal_probs
+            labelling_probs = proposal_probs
         elif self.class_source == "product":
-            product = refiner_probs * proposal_probs
-            refiner_probs = product / product.sum(-1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
-        refined_class_probs = torch.where(valid[..., None], refiner_probs, proposal_probs)
+            product = head_probs * proposal_probs
+            labelling_probs = product / product.sum(-1, keepdim=True).clamp_min(torch.finfo(dtype).tiny)
+        else:
+            labelling_probs = head_probs
+        refined_class_probs = torch.where(valid[..., None], labelling_probs, proposal_probs)
         return {
             REFINED_BOXES: torch.where(valid[..., None], decode_residuals(residuals, proposals), proposals),
             REFINED_CLASS_PROBS: refined_class_probs,
