@@ -4,8 +4,8 @@
 # and 17 (the paper's 160 and 210 of 240). At 300 steps the 2D-fed Refiners are still below their
 # own Proposers (docs/results.md, "Why the fused Refiner is below its own Proposer at 300 steps");
 # at 1000 that deficit is gone (3d2d3d: +0.5 +- 1.4 mAP over 3 seeds), so this is the CPU benchmark
-# nearest the paper's regime. About
-# 2 h 45 min of two 1-thread lanes on the 2-core Zen 5 VM; the script resumes where a stopped run left off:
+# nearest the paper's regime. About 2 h 45 min of two 1-thread lanes on the 2-core Zen 5 VM; the
+# script resumes where a stopped run left off:
 #   scripts/benchmark_cpu.sh outputs/train/multiruns/benchmark_cpu_long synthetic_benchmark_cpu_long
 defaults:
   - synthetic_benchmark_cpu
