@@ -227,6 +227,20 @@ def test_paper_presets_evaluate_with_the_points_their_paper_rows_were_measured_w
         assert (job.seg3dto2d.fusion.eval_points_per_proposal or 512) == evaluation, table
 
 
+@pytest.mark.parametrize("table", TABLES)
+def test_paper_presets_label_refined_boxes_as_the_paper_and_synthetic_ones_with_both_heads(presets, table):
+    # The paper's Refiner predicts the box's class type (§3.4); the product of both heads' was chosen on
+    # the synthetic rooms (docs/results.md) and is not measured on SUN RGB-D.
+    assert {job.refiner.class_source for job in presets["paper", table]} == {"refiner"}, table
+    assert {job.refiner.class_source for job in presets["synthetic", table]} == {"product"}, table
+
+
+def test_the_main_job_and_the_benchmarks_label_with_both_heads_the_real_data_runs_as_the_paper(tmp_path):
+    for overrides in ([], ["experiment=synthetic_benchmark"], ["experiment=synthetic_benchmark_cpu_long"]):
+        assert compose_job(tmp_path, overrides).refiner.class_source == "product", overrides
+    assert compose_job(tmp_path, ["experiment=sunrgbd_paper_2d3d2d3d"]).refiner.class_source == "refiner"
+
+
 @pytest.mark.parametrize("cascade", ["3d3d", "3d2d3d", "2d3d2d3d"])
 def test_the_single_real_data_runs_of_table1_evaluate_with_2048_points(tmp_path, cascade):
     job = compose_job(tmp_path, [f"experiment=sunrgbd_paper_{cascade}"])

@@ -753,7 +753,8 @@ def test_configs_build_and_name_every_argument():
             fill_input_widths(OmegaConf.create({"data": {}}), "refiner", node)
             stage = instantiate(node)
             assert isinstance(stage, Refiner) and stage.network.in_channels == 9
-            assert stage.class_source == "product"  # the configs' labels (docs/results.md)
+            # The paper's Refiner labels with its class head; the synthetic rooms' with both heads.
+            assert stage.class_source == {"pointnet": "refiner", "pointnet_small": "product"}[name]
             # A checkpoint's stored configuration from before the key: evaluated as it was then.
             del node["class_source"]
             assert instantiate(node).class_source == "refiner"

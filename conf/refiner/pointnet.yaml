@@ -33,9 +33,9 @@ fusion_gradient: true           # the Refiner's loss trains the 2D stage through
 num_seg_classes: 11             # channels of the fused probabilities (background + 10 classes)
 dl3_feature_channels: 128       # channels of the fused DL3 features
 score_mode: objectness_iou      # detection score: objectness_iou (Proposer objectness x IoU estimate) | class_iou (P(fg) x IoU) | class | iou
-class_source: product           # the refined boxes' class: refiner (its class head) | proposer (the Proposer's) | product (both,
-                                # normalised): product measured best on all 18 checkpoints of the two CPU benchmarks
-                                # (docs/results.md); a checkpoint written before this key evaluates with refiner, as then
+class_source: refiner           # the refined boxes' class: refiner (its class head: the paper's, §3.4) | proposer (the
+                                # Proposer's) | product (both, normalised: pointnet_small's, measured best on the
+                                # synthetic rooms, docs/results.md; not measured on SUN RGB-D)
 box_weight: 1.0                 # Eq. 4: box_weight L_box + cls_weight L_cls + iou_weight L_iou
 cls_weight: 1.0
 iou_weight: 1.0

@@ -1,5 +1,8 @@
 # The Refiner shrunk for CPU training on the synthetic data (with proposer=votenet_small): a quarter of
-# the widths and 128 points per RoI. Same architecture, targets and losses.
+# the widths and 128 points per RoI. Same architecture, targets and losses. The refined boxes take the
+# normalised product of the Refiner's and the Proposer's class probabilities, not the paper's Refiner
+# class alone: +0.1 to +2.1 mAP on each of the 18 checkpoints of the two CPU benchmarks on these rooms
+# (docs/results.md, "Which class a refined box takes"; the paper presets' pointnet.yaml keeps the paper's).
 defaults:
   - pointnet
   - _self_
@@ -9,3 +12,4 @@ network:
   head_channels: 128
 points_per_roi: 128
 eval_points_per_roi: 128
+class_source: product

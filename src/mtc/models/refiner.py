@@ -64,16 +64,18 @@ estimate alone. objectness_iou is the default because it measured best on every 
 (synthetic, CPU recipe; mAP): 3d3d 17.1 vs 16.6 (class_iou), 16.0 (class), 16.6 (iou); 3d2d3d 16.8 vs
 15.3, 14.7, 15.3 (docs/results.md).
 
-**Class** (``class_source``, evaluation-time: the loss always trains the class head; the paper does
-not say which class a refined box takes): ``refiner`` labels each refined box with the Refiner's class
-head, P(class | object) over the C object classes, as LiDAR-RCNN does; ``proposer`` keeps the
-Proposer's class probabilities; ``product`` their normalised product, so both heads must agree. The
-Refiner's head sees the RoI's points and their 2D classes, the Proposer's the whole vote cluster: on
-the synthetic rooms the Refiner's alone relabels toilets as chairs, the Proposer's alone loses the
-night stands the 2D input finds, and the product is above both. ``conf/refiner/pointnet.yaml``
-selects ``product`` (+0.1 to +2.1 mAP over ``refiner`` on each of the 18 checkpoints of the two CPU
-benchmarks, docs/results.md); the constructor's default, ``refiner``, is what a checkpoint written
-before the option existed evaluates with, as it was evaluated then.
+**Class** (``class_source``, evaluation-time: the loss always trains the class head): ``refiner``
+labels each refined box with the Refiner's class head, P(class | object) over the C object classes:
+the paper's PointNet "predicts residuals for the box parameters as well the box's class type"
+(§3.4), as LiDAR-RCNN's does; ``proposer`` keeps the Proposer's class probabilities; ``product``
+their normalised product, so both heads must agree. The Refiner's head sees the RoI's points and
+their 2D classes, the Proposer's the whole vote cluster: on the synthetic rooms the Refiner's alone
+relabels toilets as chairs, the Proposer's alone loses the night stands the 2D input finds, and the
+product is above both (+0.1 to +2.1 mAP over ``refiner`` on each of the 18 checkpoints of the two
+CPU benchmarks, docs/results.md). So ``conf/refiner/pointnet_small.yaml``, the synthetic presets'
+Refiner, selects ``product``, and ``conf/refiner/pointnet.yaml``, the paper presets', the paper's
+``refiner`` (``product`` is not measured on SUN RGB-D). The constructor's default, ``refiner``, is
+also what a checkpoint written before the option existed evaluates with, as it was evaluated then.
 
 **Loss** (Eq. 4): ``box_weight * L_box + cls_weight * L_cls + iou_weight * L_iou`` over the non-empty
 RoIs: ``L_box`` the sum over the 7 residuals of smooth-L1 (Eq. 5), averaged over the positive RoIs
