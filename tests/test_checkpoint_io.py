@@ -254,7 +254,7 @@ def test_a_runs_paths_are_stored_absolute(tmp_path, monkeypatch):
     """A relative data.root=mini was stored as typed: mtc-eval run from another folder did not find it."""
     from omegaconf import OmegaConf
 
-    from mtc.engine.train import with_absolute_paths
+    from mtc.engine.preflight import with_absolute_paths
 
     monkeypatch.chdir(tmp_path)
     cfg = OmegaConf.create({"data": {"root": "mini", "painter_cache_dir": None, "point_cache_dir": "/abs/cache"},

@@ -340,7 +340,7 @@ def test_fewer_validation_batches_than_processes_is_refused_before_the_fit(tmp_p
     from omegaconf import OmegaConf
 
     from mtc.engine.build import ConfigError
-    from mtc.engine.train import check_validation_shards
+    from mtc.engine.preflight import check_validation_shards
 
     def cfg(val, eval_batch_size, **trainer):
         return OmegaConf.create({"trainer": trainer, "data": {

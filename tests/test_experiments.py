@@ -17,7 +17,7 @@ from omegaconf import OmegaConf, open_dict
 
 from mtc.engine.build import ConfigError, compose_run
 from mtc.engine.job_status import job_status, list_jobs, read_status
-from mtc.engine.train import check_variants
+from mtc.engine.variants import check_variants
 
 from test_train_eval import TINY  # the tiny sizes of the training tests (tests/ is on sys.path)
 
@@ -427,7 +427,7 @@ def test_variants_write_their_reports_on_the_same_weights(variant_run):
 def test_a_variant_changes_what_the_refiner_sees(variant_run):
     from mtc.engine.build import build_datamodule
     from mtc.engine.checkpoint import load_model
-    from mtc.engine.train import rebuild_with_overrides
+    from mtc.engine.variants import rebuild_with_overrides
     from mtc.models.refiner import REFINED_BOXES, REFINED_CONFIDENCE
 
     run, _ = variant_run
@@ -571,17 +571,17 @@ def test_the_preflight_checks_each_setting_once_and_reads_no_file(tmp_path, monk
     from hydra.core.global_hydra import GlobalHydra
     from hydra.core.hydra_config import HydraConfig
 
-    import mtc.engine.train
+    import mtc.engine.preflight
     from mtc.engine.sweep_checks import job_settings_problem
 
     checked = []
-    check_settings = mtc.engine.train.check_settings
+    check_settings = mtc.engine.preflight.check_settings
 
     def recorded(cfg, on_this_machine=True):
         checked.append((cfg.seed, cfg.proposer.ckpt, cfg.table.row, on_this_machine))
         check_settings(cfg, on_this_machine)
 
-    monkeypatch.setattr(mtc.engine.train, "check_settings", recorded)
+    monkeypatch.setattr(mtc.engine.preflight, "check_settings", recorded)
     monkeypatch.setenv("MTC_ROOT", str(tmp_path))
     missing = str(tmp_path / "written_by_an_earlier_job.ckpt")
     jobs = [["cascade=3d", f"seed={seed}", f"proposer.ckpt={ckpt}", "+table.row=${hydra:job.num}"]

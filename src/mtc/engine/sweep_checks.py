@@ -1,7 +1,7 @@
 """Checks of a multirun before any job is launched (two Hydra callbacks).
 
 :class:`SweepPreflight`: every job's settings, checked as the job itself would check them before
-training (:func:`mtc.engine.train.check_settings`), so that a value a constructor refuses in job 7
+training (:func:`mtc.engine.preflight.check_settings`), so that a value a constructor refuses in job 7
 stops the sweep at its start, not after jobs 0-6 have trained; and no two jobs may share a run
 folder. Files are not read: a job's checkpoint or data may be written by the jobs before it.
 
@@ -218,7 +218,7 @@ UNCHECKED_KEYS = ("seed",)
 
 def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader, numbered: bool = True) -> str | None:
     """The first job (0-based, as Hydra numbers them) whose settings a run's own checks refuse
-    before it trains (:func:`mtc.engine.train.check_settings`: ``data.num_points=-5``,
+    before it trains (:func:`mtc.engine.preflight.check_settings`: ``data.num_points=-5``,
     ``proposer.postprocess.nms_iou=1.5``), or that writes into the run folder of a job before it
     (:func:`shared_folder_problem`), in words naming the job; None when none would, or when a job
     does not compose (Hydra's sweeper composes every job before it launches one, and refuses that
@@ -233,7 +233,7 @@ def job_settings_problem(config, jobs: list[list[str]], swept: list[str], loader
 
     from ..data.errors import DataError
     from .build import ConfigError
-    from .train import check_settings
+    from .preflight import check_settings
 
     # Submitted jobs run on other machines: what this one has installed (open3d) is not theirs.
     on_this_machine = config.hydra.launcher.get("_target_") in LOCAL_LAUNCHERS
