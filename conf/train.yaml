@@ -55,7 +55,8 @@ eval:
   train_split: false
   # Inference-time ablations on the trained weights, after the base evaluation, no retraining:
   # name -> overrides, e.g. {points_1024: [refiner.eval_points_per_roi=1024]}; each writes its
-  # report to evaluation/variants/<name>/ (+ overrides.json).
+  # report to evaluation/variants/<name>/ (+ overrides.json). On the command line each override is
+  # quoted, for Hydra's grammar: "+eval.variants.points_1024=['refiner.eval_points_per_roi=1024']".
   variants: {}
 # The paper's Fig. 4 after training (mtc-eval takes the same keys): per validation scene one PNG,
 # every stage's prediction in cascade order then the GT, and a PLY of the points coloured by the
