@@ -1,8 +1,9 @@
 # The Refiner shrunk for CPU training on the synthetic data (with proposer=votenet_small): a quarter of
 # the widths and 128 points per RoI. Same architecture, targets and losses. The refined boxes take the
 # normalised product of the Refiner's and the Proposer's class probabilities, not the paper's Refiner
-# class alone: +0.1 to +2.1 mAP on each of the 18 checkpoints of the two CPU benchmarks on these rooms
-# (docs/results.md, "Which class a refined box takes"; the paper presets' pointnet.yaml keeps the paper's).
+# class alone: +0.1 to +2.1 mAP on each of the 18 checkpoints of the two CPU benchmarks on these rooms,
+# +0.8 to +2.0 on 200 held-out rooms (docs/results.md, "Which class a refined box takes"; the paper
+# presets' pointnet.yaml keeps the paper's).
 defaults:
   - pointnet
   - _self_
