@@ -276,6 +276,19 @@ def default_warmup(device: torch.device) -> int:
     return 3 if device.type == "cuda" else 1
 
 
+# Scenes per training step of the paper presets on a CPU: a step of the paper's 8 needs ~20 GB of host
+# memory (the Refiner's 1024-wide point MLP over 8 x 256 RoIs x 512 points and its gradients), and the
+# kernel's OOM killer ended it on the 24 GB development machines; per scene the CPU rate hardly depends
+# on the batch.
+CPU_PAPER_BATCH = 2
+
+
+def default_batch_size(device: torch.device, preset: str) -> int | None:
+    """The batch when none is given: the preset's own (None), but CPU_PAPER_BATCH for a paper preset
+    on a CPU."""
+    return CPU_PAPER_BATCH if device.type != "cuda" and preset.startswith("paper") else None
+
+
 def default_preset(device: torch.device) -> str:
     """small on CPU; on CUDA paper, or paper-synthetic where the sunrgbd_mini scenes are missing."""
     if device.type != "cuda":
@@ -308,8 +321,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--profile", type=Path, default=None, metavar="DIR",
                         help="also profile one training step and one inference pass per cascade")
     parser.add_argument("--batch-size", type=int, default=None,
-                        help="scenes per batch (default: the preset's 8); a paper-preset training step of 8 "
-                             "needs ~20 GB of host memory on CPU")
+                        help="scenes per batch (default: the preset's 8, but 2 for a paper preset on CPU, where "
+                             "a training step of 8 needs ~20 GB of host memory)")
     parser.add_argument("--override", nargs="*", default=[], help="extra Hydra overrides for every cascade")
     code = parser.add_mutually_exclusive_group()
     code.add_argument("--baseline", action="store_true",
@@ -329,6 +342,7 @@ def main(argv: list[str] | None = None) -> dict:
                      "--preset paper-synthetic (the same settings on synthetic rooms at 530 x 730)")
     steps = args.steps or default_steps(device, preset)
     warmup = args.warmup if args.warmup is not None else default_warmup(device)
+    batch_size = args.batch_size or default_batch_size(device, preset)
     if steps < 1 or warmup < 0:
         parser.error("--steps must be >= 1 and --warmup >= 0")
     if args.threads:
@@ -341,7 +355,8 @@ def main(argv: list[str] | None = None) -> dict:
     warnings.filterwarnings("ignore", message=".*self.log.*")  # training_step logs; no Trainer here
     print(f"preset {preset}, device {device}, {steps} timed + {warmup} warm-up steps"
           f"{', deterministic algorithms' if args.deterministic else ''}"
-          f"{' (memory left unfilled)' if args.keep_memory_unfilled else ''}; {machine_line(device)}",
+          f"{' (memory left unfilled)' if args.keep_memory_unfilled else ''}"
+          f"{f', batch {batch_size}' if batch_size else ''}; {machine_line(device)}",
           flush=True)
 
     results: dict[str, dict] = {}
@@ -349,7 +364,7 @@ def main(argv: list[str] | None = None) -> dict:
         for name in args.cascades:
             trains_as = TRAINS_AS.get(name)
             reuse = trains_as in results and "train" in results[trains_as]
-            extra = list(args.override) + ([f"data.batch_size={args.batch_size}"] if args.batch_size else [])
+            extra = list(args.override) + ([f"data.batch_size={batch_size}"] if batch_size else [])
             mode = "compare" if args.compare else "baseline" if args.baseline else "current"
             result, profiled = run_cascade(name, preset, Path(scratch), device, steps, warmup,
                                            train=not args.no_train and not reuse, extra=extra, mode=mode)

@@ -41,3 +41,17 @@ def test_only_selects_steps_by_name_prefix():
     result = subprocess.run(["bash", "-c", f"{selected}\nONLY='environment deterministic'; {probe}; true"],
                             capture_output=True, text=True)
     assert result.stdout.split() == ["environment", "deterministic_1", "deterministic_repeats"], result
+
+
+def test_the_paper_presets_train_on_a_cpu_with_a_batch_its_memory_holds(monkeypatch):
+    """A paper-preset training step of 8 needs ~20 GB of host memory: `bench_loader.py --preset paper`
+    on the 24 GB development machine was ended by the kernel's OOM killer. On a CPU the benchmarks'
+    paper presets step on 2 unless told otherwise; on a GPU, and for the small preset, on the preset's 8."""
+    import torch
+
+    monkeypatch.syspath_prepend(str(SCRIPTS))
+    from bench_cascade import CPU_PAPER_BATCH, default_batch_size
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert default_batch_size(cpu, "paper") == default_batch_size(cpu, "paper-synthetic") == CPU_PAPER_BATCH == 2
+    assert default_batch_size(cuda, "paper") is None and default_batch_size(cpu, "small") is None
