@@ -7,6 +7,8 @@ painted cascade's before its Painter trains), its Painter runs', the batch sizes
 the validation batches DDP needs. :func:`check_settings` is what a sweep asks of each of its jobs
 before it launches any (:mod:`mtc.engine.sweep_checks`). The warnings are for settings that run but
 are likely not what was meant (a CPU recipe on real data, the paper's recipe on another batch).
+:func:`with_absolute_paths` is the one change made to the settings first, for the checks and the run
+alike.
 """
 
 from __future__ import annotations
