@@ -18,7 +18,8 @@ preset's overrides (what ``mtc-train`` builds), fed batches made by the preset's
   scenes only, so a batch repeats them: scene ``i`` of a batch is ``dataset[SampleKey(i mod n, epoch)]``
   with the epoch advancing at every repeat, i.e. a fresh augmentation and point draw each time.
   A training step of 8 needs ~20 GB of host memory on CPU (the Refiner's 1024-wide point MLP over
-  8 x 256 RoIs x 512 points): ``--batch-size 2`` there.
+  8 x 256 RoIs x 512 points), so on a CPU the paper presets step on 2 unless ``--batch-size`` says
+  otherwise.
 * ``paper-synthetic``: the paper's settings on synthetic rooms rendered at 530 x 730 (the default on
   CUDA where the sunrgbd_mini scenes are missing).
 

@@ -235,7 +235,7 @@ def test_paper_presets_label_refined_boxes_as_the_paper_and_synthetic_ones_with_
     assert {job.refiner.class_source for job in presets["synthetic", table]} == {"product"}, table
 
 
-def test_the_main_job_and_the_benchmarks_label_with_both_heads_the_real_data_runs_as_the_paper(tmp_path):
+def test_which_heads_label_the_main_job_the_benchmarks_and_a_real_data_run(tmp_path):
     for overrides in ([], ["experiment=synthetic_benchmark"], ["experiment=synthetic_benchmark_cpu_long"]):
         assert compose_job(tmp_path, overrides).refiner.class_source == "product", overrides
     assert compose_job(tmp_path, ["experiment=sunrgbd_paper_2d3d2d3d"]).refiner.class_source == "refiner"
