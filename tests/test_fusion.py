@@ -369,6 +369,22 @@ def test_backward_repeats_bitwise_on_two_threads():
 # The module, its modes, and bad input
 # ------------------------------------------------------------------------------------------
 
+def test_the_gradient_switch_keeps_the_map_and_cuts_what_reaches_the_proposals():
+    points, pixels, _, boxes, probs, confidence = random_scene(8, 2, 60, 4, 6, 6)
+    maps, grads = {}, {}
+    for gradient in (True, False):
+        leaves = [t.clone().requires_grad_() for t in (boxes, probs, confidence)]
+        module = ProposalFusion(4, gradient=gradient)
+        maps[gradient] = module(points, pixels, None, *leaves, (6, 6), generator=torch.Generator().manual_seed(3))
+        if maps[gradient].requires_grad:
+            (maps[gradient] * torch.randn_like(maps[gradient])).sum().backward()
+        grads[gradient] = [leaf.grad for leaf in leaves]
+    torch.testing.assert_close(maps[True], maps[False], rtol=0, atol=0)
+    assert maps[True].any() and grads[True][0].abs().sum() > 0 and grads[True][1].abs().sum() > 0
+    assert not maps[False].requires_grad and all(grad is None for grad in grads[False])
+    assert "gradient=False" in repr(ProposalFusion(4, gradient=False)) and "gradient" not in repr(ProposalFusion(4))
+
+
 def test_module_modes():
     points, pixels, valid, boxes, probs, confidence = random_scene(7, 2, 50, 4, 5, 6, with_invalid=True)
     args = (points, pixels, valid, boxes, probs, confidence, (5, 6))

@@ -29,6 +29,8 @@ fusion:
   sampling: assigned
   mode: fuse                 # fuse | zeros (Table 5 "without 3D-to-2D fusion": RGB-D only, same network)
                              # | drop (RGB-D only, 4 input channels)
+  gradient: true             # the stage's loss trains the Proposer through the map (end to end, Eq. 7);
+                             # false: the proposals are detached (a diagnostic, as refiner.fusion_gradient)
 num_object_classes: 10
 eval_sampling_seed: 0        # seeds the fusion's point draws of every evaluation forward pass (a stream apart from the Refiner's)
 output_head: dl3             # the probabilities handed on when the caller does not choose: dl3 | aux | dl3+aux

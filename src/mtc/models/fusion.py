@@ -310,12 +310,15 @@ class ProposalFusion(nn.Module):
         mode: ``"fuse"`` -- the map of :func:`fusion_feature_map`; ``"zeros"`` -- zeros of the same
             shape (the 2D network keeps its C + 13 input channels, fed RGB-D only); ``"drop"`` -- a
             (B, 0, H, W) tensor, so concatenating it leaves the 4 RGB-D channels.
+        gradient: False detaches the proposals the map is made of, so the 2D stage's loss does not
+            reach the Proposer through it (a diagnostic; the paper trains end to end, True).
 
     :meth:`out_channels` says how many channels to add to the 2D network's input.
     """
 
     def __init__(self, points_per_proposal: int = DEFAULT_POINTS_PER_PROPOSAL, enabled: bool = True,
-                 mode: str = "fuse", sampling: str = "assigned", eval_points_per_proposal: int | None = None):
+                 mode: str = "fuse", sampling: str = "assigned", eval_points_per_proposal: int | None = None,
+                 gradient: bool = True):
         super().__init__()
         if mode not in FUSION_MODES:
             raise ValueError(f"fusion mode must be one of {FUSION_MODES}, got {mode!r}")
@@ -331,6 +334,7 @@ class ProposalFusion(nn.Module):
         self.points_per_proposal = points_per_proposal
         self.eval_points_per_proposal = eval_points_per_proposal
         self.mode = mode if enabled or mode != "fuse" else "zeros"
+        self.gradient = bool(gradient)
 
     @property
     def drawn_per_proposal(self) -> int:
@@ -346,12 +350,15 @@ class ProposalFusion(nn.Module):
         evaluation = ("" if self.eval_points_per_proposal is None
                       else f", eval_points_per_proposal={self.eval_points_per_proposal}")
         return (f"points_per_proposal={self.points_per_proposal}{evaluation}, mode={self.mode!r}, "
-                f"sampling={self.sampling!r}")
+                f"sampling={self.sampling!r}{'' if self.gradient else ', gradient=False'}")
 
     def forward(self, points_xyz: torch.Tensor, point_pixels: torch.Tensor, point_valid: torch.Tensor | None,
                 proposal_boxes: torch.Tensor, proposal_class_probs: torch.Tensor, proposal_confidence: torch.Tensor,
                 image_hw: Sequence[int], generator: torch.Generator | None = None) -> torch.Tensor:
         """Arguments and result as :func:`fusion_feature_map` (result per ``mode``)."""
+        if not self.gradient:
+            proposal_boxes, proposal_class_probs = proposal_boxes.detach(), proposal_class_probs.detach()
+            proposal_confidence = proposal_confidence.detach()
         if self.mode == "fuse":
             return fusion_feature_map(points_xyz, point_pixels, point_valid, proposal_boxes, proposal_class_probs,
                                       proposal_confidence, image_hw, self.drawn_per_proposal, generator,
