@@ -5,7 +5,8 @@ Its input is the RGB-D ``image`` (B, 4, H, W) concatenated with the 3D-to-2D fus
 stage put into the batch (``proposal_boxes``, ``proposal_class_probs``, ``proposal_objectness`` --
 the Proposer's keys): C + 13 = 23 channels for SUN RGB-D's 10 classes. The map is differentiable
 in the proposals' class distributions and boxes, so this stage's loss trains the Proposer too when
-both sit in one cascade.
+both sit in one cascade (``fusion.gradient=false`` detaches the proposals, a diagnostic of what that
+gradient does to the Proposer).
 
 ``fusion.mode`` is the switch of Table 5 ("without 3D-to-2D fusion"): ``zeros`` keeps the stage and
 its 23 input channels but feeds it RGB-D only (the fusion channels are zero); ``drop`` feeds the 4
