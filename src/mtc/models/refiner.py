@@ -72,10 +72,11 @@ their normalised product, so both heads must agree. The Refiner's head sees the 
 their 2D classes, the Proposer's the whole vote cluster: on the synthetic rooms the Refiner's alone
 relabels toilets as chairs, the Proposer's alone loses the night stands the 2D input finds, and the
 product is above both (+0.1 to +2.1 mAP over ``refiner`` on each of the 18 checkpoints of the two
-CPU benchmarks, +0.8 to +2.0 on 200 held-out rooms, docs/results.md). So ``conf/refiner/pointnet_small.yaml``, the synthetic presets'
-Refiner, selects ``product``, and ``conf/refiner/pointnet.yaml``, the paper presets', the paper's
-``refiner`` (``product`` is not measured on SUN RGB-D). The constructor's default, ``refiner``, is
-also what a checkpoint written before the option existed evaluates with, as it was evaluated then.
+CPU benchmarks, +0.8 to +2.0 on 200 held-out rooms, docs/results.md). So
+``conf/refiner/pointnet_small.yaml``, the synthetic presets' Refiner, selects ``product``, and
+``conf/refiner/pointnet.yaml``, the paper presets', the paper's ``refiner`` (``product`` is not
+measured on SUN RGB-D). The constructor's default, ``refiner``, is also what a checkpoint written
+before the option existed evaluates with, as it was evaluated then.
 
 **Loss** (Eq. 4): ``box_weight * L_box + cls_weight * L_cls + iou_weight * L_iou`` over the non-empty
 RoIs: ``L_box`` the sum over the 7 residuals of smooth-L1 (Eq. 5), averaged over the positive RoIs
