@@ -322,8 +322,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--profile", type=Path, default=None, metavar="DIR",
                         help="also profile one training step and one inference pass per cascade")
     parser.add_argument("--batch-size", type=int, default=None,
-                        help="scenes per batch (default: the preset's 8, but 2 for a paper preset on CPU, where "
-                             "a training step of 8 needs ~20 GB of host memory)")
+                        help=f"scenes per batch (default: the preset's 8, but {CPU_PAPER_BATCH} for a paper preset "
+                             "on CPU, where a training step of 8 needs ~20 GB of host memory)")
     parser.add_argument("--override", nargs="*", default=[], help="extra Hydra overrides for every cascade")
     code = parser.add_mutually_exclusive_group()
     code.add_argument("--baseline", action="store_true",

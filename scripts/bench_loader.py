@@ -31,8 +31,8 @@ from pathlib import Path
 
 import torch
 
-from bench_cascade import (PRESETS, compose_config, default_batch_size, default_preset, default_steps, default_warmup,
-                           machine_line, prepared_datamodule, run_cascade)
+from bench_cascade import (CPU_PAPER_BATCH, PRESETS, compose_config, default_batch_size, default_preset, default_steps,
+                           default_warmup, machine_line, prepared_datamodule, run_cascade)
 
 TARGET_RATIO = 3.0
 CASCADE = "2d3d2d3d"
@@ -69,8 +69,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=None, help="timed training steps (bench_cascade's default)")
     parser.add_argument("--no-step", action="store_true", help="the loader only, no training step rate")
     parser.add_argument("--step-batch-size", type=int, default=None,
-                        help="batch of the timed training steps (default: the preset's 8, but 2 for a paper "
-                             "preset on CPU, where a step of 8 needs ~20 GB of host memory)")
+                        help=f"batch of the timed training steps (default: the preset's 8, but {CPU_PAPER_BATCH} for "
+                             "a paper preset on CPU, where a step of 8 needs ~20 GB of host memory)")
     args = parser.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         parser.error("--device cuda: torch.cuda.is_available() is False on this machine")
